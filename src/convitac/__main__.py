@@ -1,0 +1,3 @@
+from convitac.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,178 @@
+"""The ``convitac`` command line: parse, build a config, call the engine, data or viz code.
+
+Every command that runs from a config takes ``--config PRESET_OR_YAML`` and one option per config
+key (``--model.fusion sws``), listed with its default under ``--help``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from convitac.config import Config, build_config, iter_fields, override, preset_names
+
+Handler = Callable[[argparse.Namespace, Config], int]
+
+
+def _type_name(tp: Any) -> str:
+    return str(tp).replace("typing.", "").replace("<class '", "").replace("'>", "")
+
+
+def add_config_args(parser: argparse.ArgumentParser, sections: Sequence[str], preset: str | None) -> None:
+    """Add ``--config`` and one ``--section.key VALUE`` option per config field of ``sections``."""
+    parser.add_argument(
+        "--config",
+        default=preset,
+        help=f"preset name ({', '.join(preset_names())}) or YAML path (default: {preset})",
+    )
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for key, tp, default in iter_fields(Config()):
+        section = key.split(".")[0]
+        if section not in sections:
+            continue
+        if section not in groups:
+            groups[section] = parser.add_argument_group(f"{section} options")
+        groups[section].add_argument(
+            f"--{key}",
+            dest=key,
+            default=argparse.SUPPRESS,
+            metavar=_type_name(tp).upper().replace(" | NONE", "?"),
+            help=f"(default: {default})",
+        )
+
+
+def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
+    """Preset, then the ``--section.key`` options given, then unknown ``--a.b`` ones (an error)."""
+    overrides = {k: v for k, v in vars(args).items() if "." in k}
+    cfg = build_config(getattr(args, "config", None), overrides)
+    it = iter(extra)
+    for token in it:
+        if token.startswith("--") and "." in token:
+            key, _, value = token[2:].partition("=")
+            override(cfg, key, value if value else next(it, ""))  # raises: names valid keys
+        else:
+            raise ValueError(f"unrecognised argument {token!r}")
+    return cfg
+
+
+# ----------------------------------------------------------------------------------------------
+def cmd_list(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac import list_datasets, list_encoders, list_models
+
+    what = {
+        "models": list_models,
+        "datasets": list_datasets,
+        "encoders": list_encoders,
+        "presets": preset_names,
+    }[args.what]
+    for name in what():
+        print(name)
+    return 0
+
+
+def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import world_from_config
+    from convitac.data.folder import write_folder
+    from convitac.data.splits import split_by_group
+
+    world = world_from_config(cfg.data, cfg.synthetic)
+    print(world.summary())
+    ds = world.generate(cfg.synthetic.num_samples)
+    splits = split_by_group(ds.object_ids, cfg.data.test_fraction, cfg.data.val_fraction, cfg.data.split_seed)
+    manifest = write_folder(ds, args.out, splits)
+    counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
+    print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
+    return 0
+
+
+def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import FolderDataset, world_from_config
+    from convitac.viz.contact_sheet import contact_sheet
+
+    names = None
+    if args.source == "synthetic":
+        world = world_from_config(cfg.data, cfg.synthetic)
+        ds: Any = world.generate(max(args.num, 1))
+        names = world.materials.names
+    else:
+        ds = FolderDataset(args.source, image_size=None)
+    path = contact_sheet(ds, args.out, num_samples=args.num, material_names=names)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.demo import run_demo
+
+    return run_demo(cfg, out_dir=Path(args.out), quick=args.quick)
+
+
+# ----------------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="convitac",
+        description="Visual-tactile representation learning: ConViTac, baselines and datasets.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    parser.add_argument("--version", action="store_true", help="print the version and exit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    fmt = argparse.ArgumentDefaultsHelpFormatter
+
+    def command(name: str, help: str, handler: Handler, sections: Sequence[str] = (), preset: str | None = None, parent: Any = sub) -> argparse.ArgumentParser:
+        p = parent.add_parser(name, help=help, description=help, formatter_class=fmt)
+        if sections:
+            add_config_args(p, sections, preset)
+        p.set_defaults(handler=handler)
+        return p
+
+    p = command("demo", "the whole method on the synthetic world: pretrain, train with and without CEC, evaluate", cmd_demo, ("data", "synthetic", "model", "contrastive", "train", "run"), "demo")
+    p.add_argument("--out", default="runs/demo", help="demo output directory")
+    p.add_argument("--quick", action="store_true", help="a much smaller run, for a smoke test")
+
+    p = command("list", "list registered models, datasets, encoders or presets", cmd_list)
+    p.add_argument("what", choices=["models", "datasets", "encoders", "presets"])
+
+    data = sub.add_parser("data", help="make, look at, prepare and verify datasets", formatter_class=fmt)
+    dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+    p = command("synth", "write the synthetic world in the folder format (manifest.csv + PNG)", cmd_data_synth, ("data", "synthetic"), None, dsub)
+    p.add_argument("--out", required=True, help="output directory")
+    p = command("show", "write a contact sheet PNG of samples", cmd_data_show, ("data", "synthetic"), None, dsub)
+    p.add_argument("source", help="a folder-format directory, or 'synthetic'")
+    p.add_argument("--out", default="sheet.png", help="PNG path")
+    p.add_argument("--num", type=int, default=8, help="number of samples (rows)")
+
+    _add_engine_commands(sub, command, dsub)
+    return parser
+
+
+def _add_engine_commands(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any) -> None:
+    """Training, evaluation, export and real-dataset commands (see convitac.engine, convitac.data)."""
+    from convitac import cli_engine
+
+    cli_engine.register(sub, command, dsub)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if args.version:
+        from convitac import __version__
+
+        print(__version__)
+        return 0
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 0
+    try:
+        cfg = config_from_args(args, extra)
+        return int(args.handler(args, cfg) or 0)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,96 @@
+"""Subcommands that train, evaluate and export (and the real-dataset data commands)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from convitac.config import Config, config_from_dict
+
+ALL = ("data", "synthetic", "model", "contrastive", "train", "run")
+
+
+def cmd_pretrain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.pretrain import pretrain
+
+    res = pretrain(cfg)
+    print(f"contrastive encoder: {res['encoder']}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.train import train
+
+    res = train(cfg, args.contrastive_encoder)
+    print(f"run directory: {res['run_dir']}")
+    return 0
+
+
+def _run_config(checkpoint: Path) -> dict[str, Any]:
+    """The resolved config saved in the run directory of ``checkpoint`` (or ``{}``)."""
+    import yaml
+
+    for folder in (checkpoint if checkpoint.is_dir() else checkpoint.parent, checkpoint.parent.parent):
+        f = folder / "config.yaml"
+        if f.is_file():
+            return yaml.safe_load(f.read_text()) or {}
+    return {}
+
+
+def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
+    import torch
+
+    from convitac.data import create_dataset
+    from convitac.engine.checkpoint import load_model
+    from convitac.engine.evaluate import evaluate, format_confusion
+    from convitac.engine.train import select_task
+
+    path = Path(args.checkpoint)
+    model = load_model(path)
+    spec = model.spec  # type: ignore[attr-defined]
+    saved = _run_config(path)
+    if saved and not args.config:  # evaluate on the data the model was trained for
+        base = config_from_dict({k: v for k, v in saved.items() if k in ("data", "synthetic")})
+        for section in ("data", "synthetic"):
+            setattr(cfg, section, getattr(base, section))
+        for key, value in vars(args).items():
+            if key.startswith(("data.", "synthetic.")):
+                from convitac.config import override
+
+                override(cfg, key, value)
+    cfg.data.task = spec["task"]
+    splits, _ = select_task(create_dataset(cfg), spec["task"], cfg.data.dataset)
+    if args.split not in splits:
+        raise ValueError(f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})")
+    m = evaluate(model, splits[args.split], spec["task"], spec["num_classes"], "cuda" if torch.cuda.is_available() else "cpu")
+    print(f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']})")
+    print(f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |")
+    print(format_confusion(m["confusion"]))
+    if args.out:
+        Path(args.out).write_text(json.dumps(m, indent=2))
+    return 0
+
+
+def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.checkpoint import export_model, load_model
+
+    model = load_model(args.checkpoint)
+    out = export_model(model, model.spec, args.out)  # type: ignore[attr-defined]
+    print(f"exported {out / 'model.safetensors'} and {out / 'config.json'}")
+    return 0
+
+
+def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any) -> None:
+    command("pretrain", "Stage 1: SimCLR-pretrain the contrastive encoder", cmd_pretrain, ALL, None)
+    p = command("train", "Stage 2: train a classifier (ConViTac with or without CEC) and evaluate it", cmd_train, ALL, None)
+    p.add_argument("--contrastive-encoder", default=None, help="Stage-1 encoder file or pretrain run directory")
+    p = command("eval", "evaluate a checkpoint or export directory", cmd_eval, ("data", "synthetic", "run"), None)
+    p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
+    p.add_argument("--split", default="test", help="which split to score")
+    p.add_argument("--out", default=None, help="also write the metrics as JSON here")
+    p = command("export", "write model.safetensors + config.json from a checkpoint", cmd_export)
+    p.add_argument("checkpoint", help="a training checkpoint (best.ckpt)")
+    p.add_argument("--out", required=True, help="export directory")

@@ -1,0 +1,271 @@
+"""Typed configuration: dataclasses, YAML presets and dotted command-line overrides.
+
+A run is described by one :class:`Config`. Presets are YAML files holding any subset of its
+sections; ``--model.fusion sws`` style overrides are applied on top. Unknown keys are errors that
+name the key and list the valid ones (nanoGPT's rule: a typo must never be silently ignored).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Union
+
+import yaml
+
+TASKS = ("material", "hardness", "roughness", "grasp")
+
+
+@dataclass
+class DataConfig:
+    """Where samples come from and how they are shaped."""
+
+    dataset: str = "synthetic"  # a name from `convitac list datasets`
+    root: str | None = None  # dataset directory (real datasets and `folder`)
+    cache: str | None = None  # a `convitac data prepare` cache directory, read by memory map
+    protocol: str = "default"  # named split protocol of the dataset
+    task: str = "material"  # material | hardness | roughness | grasp
+    image_size: int = 64  # frames are resized to image_size x image_size
+    vision_frames: int = 3  # Nv
+    touch_frames: int = 3  # Nt
+    frame_stride: int = 1  # step between frames of one sequence (real video data)
+    test_fraction: float = 0.3  # object-level held-out fraction for random protocols
+    val_fraction: float = 0.0  # object-level validation fraction taken from the training objects
+    split_seed: int = 0
+    split_file: str | None = None  # explicit split list (dataset specific)
+    properties_csv: str | None = None  # per-object hardness/roughness labels (ObjectFolder Real)
+    skip_missing: bool = False  # skip and count bad samples instead of failing
+    num_workers: int = 0
+
+
+@dataclass
+class SyntheticConfig:
+    """The procedural visual-tactile world (see :mod:`convitac.data.synthetic`)."""
+
+    num_samples: int = 3000
+    num_objects: int = 64  # distinct physical objects; splits are by object
+    num_materials: int = 8  # even; materials form look-alike / feel-alike chains
+    distractors: int = 2  # other objects in the camera view
+    confuser_prob: float = 0.7  # chance a distractor looks like the touched material's feel-alike
+    noise: float = 0.03  # pixel noise std (0..1 scale)
+    label_noise: float = 0.1  # grasp label flip probability
+    seed: int = 0
+
+
+@dataclass
+class ModelConfig:
+    """Stage-2 model: the registered preset plus the ablation axes; ``None`` keeps the preset's value."""
+
+    name: str = "convitac_tiny"  # a name from `convitac list models`
+    fusion: str = "concat"  # add | concat | sws
+    conditioning: str = "both"  # none | vision | touch | both (none: the network without CEC)
+    cec_tokens: str = "patch"  # patch | pooled (pooled: the reference release's length-one attention)
+    token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
+    embed_dim: int | None = None  # ViT width per modality (preset default when null)
+    depth: int | None = None  # ViT blocks per modality (preset default when null)
+    drop_rate: float | None = None
+
+
+@dataclass
+class ContrastiveConfig:
+    """Stage 1: the SimCLR-trained contrastive encoder E^c."""
+
+    encoder: str = "vit_tiny"  # a name from `convitac list encoders`
+    weights: str | None = None  # local timm checkpoint to start from; nothing is downloaded
+    temperature: float = 0.1
+    intra_modal: bool = False  # add augmented same-modality views as extra positives
+    augment: bool = True  # batched SimCLR augmentation
+    epochs: int = 10
+    batch_size: int = 64
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    warmup_epochs: float = 1.0
+
+
+@dataclass
+class TrainConfig:
+    """Stage 2 optimisation."""
+
+    optimizer: str = "adamw"  # adamw | adam | sgd
+    lr: float = 1e-3
+    weight_decay: float = 0.05
+    momentum: float = 0.9  # sgd only
+    epochs: int = 15
+    batch_size: int = 64
+    warmup_epochs: float = 1.0
+    schedule: str = "cosine"  # cosine | constant
+    grad_clip: float | None = 1.0
+    label_smoothing: float = 0.0
+    augment: bool = False  # light batched augmentation (flips, colour) in stage 2
+    cache_contrastive: bool = True  # precompute frozen E^c tokens once when not augmenting
+
+
+@dataclass
+class RunConfig:
+    """Where and how a run executes."""
+
+    out_dir: str = "runs"
+    name: str | None = None  # run directory name; default: <command>-<timestamp>
+    seed: int = 0
+    accelerator: str = "auto"  # auto | cpu | cuda | mps
+    devices: str = "1"  # count, list or "auto"
+    num_nodes: int = 1
+    strategy: str = "auto"  # auto | ddp | fsdp
+    precision: str = "auto"  # auto | 32-true | bf16-mixed | 16-mixed
+    progress: bool = True
+    log_every: int = 20  # steps between metrics.jsonl rows
+    ckpt_every: int = 0  # also checkpoint every N steps (0: only at epoch ends)
+    resume: str | None = None  # "last" or a checkpoint path
+
+
+@dataclass
+class Config:
+    data: DataConfig = field(default_factory=DataConfig)
+    synthetic: SyntheticConfig = field(default_factory=SyntheticConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    contrastive: ContrastiveConfig = field(default_factory=ContrastiveConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+
+def _field_types(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+def _is_optional(tp: Any) -> tuple[bool, Any]:
+    origin = typing.get_origin(tp)
+    if origin in (Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1 and len(typing.get_args(tp)) == 2:
+            return True, args[0]
+    return False, tp
+
+
+def coerce(value: Any, tp: Any, key: str) -> Any:
+    """Convert ``value`` (from YAML or the command line) to the declared type ``tp``."""
+    optional, inner = _is_optional(tp)
+    if isinstance(value, str) and inner is not str:
+        value = yaml.safe_load(value) if value.strip() else None
+    if value is None or (optional and isinstance(value, str) and value.lower() in ("none", "null")):
+        if optional:
+            return None
+        raise ValueError(f"{key}: expected {getattr(inner, '__name__', inner)}, got null")
+    if inner is bool:
+        if isinstance(value, bool):
+            return value
+        raise ValueError(f"{key}: expected true or false, got {value!r}")
+    if inner is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ValueError(f"{key}: expected an integer, got {value!r}")
+    if inner is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if isinstance(value, str):
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        raise ValueError(f"{key}: expected a number, got {value!r}")
+    if inner is str:
+        if isinstance(value, (dict, list)):
+            raise ValueError(f"{key}: expected a string, got {value!r}")
+        return str(value)
+    raise TypeError(f"{key}: unsupported config type {tp!r}")  # internal: a new field type
+
+
+def _update_section(section: Any, values: dict[str, Any], prefix: str) -> None:
+    hints = _field_types(type(section))
+    for key, value in values.items():
+        if key not in hints:
+            raise ValueError(
+                f"unknown config key {prefix}{key!r}; valid keys in {prefix.rstrip('.') or 'config'}: "
+                f"{', '.join(sorted(hints))}"
+            )
+        setattr(section, key, coerce(value, hints[key], prefix + key))
+
+
+def update(cfg: Config, values: dict[str, Any], source: str = "config") -> Config:
+    """Apply a nested dict (e.g. a parsed YAML preset) to ``cfg`` in place."""
+    sections = {f.name for f in dataclasses.fields(cfg)}
+    if not isinstance(values, dict):
+        raise ValueError(f"{source}: expected a mapping of sections, got {type(values).__name__}")
+    for name, sub in values.items():
+        if name not in sections:
+            raise ValueError(
+                f"{source}: unknown config section {name!r}; valid sections: {', '.join(sorted(sections))}"
+            )
+        if not isinstance(sub, dict):
+            raise ValueError(f"{source}: section {name!r} must be a mapping, got {sub!r}")
+        _update_section(getattr(cfg, name), sub, f"{name}.")
+    return cfg
+
+
+def override(cfg: Config, dotted: str, value: Any) -> Config:
+    """Apply one ``section.key=value`` override, e.g. ``override(cfg, "model.fusion", "sws")``."""
+    parts = dotted.split(".")
+    sections = {f.name for f in dataclasses.fields(cfg)}
+    if len(parts) != 2 or parts[0] not in sections:
+        raise ValueError(
+            f"unknown config key {dotted!r}; keys are <section>.<key> with section one of "
+            f"{', '.join(sorted(sections))}"
+        )
+    _update_section(getattr(cfg, parts[0]), {parts[1]: value}, parts[0] + ".")
+    return cfg
+
+
+def preset_names() -> list[str]:
+    return sorted(p.name[:-5] for p in resources.files("convitac.configs").iterdir() if p.name.endswith(".yaml"))
+
+
+def load_preset(name_or_path: str) -> dict[str, Any]:
+    """Read a shipped preset by name (``demo``) or any YAML file by path."""
+    path = Path(name_or_path)
+    if path.suffix in (".yaml", ".yml") and path.exists():
+        text, source = path.read_text(), str(path)
+    elif name_or_path in preset_names():
+        text = resources.files("convitac.configs").joinpath(f"{name_or_path}.yaml").read_text()
+        source = f"preset {name_or_path}"
+    else:
+        raise FileNotFoundError(
+            f"config {name_or_path!r} is neither a YAML file nor a shipped preset "
+            f"({', '.join(preset_names())})"
+        )
+    data = yaml.safe_load(text) or {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: expected a mapping of sections at the top level")
+    data.pop("description", None)
+    return data
+
+
+def build_config(preset: str | None = None, overrides: dict[str, Any] | None = None) -> Config:
+    """Defaults, then a preset, then dotted overrides."""
+    cfg = Config()
+    if preset:
+        update(cfg, load_preset(preset), source=preset)
+    for key, value in (overrides or {}).items():
+        override(cfg, key, value)
+    return cfg
+
+
+def config_from_dict(values: dict[str, Any]) -> Config:
+    return update(Config(), values, source="saved config")
+
+
+def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any]]:
+    """Yield ``(dotted_key, type, default)`` for every leaf; used to build ``--help``."""
+    for sec in dataclasses.fields(cfg):
+        section = getattr(cfg, sec.name)
+        hints = _field_types(type(section))
+        for f in dataclasses.fields(section):
+            yield f"{sec.name}.{f.name}", hints[f.name], getattr(section, f.name)

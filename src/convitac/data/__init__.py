@@ -1,0 +1,84 @@
+"""Data: one sample schema, the synthetic world, the folder format and the real datasets."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from convitac.config import Config, DataConfig, SyntheticConfig
+from convitac.data.folder import DataError, FolderDataset
+from convitac.data.loader import BatchLoader
+from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
+from convitac.data.splits import split_by_group
+from convitac.data.synthetic import SyntheticWorld
+from convitac.registry import DATASETS
+
+__all__ = [
+    "ArrayDataset",
+    "BatchLoader",
+    "DataError",
+    "FolderDataset",
+    "Sample",
+    "SyntheticWorld",
+    "collate",
+    "create_dataset",
+    "make_sample",
+    "world_from_config",
+]
+
+
+def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> SyntheticWorld:
+    return SyntheticWorld(
+        num_materials=synthetic.num_materials,
+        num_objects=synthetic.num_objects,
+        image_size=data.image_size,
+        vision_frames=data.vision_frames,
+        touch_frames=data.touch_frames,
+        distractors=synthetic.distractors,
+        confuser_prob=synthetic.confuser_prob,
+        noise=synthetic.noise,
+        label_noise=synthetic.label_noise,
+        seed=synthetic.seed,
+    )
+
+
+@DATASETS.register("synthetic")
+def _synthetic(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
+    ds = world_from_config(data, synthetic).generate(synthetic.num_samples)
+    idx = split_by_group(ds.object_ids, data.test_fraction, data.val_fraction, data.split_seed)
+    return {name: ds.subset(i) for name, i in idx.items() if len(i)}
+
+
+@DATASETS.register("folder")
+def _folder(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
+    if not data.root:
+        raise ValueError("dataset 'folder' needs data.root (the folder holding manifest.csv)")
+    full = FolderDataset(data.root, image_size=data.image_size, skip_missing=data.skip_missing)
+    if full.skipped:
+        print(f"skipped {len(full.skipped)} rows with missing files (data.skip_missing=true)")
+    return {name: full.to_arrays(idx) for name, idx in full.splits().items()}
+
+
+def create_dataset(cfg: Config | None = None, **overrides: Any) -> dict[str, Any]:
+    """Build the splits (``{"train": ..., "test": ...}``) that ``cfg.data`` describes.
+
+    ``create_dataset(dataset="synthetic", image_size=32)`` sets ``data.*`` keys directly.
+    """
+    from convitac.config import build_config, override
+
+    cfg = cfg or build_config()
+    for key, value in overrides.items():
+        override(cfg, key if "." in key else f"data.{key}", value)
+    _ensure_real_datasets()
+    return DATASETS.create(cfg.data.dataset, data=cfg.data, synthetic=cfg.synthetic)
+
+
+def _ensure_real_datasets() -> None:
+    """Import the real-dataset modules so that they register themselves."""
+    import importlib
+
+    for name in ("touch_and_go", "objectfolder_real", "feeling_of_success", "cache"):
+        try:
+            importlib.import_module(f"convitac.data.{name}")
+        except ModuleNotFoundError as e:
+            if e.name != f"convitac.data.{name}":
+                raise

@@ -1,0 +1,127 @@
+"""The one sample schema every data source emits, and the batch containers built from it.
+
+A sample is a dict::
+
+    vision: (Nv, 3, H, W) uint8   camera frames
+    touch:  (Nt, 3, H, W) uint8   tactile sensor frames (GelSight, DIGIT, ...)
+    labels: {task: int}           material, hardness, roughness, grasp; -1 = unknown
+    meta:   {dataset, object_id, sequence_id, frame}
+
+Batches hold ``vision (B, Nv, 3, H, W)``, ``touch (B, Nt, 3, H, W)``, ``labels {task: (B,)}`` and
+``meta`` as a dict of lists.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, TypedDict
+
+import numpy as np
+import torch
+
+from convitac.config import TASKS
+
+UNKNOWN = -1
+META_KEYS = ("dataset", "object_id", "sequence_id", "frame")
+
+
+class Sample(TypedDict):
+    vision: torch.Tensor
+    touch: torch.Tensor
+    labels: dict[str, int]
+    meta: dict[str, Any]
+
+
+def make_sample(
+    vision: torch.Tensor | np.ndarray,
+    touch: torch.Tensor | np.ndarray,
+    labels: dict[str, int],
+    meta: dict[str, Any],
+) -> Sample:
+    """Build a sample, checking the schema; missing labels become -1."""
+    v = torch.as_tensor(vision)
+    t = torch.as_tensor(touch)
+    for name, x in (("vision", v), ("touch", t)):
+        if x.dtype != torch.uint8 or x.ndim != 4 or x.shape[1] != 3:
+            raise ValueError(f"{name} must be (N, 3, H, W) uint8, got {tuple(x.shape)} {x.dtype}")
+    unknown = set(labels) - set(TASKS)
+    if unknown:
+        raise ValueError(f"unknown label keys {sorted(unknown)}; tasks are {TASKS}")
+    full = {task: int(labels.get(task, UNKNOWN)) for task in TASKS}
+    m = {k: meta.get(k, "") for k in META_KEYS} | {k: v for k, v in meta.items() if k not in META_KEYS}
+    return Sample(vision=v, touch=t, labels=full, meta=m)
+
+
+def collate(samples: Sequence[Sample]) -> dict[str, Any]:
+    """Stack samples into a batch: tensors are stacked, meta becomes a dict of lists."""
+    if not samples:
+        raise ValueError("cannot collate an empty list of samples")
+    return {
+        "vision": torch.stack([s["vision"] for s in samples]),  # (B, Nv, 3, H, W)
+        "touch": torch.stack([s["touch"] for s in samples]),  # (B, Nt, 3, H, W)
+        "labels": {t: torch.tensor([s["labels"][t] for s in samples]) for t in TASKS},
+        "meta": {k: [s["meta"][k] for s in samples] for k in samples[0]["meta"]},
+    }
+
+
+@dataclass
+class ArrayDataset:
+    """Samples held as whole arrays (in memory or memory-mapped): batches are one fancy index.
+
+    Attributes:
+        vision: (M, Nv, 3, H, W) uint8.
+        touch: (M, Nt, 3, H, W) uint8.
+        labels: {task: (M,) int64}.
+        meta: {key: list of length M}.
+    """
+
+    vision: np.ndarray
+    touch: np.ndarray
+    labels: dict[str, np.ndarray]
+    meta: dict[str, list[Any]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        m = len(self.vision)
+        if len(self.touch) != m:
+            raise ValueError(f"vision has {m} samples but touch has {len(self.touch)}")
+        for task in TASKS:
+            self.labels.setdefault(task, np.full(m, UNKNOWN, dtype=np.int64))
+        for k, v in list(self.labels.items()) + list(self.meta.items()):
+            if len(v) != m:
+                raise ValueError(f"{k!r} has {len(v)} entries for {m} samples")
+
+    def __len__(self) -> int:
+        return len(self.vision)
+
+    def __getitem__(self, i: int) -> Sample:
+        return make_sample(
+            torch.from_numpy(np.ascontiguousarray(self.vision[i])),
+            torch.from_numpy(np.ascontiguousarray(self.touch[i])),
+            {t: int(self.labels[t][i]) for t in TASKS},
+            {k: v[i] for k, v in self.meta.items()},
+        )
+
+    def get_batch(self, idx: np.ndarray) -> dict[str, Any]:
+        """Batch for sorted or unsorted integer indices, without a per-sample Python loop."""
+        idx = np.asarray(idx)
+        return {
+            "vision": torch.from_numpy(np.ascontiguousarray(self.vision[idx])),
+            "touch": torch.from_numpy(np.ascontiguousarray(self.touch[idx])),
+            "labels": {t: torch.from_numpy(np.asarray(self.labels[t][idx])) for t in TASKS},
+            "meta": {k: [v[i] for i in idx] for k, v in self.meta.items()},
+            "index": torch.from_numpy(idx.astype(np.int64)),
+        }
+
+    def subset(self, idx: np.ndarray) -> ArrayDataset:
+        idx = np.asarray(idx)
+        return ArrayDataset(
+            vision=self.vision[idx],
+            touch=self.touch[idx],
+            labels={t: np.asarray(v[idx]) for t, v in self.labels.items()},
+            meta={k: [v[i] for i in idx] for k, v in self.meta.items()},
+        )
+
+    @property
+    def object_ids(self) -> list[Any]:
+        return list(self.meta.get("object_id", range(len(self))))

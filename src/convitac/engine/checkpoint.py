@@ -1,0 +1,160 @@
+"""Checkpoints (atomic, plain tensors and primitives, ``weights_only=True``) and model export.
+
+A training checkpoint is a dict of state dicts, ``epoch``, ``step_in_epoch``, ``global_step`` and
+every RNG state, so ``--run.resume last`` continues exactly. An export is a directory holding
+``model.safetensors`` and ``config.json`` (the registered name, its keyword arguments and the
+contrastive encoder's layout), loaded by :func:`load_model`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import random
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import nn
+
+PREFIXES = ("module.", "_forward_module.", "_orig_mod.")
+
+
+def atomic_save(obj: Any, path: str | Path) -> Path:
+    """``torch.save`` to a temporary file in the same folder, then rename over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a checkpoint with ``weights_only=True`` (safe for untrusted files)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:  # a disallowed global or not a torch file at all
+        raise ValueError(f"checkpoint {path} is not a plain-tensor checkpoint: {e}") from None
+    except (RuntimeError, EOFError, OSError) as e:
+        raise ValueError(f"cannot read checkpoint {path}: {e}") from None
+
+
+def rng_state() -> dict[str, Any]:
+    state: dict[str, Any] = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1])}
+    state["python_gauss"] = random.getstate()[2]
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    random.setstate((3, tuple(state["python"]), state.get("python_gauss")))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def filter_state_dict(state: dict[str, torch.Tensor], model: nn.Module, strict: bool = True) -> dict[str, torch.Tensor]:
+    """Strip wrapper prefixes (``module.``, ...) and check keys against ``model`` (DINO style).
+
+    Raises a ``ValueError`` listing missing and unexpected keys when ``strict``; otherwise prints them.
+    """
+    clean = {}
+    for k, v in state.items():
+        for p in PREFIXES:
+            while k.startswith(p):
+                k = k[len(p) :]
+        clean[k] = v
+    expected = set(model.state_dict())
+    missing, unexpected = sorted(expected - set(clean)), sorted(set(clean) - expected)
+    if missing or unexpected:
+        msg = f"state dict mismatch: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}"
+        if strict:
+            raise ValueError(msg)
+        print(msg)
+    return {k: v for k, v in clean.items() if k in expected}
+
+
+def export_model(model: nn.Module, spec: dict[str, Any], out_dir: str | Path) -> Path:
+    """Write ``model.safetensors`` + ``config.json`` (``spec`` must rebuild the model)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tmp = out / ".model.safetensors.tmp"
+    save_file(state, str(tmp))
+    os.replace(tmp, out / "model.safetensors")
+    (out / "config.json").write_text(json.dumps(spec, indent=2))
+    return out
+
+
+def build_from_spec(spec: dict[str, Any]) -> nn.Module:
+    """Rebuild a model from an export/checkpoint spec (random weights)."""
+    from convitac.models import ContrastiveEncoder, create_model
+
+    kwargs = dict(spec["kwargs"])
+    if spec.get("contrastive"):
+        c = dict(spec["contrastive"])
+        kwargs["contrastive_encoder"] = ContrastiveEncoder(c.pop("arch"), c.pop("timm_name"), **c)
+    return create_model(spec["name"], **kwargs)
+
+
+def load_model(path: str | Path) -> nn.Module:
+    """Load an export directory, or the model of a training checkpoint (``best.ckpt``)."""
+    path = Path(path)
+    if path.is_dir():
+        cfg_file, weights = path / "config.json", path / "model.safetensors"
+        for f in (cfg_file, weights):
+            if not f.is_file():
+                raise FileNotFoundError(f"export directory {path} lacks {f.name}")
+        spec = json.loads(cfg_file.read_text())
+        model = build_from_spec(spec)
+        state = load_file(str(weights))
+    else:
+        ckpt = load_checkpoint(path)
+        if "spec" not in ckpt:
+            raise ValueError(f"checkpoint {path} holds no model spec (is it a contrastive-encoder checkpoint?)")
+        spec = ckpt["spec"]
+        model = build_from_spec(spec)
+        state = ckpt["model"]
+    model.load_state_dict(filter_state_dict(state, model))
+    model.spec = spec  # type: ignore[assignment]
+    return model.eval()
+
+
+def save_encoder(encoder: nn.Module, out: str | Path) -> Path:
+    """Stage-1 output: ``contrastive_encoder.safetensors`` + ``.json`` layout beside it."""
+    out = Path(out)
+    state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
+    tmp = out.with_name(f".{out.name}.tmp")
+    save_file(state, str(tmp))
+    os.replace(tmp, out)
+    out.with_suffix(".json").write_text(json.dumps(encoder.config, indent=2))  # type: ignore[arg-type]
+    return out
+
+
+def load_encoder(path: str | Path) -> nn.Module:
+    """Load a Stage-1 contrastive encoder written by :func:`save_encoder` (or a run directory)."""
+    from convitac.models import ContrastiveEncoder
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "contrastive_encoder.safetensors"
+    layout = path.with_suffix(".json")
+    for f in (path, layout):
+        if not f.is_file():
+            raise FileNotFoundError(f"contrastive encoder: no such file {f} (written by `convitac pretrain`)")
+    cfg = json.loads(layout.read_text())
+    encoder = ContrastiveEncoder(cfg.pop("arch"), cfg.pop("timm_name"), **cfg)
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise ValueError(f"cannot read contrastive encoder {path}: {e}") from None
+    encoder.load_state_dict(filter_state_dict(state, encoder))
+    return encoder

@@ -1,0 +1,91 @@
+"""``convitac demo``: the whole method on the synthetic world, in a few minutes on a CPU.
+
+Stage 1 pretrains the contrastive encoder once on the training objects; then, for every task,
+ConViTac is trained with CEC (vision+touch conditioning) and the same network without it, both
+are evaluated on held-out objects, and one table compares them.
+"""
+
+from __future__ import annotations
+
+import copy
+import csv
+import time
+from pathlib import Path
+from typing import Any
+
+from convitac.config import TASKS, Config, override
+from convitac.data import create_dataset, world_from_config
+from convitac.engine.pretrain import pretrain
+from convitac.engine.train import train
+from convitac.viz.contact_sheet import contact_sheet
+
+COLUMNS = ["task", "classes", "chance", "acc_no_cec", "acc_cec", "f1_no_cec", "f1_cec",
+           "params_mib_no_cec", "params_mib_cec", "samples_s_no_cec", "samples_s_cec"]
+
+QUICK = {
+    "synthetic.num_samples": 256, "synthetic.num_objects": 16, "data.image_size": 32,
+    "data.vision_frames": 2, "data.touch_frames": 2, "model.name": "test_convitac",
+    "contrastive.encoder": "test_vit", "contrastive.epochs": 1, "train.epochs": 1,
+}
+
+
+def format_table(rows: list[dict[str, Any]]) -> str:
+    head = ["task", "classes", "chance", "acc w/o CEC", "acc CEC", "F1 w/o CEC", "F1 CEC",
+            "params MiB w/o / CEC", "infer samples/s w/o / CEC"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        lines.append(
+            f"| {r['task']} | {r['classes']} | {r['chance']:.3f} | {r['acc_no_cec']:.3f} | {r['acc_cec']:.3f} | "
+            f"{r['f1_no_cec']:.3f} | {r['f1_cec']:.3f} | {r['params_mib_no_cec']:.2f} / {r['params_mib_cec']:.2f} | "
+            f"{r['samples_s_no_cec']:.0f} / {r['samples_s_cec']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def run_demo(cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, ...] = TASKS) -> int:
+    t_start = time.perf_counter()
+    cfg = copy.deepcopy(cfg)
+    if quick:
+        for k, v in QUICK.items():
+            override(cfg, k, v)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    cfg.run.out_dir = str(out_dir)
+    world = world_from_config(cfg.data, cfg.synthetic)
+    print(world.summary())
+    t0 = time.perf_counter()
+    splits = create_dataset(cfg)
+    n = sum(len(s) for s in splits.values())
+    print(f"generated {n} samples in {time.perf_counter() - t0:.1f}s: "
+          + ", ".join(f"{k} {len(v)} ({len(set(v.object_ids))} objects)" for k, v in splits.items()))
+    sheet = contact_sheet(splits["train"], out_dir / "contact_sheet.png", material_names=world.materials.names)
+    print(f"contact sheet: {sheet}")
+
+    cfg.run.name = "pretrain"
+    stage1 = pretrain(cfg, splits)
+    rows = []
+    for task in tasks:
+        row: dict[str, Any] = {"task": task}
+        for tag, cond in (("no_cec", "none"), ("cec", "both")):
+            c = copy.deepcopy(cfg)
+            c.data.task = task
+            c.model.conditioning = cond
+            c.run.name = f"train-{task}-{tag}"
+            res = train(c, stage1["encoder"] if cond != "none" else None, splits)
+            m = res["test"]
+            row.update({f"acc_{tag}": m["accuracy"], f"f1_{tag}": m["macro_f1"],
+                        f"params_mib_{tag}": res["params_mib"], f"samples_s_{tag}": m["samples_per_s"]})
+            row["chance"], row["classes"] = m["chance"], res["spec"]["num_classes"]
+        rows.append(row)
+        print(f"{task}: accuracy without CEC {row['acc_no_cec']:.3f}, with CEC {row['acc_cec']:.3f} (chance {row['chance']:.3f})")
+    table = format_table(rows)
+    wall = time.perf_counter() - t_start
+    print()
+    print(f"ConViTac on the synthetic world (held-out objects), {wall:.0f}s wall")
+    print(table)
+    (out_dir / "results.md").write_text(table + f"\n\nwall time: {wall:.0f}s\n")
+    with (out_dir / "results.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w.writeheader()
+        w.writerows(rows)
+    print(f"results: {out_dir / 'results.md'}, {out_dir / 'results.csv'}")
+    return 0

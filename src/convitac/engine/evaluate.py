@@ -1,0 +1,81 @@
+"""Evaluation: accuracy, macro-F1, confusion matrix (torchmetrics), majority-class chance, speed."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+import torch
+from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix, MulticlassF1Score
+
+from convitac.data.loader import BatchLoader
+from convitac.data.transforms import prepare
+
+
+@torch.no_grad()
+def evaluate(
+    model: torch.nn.Module,
+    dataset: Any,
+    task: str,
+    num_classes: int,
+    device: torch.device | str = "cpu",
+    batch_size: int = 64,
+    tokens: torch.Tensor | None = None,
+    autocast_dtype: torch.dtype | None = None,
+) -> dict[str, Any]:
+    """Score ``model`` on every sample of ``dataset`` once.
+
+    Args:
+        tokens: optional cached contrastive tokens, indexed like ``dataset``.
+        autocast_dtype: e.g. ``torch.bfloat16`` to evaluate under autocast.
+
+    Returns:
+        ``accuracy``, ``macro_f1``, ``confusion`` (list of lists, rows = truth), ``chance``
+        (majority-class accuracy on this set), ``n`` and ``samples_per_s`` (model time only).
+    """
+    device = torch.device(device)
+    was_training = model.training
+    model.eval()
+    acc = MulticlassAccuracy(num_classes, average="micro")
+    f1 = MulticlassF1Score(num_classes, average="macro")
+    cm = MulticlassConfusionMatrix(num_classes)
+    labels_all = []
+    model_time, n = 0.0, 0
+    for batch in BatchLoader(dataset, batch_size):
+        y = batch["labels"][task]
+        v = prepare(batch["vision"].to(device))
+        t = prepare(batch["touch"].to(device))
+        tok = tokens[batch["index"]].to(device) if tokens is not None else None
+        t0 = time.perf_counter()
+        with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
+            logits = model(v, t, tok) if tok is not None else model(v, t)
+        pred = logits.float().argmax(1).cpu()
+        model_time += time.perf_counter() - t0
+        n += len(y)
+        acc.update(pred, y)
+        f1.update(pred, y)
+        cm.update(pred, y)
+        labels_all.append(y.numpy())
+    model.train(was_training)
+    labels = np.concatenate(labels_all)
+    counts = np.bincount(labels, minlength=num_classes)
+    return {
+        "accuracy": float(acc.compute()),
+        "macro_f1": float(f1.compute()),
+        "confusion": cm.compute().tolist(),
+        "chance": float(counts.max() / counts.sum()),
+        "n": int(n),
+        "samples_per_s": n / max(model_time, 1e-9),
+    }
+
+
+def format_confusion(confusion: list[list[int]], names: list[str] | None = None) -> str:
+    k = len(confusion)
+    names = names or [str(i) for i in range(k)]
+    width = max(5, *(len(x) for x in names))
+    head = " " * width + " | " + " ".join(f"{x:>{width}}" for x in names)
+    rows = [head, "-" * len(head)]
+    for name, row in zip(names, confusion):
+        rows.append(f"{name:>{width}} | " + " ".join(f"{int(c):>{width}}" for c in row))
+    return "\n".join(rows)

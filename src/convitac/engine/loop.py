@@ -1,0 +1,269 @@
+"""The one training loop, shared by Stage 1, Stage 2 and every model.
+
+Lightning Fabric supplies devices, precision and the distributed strategy (DDP, FSDP, torchrun,
+SLURM); the loop itself is plain and reads top to bottom: for each epoch, for each batch, a
+``step_fn`` returns the loss, Fabric runs backward, the optimizer and schedule step, metrics go to
+``metrics.jsonl``, and checkpoints are written atomically with every RNG state.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import subprocess
+import time
+from collections.abc import Callable
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import torch
+from lightning.fabric import Fabric
+from tqdm import tqdm
+
+from convitac import __version__
+from convitac.config import Config, RunConfig
+from convitac.data.loader import BatchLoader
+from convitac.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
+
+
+def cpu_has_bf16() -> bool:
+    """True when the CPU has native bf16 matrix instructions (AVX-512 BF16 or AMX)."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+def resolve_precision(run: RunConfig, accelerator: str) -> str:
+    if run.precision != "auto":
+        return run.precision
+    if accelerator == "cuda":
+        return "bf16-mixed" if torch.cuda.is_bf16_supported() else "16-mixed"
+    if accelerator == "cpu":
+        return "bf16-mixed" if cpu_has_bf16() else "32-true"
+    return "32-true"
+
+
+def autocast_dtype(fabric: Fabric) -> torch.dtype | None:
+    """The autocast dtype Fabric's precision plugin uses, for code that runs outside the wrapper."""
+    precision = str(getattr(fabric._precision, "precision", ""))
+    return torch.bfloat16 if precision.startswith("bf16") else torch.float16 if precision.startswith("16") else None
+
+
+def _devices(text: str) -> int | str | list[int]:
+    text = text.strip()
+    if text == "auto" or text == "-1":
+        return text if text == "auto" else -1
+    if "," in text:
+        return [int(x) for x in text.split(",") if x]
+    return int(text)
+
+
+def setup_fabric(run: RunConfig) -> Fabric:
+    """Build and launch Fabric from the run config (precision ``auto`` picks bf16 where it pays)."""
+    accelerator = run.accelerator
+    if accelerator == "auto":
+        accelerator = "cuda" if torch.cuda.is_available() else "cpu"
+    fabric = Fabric(
+        accelerator=accelerator,
+        devices=_devices(run.devices),
+        num_nodes=run.num_nodes,
+        strategy=run.strategy,
+        precision=resolve_precision(run, accelerator),  # type: ignore[arg-type]
+    )
+    fabric.launch()
+    fabric.seed_everything(run.seed + fabric.global_rank, verbose=False)
+    return fabric
+
+
+def git_sha() -> str:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    return out.stdout.strip() if out.returncode == 0 else "unknown"
+
+
+class RunDir:
+    """A self-describing run directory: resolved config, version, git SHA, metrics."""
+
+    def __init__(self, cfg: Config, command: str, fabric: Fabric | None = None) -> None:
+        name = cfg.run.name or f"{command}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+        self.path = Path(cfg.run.out_dir) / name
+        self.is_main = fabric is None or fabric.is_global_zero
+        if self.is_main:
+            self.path.mkdir(parents=True, exist_ok=True)
+            cfg.save(self.path / "config.yaml")
+            meta = {
+                "command": command,
+                "version": __version__,
+                "git_sha": git_sha(),
+                "torch": torch.__version__,
+                "started": datetime.now().isoformat(timespec="seconds"),
+                "world_size": fabric.world_size if fabric else 1,
+                "precision": str(fabric._precision.__class__.__name__) if fabric else "",
+            }
+            (self.path / "run.json").write_text(json.dumps(meta, indent=2))
+        self.metrics_file = self.path / "metrics.jsonl"
+
+    def log(self, row: dict[str, Any]) -> None:
+        if self.is_main:
+            with self.metrics_file.open("a") as fh:
+                fh.write(json.dumps(row) + "\n")
+
+    def write_csv(self) -> None:
+        """Mirror ``metrics.jsonl`` as ``metrics.csv`` (union of columns)."""
+        if not self.is_main or not self.metrics_file.exists():
+            return
+        rows = [json.loads(line) for line in self.metrics_file.read_text().splitlines() if line]
+        keys: list[str] = []
+        for r in rows:
+            keys += [k for k in r if k not in keys]
+        with (self.path / "metrics.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=keys)
+            w.writeheader()
+            w.writerows(rows)
+
+
+def warmup_cosine(total_steps: int, warmup_steps: int, schedule: str = "cosine") -> Callable[[int], float]:
+    """LR multiplier: linear warm-up to 1, then cosine decay to 0 (or constant)."""
+
+    def fn(step: int) -> float:
+        if warmup_steps and step < warmup_steps:
+            return (step + 1) / warmup_steps
+        if schedule == "constant":
+            return 1.0
+        progress = (step - warmup_steps) / max(1, total_steps - warmup_steps)
+        return 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+
+    return fn
+
+
+def build_optimizer(
+    params: list[torch.nn.Parameter], name: str, lr: float, weight_decay: float, momentum: float = 0.9
+) -> torch.optim.Optimizer:
+    """AdamW (fused where the device supports it), Adam or SGD; no decay on 1-D params."""
+    decay = [p for p in params if p.ndim >= 2]
+    no_decay = [p for p in params if p.ndim < 2]
+    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if name == "adamw":
+        return torch.optim.AdamW(groups, lr=lr, fused=True)
+    if name == "adam":
+        return torch.optim.Adam(groups, lr=lr, fused=True)
+    if name == "sgd":
+        return torch.optim.SGD(groups, lr=lr, momentum=momentum)
+    raise ValueError(f"optimizer must be one of ['adam', 'adamw', 'sgd'], got {name!r}")
+
+
+StepFn = Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, float]]]
+
+
+def fit(
+    fabric: Fabric,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    loader: BatchLoader,
+    step_fn: StepFn,
+    epochs: int,
+    run_dir: RunDir,
+    *,
+    stage: str,
+    warmup_epochs: float = 0.0,
+    schedule: str = "cosine",
+    grad_clip: float | None = None,
+    log_every: int = 20,
+    ckpt_every: int = 0,
+    progress: bool = True,
+    resume: str | None = None,
+    extra_state: Callable[[], dict[str, Any]] | None = None,
+    on_epoch_end: Callable[[int], dict[str, float]] | None = None,
+) -> dict[str, Any]:
+    """Train ``model`` for ``epochs``; returns the last epoch's summary.
+
+    ``step_fn(batch) -> (loss, metrics)`` holds everything stage specific. ``on_epoch_end(epoch)``
+    may evaluate and return metrics (``val_*``) that are logged with the epoch row. Checkpoints
+    ``last.ckpt`` (each epoch, and every ``ckpt_every`` steps) hold model, optimizer, schedule,
+    ``(epoch, step_in_epoch)`` and RNG states; ``resume`` is ``"last"`` or a checkpoint path.
+    """
+    steps_per_epoch = len(loader)
+    total = steps_per_epoch * epochs
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, warmup_cosine(total, int(warmup_epochs * steps_per_epoch), schedule)
+    )
+    start_epoch, start_step, global_step = 0, 0, 0
+    if resume:
+        path = run_dir.path / "last.ckpt" if resume == "last" else Path(resume)
+        ckpt = load_checkpoint(path)
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        scheduler.load_state_dict(ckpt["scheduler"])
+        start_epoch, start_step, global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
+        set_rng_state(ckpt["rng"])
+        fabric.print(f"resumed {path} at epoch {start_epoch}, step {start_step}")
+
+    def save(name: str, epoch: int, step_in_epoch: int) -> None:
+        if fabric.is_global_zero:
+            state = {
+                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimizer.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "epoch": epoch,
+                "step_in_epoch": step_in_epoch,
+                "global_step": global_step,
+                "stage": stage,
+                "rng": rng_state(),
+                **(extra_state() if extra_state else {}),
+            }
+            atomic_save(state, run_dir.path / name)
+        fabric.barrier()
+
+    summary: dict[str, Any] = {}
+    for epoch in range(start_epoch, epochs):
+        model.train()
+        loader.set_epoch(epoch, start_step if epoch == start_epoch else 0)
+        step_in_epoch = loader.start_step
+        bar = tqdm(
+            loader,
+            total=steps_per_epoch - step_in_epoch,
+            desc=f"{stage} {epoch + 1}/{epochs}",
+            disable=not (progress and fabric.is_global_zero),
+            unit="batch",
+            leave=False,
+        )
+        seen, loss_sum, t0 = 0, 0.0, time.perf_counter()
+        for batch in bar:
+            loss, metrics = step_fn(batch)
+            optimizer.zero_grad(set_to_none=True)
+            fabric.backward(loss)
+            if grad_clip:
+                fabric.clip_gradients(model, optimizer, max_norm=grad_clip, error_if_nonfinite=False)
+            optimizer.step()
+            scheduler.step()
+            global_step += 1
+            step_in_epoch += 1
+            n = batch["vision"].shape[0]
+            seen += n
+            loss_value = float(loss.detach())
+            if not math.isfinite(loss_value):
+                raise FloatingPointError(f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate")
+            loss_sum += loss_value * n
+            rate = seen * fabric.world_size / (time.perf_counter() - t0)
+            bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}")
+            if global_step % log_every == 0:
+                run_dir.log({"stage": stage, "epoch": epoch, "step": global_step, "loss": loss_value, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate, **metrics})
+            if ckpt_every and global_step % ckpt_every == 0:
+                save("last.ckpt", epoch, step_in_epoch)
+        bar.close()
+        summary = {"stage": stage, "epoch": epoch, "step": global_step, "train_loss": loss_sum / max(seen, 1),
+                   "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9)}
+        if on_epoch_end is not None:
+            summary.update(on_epoch_end(epoch))
+        run_dir.log(summary)
+        save("last.ckpt", epoch + 1, 0)
+    run_dir.write_csv()
+    return summary

@@ -1,0 +1,19 @@
+"""Models: every family registers itself in :data:`convitac.registry.MODELS`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from torch import nn
+
+from convitac.models import contrastive, convitac  # noqa: F401  (registration)
+from convitac.models.contrastive import ContrastiveEncoder, create_contrastive_encoder
+from convitac.models.convitac import ConViTac, create_convitac
+from convitac.registry import MODELS
+
+__all__ = ["ConViTac", "ContrastiveEncoder", "create_contrastive_encoder", "create_convitac", "create_model"]
+
+
+def create_model(name: str, **kwargs: Any) -> nn.Module:
+    """Build a registered model: ``create_model("test_convitac", num_classes=4, fusion="sws")``."""
+    return MODELS.create(name, **kwargs)

@@ -1,0 +1,165 @@
+"""Contrastive Embedding Conditioning (CEC, Stage 2; Eq. 5-7).
+
+The frozen contrastive encoder ``E^c`` turns every frame of the conditioning modalities into ``P``
+tokens; their concatenation ``e^p`` (``(Nv + Nt) * P`` tokens for ``both``), projected to the fusion
+width, is the query of an 8-head cross-modal attention whose keys and values are the fused tokens
+``f^f``::
+
+    Q = e^p W_q,  K = f^f W_k,  V = f^f W_v
+    f^a = softmax(Q K^T / sqrt(d)) V W_0
+
+followed by mean pooling over the query tokens. With ``cec_tokens="patch"`` the attention runs over
+tokens and the query decides where to look. ``cec_tokens="pooled"`` reproduces the reference
+release: one pooled query and one pooled key/value token, where the softmax is identically 1 and
+the query enters only through the residual.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from einops import rearrange
+from torch import nn
+
+from convitac.models.contrastive import ContrastiveEncoder
+
+CONDITIONING = ("none", "vision", "touch", "both")
+CEC_TOKENS = ("patch", "pooled")
+ATTN_IMPLS = ("auto", "sdpa", "math")
+
+
+class CrossModalAttention(nn.Module):
+    """Multi-head attention of queries ``x`` over a ``context`` (vit-pytorch's interface).
+
+    Args:
+        dim: model width ``D`` (divisible by ``num_heads``).
+        num_heads: 8 in the paper.
+        attn_impl: ``sdpa`` (``scaled_dot_product_attention``), ``math`` (explicit softmax) or
+            ``auto``: SDPA on accelerators, the explicit form on CPU, where it measured faster for
+            the short sequences CEC uses (see benchmarks/bench_attention.py).
+    """
+
+    def __init__(self, dim: int, num_heads: int = 8, attn_impl: str = "auto") -> None:
+        super().__init__()
+        if dim % num_heads:
+            raise ValueError(f"dim {dim} is not divisible by num_heads {num_heads}")
+        if attn_impl not in ATTN_IMPLS:
+            raise ValueError(f"attn_impl must be one of {ATTN_IMPLS}, got {attn_impl!r}")
+        self.num_heads = num_heads
+        self.head_dim = dim // num_heads
+        self.attn_impl = attn_impl
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.proj = nn.Linear(dim, dim)  # W_0
+
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor, return_attention: bool = False
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """(B, Lq, D) queries, (B, Lk, D) context -> (B, Lq, D) [, (B, heads, Lq, Lk) weights]."""
+        h = self.num_heads
+        q = rearrange(self.q(x), "b l (h d) -> b h l d", h=h)  # (B, h, Lq, d)
+        k, v = rearrange(self.kv(context), "b l (two h d) -> two b h l d", two=2, h=h)  # (B, h, Lk, d)
+        use_sdpa = self.attn_impl == "sdpa" or (self.attn_impl == "auto" and x.device.type != "cpu")
+        attn = None
+        if use_sdpa and not return_attention:
+            out = F.scaled_dot_product_attention(q, k, v)
+        else:
+            attn = (q @ k.transpose(-2, -1) * (1.0 / math.sqrt(self.head_dim))).softmax(-1)  # (B, h, Lq, Lk)
+            out = attn @ v
+        out = self.proj(rearrange(out, "b h l d -> b l (h d)"))  # (B, Lq, D)
+        return (out, attn) if return_attention else out  # type: ignore[return-value]
+
+
+class ContrastiveEmbeddingConditioning(nn.Module):
+    """Frozen ``E^c`` tokens attend over the fused features; returns pooled ``(B, D)`` features.
+
+    Args:
+        encoder: the contrastive encoder; frozen here (no gradient, kept in ``eval()``).
+        dim: fusion width ``D``.
+        num_heads: attention heads (8 in the paper).
+        conditioning: which modalities' embeddings form the query: ``vision``, ``touch``, ``both``.
+        cec_tokens: ``patch`` (attention over tokens) or ``pooled`` (the reference's length one).
+        residual: add the projected query to the attention output (as the reference release does).
+        attn_impl: see :class:`CrossModalAttention`.
+    """
+
+    def __init__(
+        self,
+        encoder: ContrastiveEncoder,
+        dim: int,
+        num_heads: int = 8,
+        conditioning: str = "both",
+        cec_tokens: str = "patch",
+        residual: bool = True,
+        attn_impl: str = "auto",
+    ) -> None:
+        super().__init__()
+        if conditioning not in CONDITIONING[1:]:
+            raise ValueError(f"conditioning must be one of {CONDITIONING[1:]} here, got {conditioning!r}")
+        if cec_tokens not in CEC_TOKENS:
+            raise ValueError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
+        self.encoder = encoder.requires_grad_(False).eval()
+        self.conditioning = conditioning
+        self.cec_tokens = cec_tokens
+        self.residual = residual
+        self.query_proj = nn.Linear(encoder.embed_dim, dim)
+        self.modality = nn.Parameter(torch.zeros(2, dim))
+        nn.init.trunc_normal_(self.modality, std=0.02)
+        self.norm_q = nn.LayerNorm(dim)
+        self.norm_kv = nn.LayerNorm(dim)
+        self.attn = CrossModalAttention(dim, num_heads, attn_impl)
+
+    def train(self, mode: bool = True) -> ContrastiveEmbeddingConditioning:
+        super().train(mode)
+        self.encoder.eval()  # the frozen encoder never leaves eval mode (BatchNorm, dropout)
+        return self
+
+    @torch.no_grad()
+    def encode(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor:
+        """Frozen ``E^c`` embeddings ``e^p`` of the conditioning modalities.
+
+        Args:
+            vision: (B, Nv, 3, H, W); touch: (B, Nt, 3, H, W).
+        Returns:
+            (B, Nv*P + Nt*P, Dc) for ``patch``, (B, Nv + Nt, Dc) for ``pooled`` (fewer tokens for a
+            single conditioning modality), in vision-then-touch order.
+        """
+        seqs = {"vision": [vision], "touch": [touch], "both": [vision, touch]}[self.conditioning]
+        out = []
+        for x in seqs:
+            b = x.shape[0]
+            tok = self.encoder.forward_tokens(rearrange(x, "b n c h w -> (b n) c h w"))  # ((B N), P, Dc)
+            if self.cec_tokens == "pooled":
+                tok = tok.mean(1, keepdim=True)  # ((B N), 1, Dc)
+            out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=b))
+        return torch.cat(out, 1)
+
+    def modality_ids(self, num_vision_tokens: int, num_touch_tokens: int) -> torch.Tensor:
+        n = {"vision": (num_vision_tokens, 0), "touch": (0, num_touch_tokens), "both": (num_vision_tokens, num_touch_tokens)}
+        nv, nt = n[self.conditioning]
+        return torch.cat([torch.zeros(nv, dtype=torch.long), torch.ones(nt, dtype=torch.long)])
+
+    def forward(
+        self,
+        fused: torch.Tensor,
+        tokens: torch.Tensor,
+        modality_ids: torch.Tensor,
+        return_attention: bool = False,
+    ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """Condition the fused features on precomputed ``E^c`` tokens.
+
+        Args:
+            fused: (B, Lk, D) fused tokens ``f^f``.
+            tokens: (B, Lq, Dc) from :meth:`encode` (possibly cached).
+            modality_ids: (Lq,) 0 for vision tokens, 1 for touch tokens.
+        Returns:
+            (B, D) pooled conditioned features [, (B, heads, Lq, Lk) attention weights].
+        """
+        q = self.query_proj(tokens.to(fused.dtype)) + self.modality[modality_ids.to(fused.device)]  # (B, Lq, D)
+        kv = fused.mean(1, keepdim=True) if self.cec_tokens == "pooled" else fused  # (B, Lk, D)
+        res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
+        a, w = res if return_attention else (res, None)
+        out = (q + a if self.residual else a).mean(1)  # (B, D)
+        return (out, w) if return_attention else out  # type: ignore[return-value]

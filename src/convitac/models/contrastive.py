@@ -1,0 +1,138 @@
+"""The contrastive encoder ``E^c`` (Stage 1): one backbone shared by both modalities.
+
+Trained with NT-Xent (:mod:`convitac.losses.ntxent`) so that a camera frame and the tactile frame
+recorded with it map to nearby projections. In Stage 2 it is frozen and its patch tokens become
+the queries of the Contrastive Embedding Conditioning (:mod:`convitac.models.cec`).
+
+Architectures (all from timm): ``dino_vit`` (the ViT-S/16 layout DINO released), ``vit`` and
+``resnet`` (a CNN whose last feature map is pooled to the token grid). Initial weights come only
+from an explicit local file; otherwise the backbone is randomly initialised.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+from pathlib import Path
+from typing import Any
+
+import timm
+import torch
+from einops import rearrange
+from torch import nn
+
+from convitac.models.encoders import pool_tokens
+from convitac.registry import ENCODERS
+
+ARCHS = ("dino_vit", "vit", "resnet")
+
+
+class ContrastiveEncoder(nn.Module):
+    """Backbone + SimCLR projection head.
+
+    Args:
+        arch: ``dino_vit``, ``vit`` or ``resnet``.
+        timm_name: the timm architecture the layout comes from.
+        img_size: input frame side.
+        token_grid: side of the token grid returned by :meth:`forward_tokens`.
+        proj_dim: width of the NT-Xent projection.
+        weights: local checkpoint file to initialise the backbone from (timm loads it).
+        **timm_kwargs: layout overrides passed to ``timm.create_model`` (``depth=2``, ...).
+    """
+
+    def __init__(
+        self,
+        arch: str,
+        timm_name: str,
+        img_size: int = 64,
+        token_grid: int = 4,
+        proj_dim: int = 128,
+        weights: str | None = None,
+        **timm_kwargs: Any,
+    ) -> None:
+        super().__init__()
+        if arch not in ARCHS:
+            raise ValueError(f"contrastive arch must be one of {ARCHS}, got {arch!r}")
+        self.arch = arch
+        self.token_grid = token_grid
+        self.config: dict[str, Any] = dict(
+            arch=arch, timm_name=timm_name, img_size=img_size, token_grid=token_grid, proj_dim=proj_dim, **timm_kwargs
+        )
+        kwargs: dict[str, Any] = dict(num_classes=0, **timm_kwargs)
+        if arch != "resnet":
+            kwargs.update(img_size=img_size, global_pool="avg", class_token=False)
+        self.backbone = _create_backbone(timm_name, weights, kwargs)
+        self.embed_dim = int(self.backbone.num_features)
+        if arch == "resnet":
+            self.grid = max(1, img_size // 32)
+        else:
+            self.grid = img_size // self.backbone.patch_embed.patch_size[0]
+            self.prefix = int(getattr(self.backbone, "num_prefix_tokens", 0))
+        if token_grid > self.grid and arch != "resnet":
+            raise ValueError(f"token_grid {token_grid} exceeds the backbone's patch grid {self.grid}")
+        hidden = max(proj_dim, self.embed_dim)
+        self.projector = nn.Sequential(
+            nn.Linear(self.embed_dim, hidden), nn.GELU(), nn.Linear(hidden, proj_dim)
+        )
+
+    @property
+    def num_tokens(self) -> int:
+        return self.token_grid**2
+
+    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
+        """(M, 3, H, W) -> (M, P, Dc) tokens on the ``token_grid``."""
+        feats = self.backbone.forward_features(x)
+        if self.arch == "resnet":  # (M, C, h, w) feature map
+            feats = nn.functional.adaptive_avg_pool2d(feats, self.token_grid)
+            return rearrange(feats, "m c h w -> m (h w) c")
+        tokens = feats[:, self.prefix :]  # (M, g*g, Dc)
+        return pool_tokens(tokens, self.grid, self.token_grid)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(M, 3, H, W) -> (M, proj_dim) projections for NT-Xent."""
+        return self.projector(self.forward_tokens(x).mean(1))
+
+
+def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]) -> nn.Module:
+    if weights is None:
+        return timm.create_model(timm_name, pretrained=False, **kwargs)
+    path = Path(weights)
+    if not path.is_file():
+        raise FileNotFoundError(f"contrastive encoder weights: no such file {path}")
+    try:
+        return timm.create_model(
+            timm_name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs
+        )
+    except (RuntimeError, KeyError, ValueError, OSError) as e:
+        raise ValueError(
+            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}"
+        ) from None
+
+
+def _encoder(arch: str, timm_name: str, **defaults: Any):  # type: ignore[no-untyped-def]
+    def factory(**kwargs: Any) -> ContrastiveEncoder:
+        return ContrastiveEncoder(arch, timm_name, **dict(defaults, **kwargs))
+
+    return factory
+
+
+# The paper's encoder: the ViT-S/16 layout DINO released (load DINO weights with weights=PATH).
+ENCODERS.register("dino_vit_s16")(_encoder("dino_vit", "vit_small_patch16_224"))
+ENCODERS.register("vit_tiny")(_encoder("vit", "vit_tiny_patch16_224"))
+ENCODERS.register("vit_small")(_encoder("vit", "vit_small_patch16_224"))
+ENCODERS.register("resnet18")(_encoder("resnet", "resnet18"))
+ENCODERS.register("resnet50")(_encoder("resnet", "resnet50"))
+# Small layouts for CPUs: the demo's encoder and the test variants.
+ENCODERS.register("vit_micro")(_encoder("vit", "vit_tiny_patch16_224", embed_dim=96, depth=4, num_heads=3))
+ENCODERS.register("test_vit")(_encoder("vit", "vit_tiny_patch16_224", patch_size=8, embed_dim=32, depth=1, num_heads=2, proj_dim=16))
+ENCODERS.register("test_dino_vit")(_encoder("dino_vit", "vit_small_patch16_224", patch_size=8, embed_dim=32, depth=1, num_heads=2, proj_dim=16))
+ENCODERS.register("test_resnet")(
+    _encoder("resnet", "resnet18", layers=(1, 1, 1, 1), channels=(8, 16, 32, 32), stem_width=8, proj_dim=16, token_grid=1)
+)
+
+
+def create_contrastive_encoder(name: str, **kwargs: Any) -> ContrastiveEncoder:
+    """Build a registered contrastive encoder, e.g. ``create_contrastive_encoder("dino_vit_s16")``."""
+    return ENCODERS.create(name, **kwargs)

@@ -1,0 +1,152 @@
+"""ConViTac (Wu, Zhao, Luo 2025): dual ViT encoders, fusion, Contrastive Embedding Conditioning.
+
+Data flow for ``vision (B, Nv, 3, H, W)`` and ``touch (B, Nt, 3, H, W)``::
+
+    f^v = L_v[C(F^v)]   (B, P, D)   per-modality ViT tokens, frames concatenated + linear (Eq. 1)
+    f^t = L_t[C(F^t)]   (B, P, D)
+    f^f = f^v ⊕ f^t     (B, P or 2P, D)
+    e^p = E^c(V, T)     (B, (Nv+Nt)P, Dc)   frozen contrastive encoder (Stage 1)
+    f^a = CEC(e^p, f^f) (B, D)      cross-modal attention, pooled (Eq. 5-7)
+    y   = head(f^a)     (B, classes)
+
+With ``conditioning="none"`` the same network pools ``f^f`` directly: the "without CEC" baseline.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import nn
+
+from convitac.models.cec import CONDITIONING, ContrastiveEmbeddingConditioning
+from convitac.models.contrastive import ContrastiveEncoder, create_contrastive_encoder
+from convitac.models.encoders import FrameEncoder, SequenceEncoder
+from convitac.models.fusion import create_fusion
+from convitac.models.heads import ClassifierHead
+from convitac.registry import MODELS
+
+
+class ConViTac(nn.Module):
+    """The composed model; takes built sub-modules (see :func:`create_convitac`)."""
+
+    def __init__(
+        self,
+        vision_encoder: SequenceEncoder,
+        touch_encoder: SequenceEncoder,
+        fusion: nn.Module,
+        head: ClassifierHead,
+        cec: ContrastiveEmbeddingConditioning | None = None,
+    ) -> None:
+        super().__init__()
+        self.vision_encoder = vision_encoder
+        self.touch_encoder = touch_encoder
+        self.fusion = fusion
+        self.cec = cec
+        self.head = head
+        self.num_classes = head.num_classes
+
+    @property
+    def conditioning(self) -> str:
+        return self.cec.conditioning if self.cec is not None else "none"
+
+    def contrastive_tokens(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor | None:
+        """Frozen ``E^c`` tokens for ``forward(..., tokens=)``; cacheable when inputs are fixed."""
+        return None if self.cec is None else self.cec.encode(vision, touch)
+
+    def forward_features(
+        self,
+        vision: torch.Tensor,
+        touch: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        return_attention: bool = False,
+    ) -> Any:
+        """(B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, D) [, attention (B, heads, Lq, Lk)]."""
+        fused = self.fusion(self.vision_encoder(vision), self.touch_encoder(touch))  # (B, L, D)
+        if self.cec is None:
+            feats = fused.mean(1)
+            return (feats, None) if return_attention else feats
+        if tokens is None:
+            tokens = self.cec.encode(vision, touch)
+        p = tokens.shape[1] // self._query_frames(vision, touch)
+        ids = self.cec.modality_ids(vision.shape[1] * p, touch.shape[1] * p)
+        return self.cec(fused, tokens, ids, return_attention=return_attention)
+
+    def _query_frames(self, vision: torch.Tensor, touch: torch.Tensor) -> int:
+        return {"vision": vision.shape[1], "touch": touch.shape[1], "both": vision.shape[1] + touch.shape[1]}[self.conditioning]
+
+    def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
+        return self.head(x, pre_logits=pre_logits)
+
+    def forward(self, vision: torch.Tensor, touch: torch.Tensor, tokens: torch.Tensor | None = None) -> torch.Tensor:
+        return self.forward_head(self.forward_features(vision, touch, tokens))
+
+    def cam_target_layers(self) -> dict[str, nn.Module]:
+        """Layers whose activations Grad-CAM explains: the last block of each modality's ViT."""
+        return {
+            "vision": self.vision_encoder.frames.vit.blocks[-1].norm1,
+            "touch": self.touch_encoder.frames.vit.blocks[-1].norm1,
+        }
+
+
+def create_convitac(
+    num_classes: int = 8,
+    img_size: int = 64,
+    vision_frames: int = 3,
+    touch_frames: int = 3,
+    patch_size: int = 16,
+    embed_dim: int = 192,
+    depth: int = 12,
+    num_heads: int = 3,
+    token_grid: int = 4,
+    fusion: str = "concat",
+    conditioning: str = "both",
+    cec_tokens: str = "patch",
+    cec_heads: int = 8,
+    cec_residual: bool = True,
+    attn_impl: str = "auto",
+    contrastive_encoder: ContrastiveEncoder | None = None,
+    contrastive_name: str = "vit_tiny",
+    drop_rate: float = 0.0,
+    drop_path_rate: float = 0.0,
+) -> ConViTac:
+    """Build ConViTac from keyword hyperparameters (timm style).
+
+    ``contrastive_encoder`` is the Stage-1 encoder to condition on; when it is ``None`` and
+    conditioning is on, a randomly initialised ``contrastive_name`` encoder is built (useful for
+    shape checks; real runs pass the pretrained one).
+    """
+    if conditioning not in CONDITIONING:
+        raise ValueError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
+
+    def encoder(n: int) -> SequenceEncoder:
+        frames = FrameEncoder(img_size, patch_size, embed_dim, depth, num_heads, token_grid=token_grid, drop_path_rate=drop_path_rate)
+        return SequenceEncoder(frames, n)
+
+    cec = None
+    if conditioning != "none":
+        enc = contrastive_encoder or create_contrastive_encoder(contrastive_name, img_size=img_size)
+        cec = ContrastiveEmbeddingConditioning(enc, embed_dim, cec_heads, conditioning, cec_tokens, cec_residual, attn_impl)
+    return ConViTac(
+        vision_encoder=encoder(vision_frames),
+        touch_encoder=encoder(touch_frames),
+        fusion=create_fusion(fusion, embed_dim),
+        head=ClassifierHead(embed_dim, num_classes, drop_rate),
+        cec=cec,
+    )
+
+
+def _variant(**defaults: Any):  # type: ignore[no-untyped-def]
+    def factory(**kwargs: Any) -> ConViTac:
+        return create_convitac(**dict(defaults, **kwargs))
+
+    return factory
+
+
+# ViT-S/16 and ViT-Ti/16 layouts per modality; micro for CPU demos; test_* for the test suite.
+MODELS.register("convitac_small")(_variant(embed_dim=384, depth=12, num_heads=6, contrastive_name="dino_vit_s16"))
+MODELS.register("convitac_tiny")(_variant(embed_dim=192, depth=12, num_heads=3, contrastive_name="vit_tiny"))
+MODELS.register("convitac_micro")(_variant(embed_dim=64, depth=2, num_heads=4, contrastive_name="vit_micro"))
+MODELS.register("test_convitac")(
+    _variant(img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2, contrastive_name="test_vit")
+)
