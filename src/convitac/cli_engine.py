@@ -33,7 +33,8 @@ def _run_config(checkpoint: Path) -> dict[str, Any]:
     """The resolved config saved in the run directory of ``checkpoint`` (or ``{}``)."""
     import yaml
 
-    for folder in (checkpoint if checkpoint.is_dir() else checkpoint.parent, checkpoint.parent.parent):
+    base = checkpoint if checkpoint.is_dir() else checkpoint.parent
+    for folder in (base, base.parent):
         f = folder / "config.yaml"
         if f.is_file():
             return yaml.safe_load(f.read_text()) or {}

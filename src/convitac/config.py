@@ -189,7 +189,7 @@ def _update_section(section: Any, values: dict[str, Any], prefix: str) -> None:
     for key, value in values.items():
         if key not in hints:
             raise ValueError(
-                f"unknown config key {prefix}{key!r}; valid keys in {prefix.rstrip('.') or 'config'}: "
+                f"unknown config key '{prefix}{key}'; valid keys in {prefix.rstrip('.') or 'config'}: "
                 f"{', '.join(sorted(hints))}"
             )
         setattr(section, key, coerce(value, hints[key], prefix + key))

@@ -12,12 +12,15 @@ model:
   name: convitac_micro
 contrastive:
   encoder: vit_micro
-  epochs: 8
+  epochs: 15
   batch_size: 128
-  lr: 0.002
+  lr: 0.001
+  temperature: 0.2
+  augment: false  # the cross-modal pair is the view; SimCLR's augmentations stalled Stage 1 here
 train:
-  epochs: 12
+  epochs: 6
   batch_size: 64
   lr: 0.001
 run:
   out_dir: runs
+  precision: 32-true  # at width 64-96 bf16 autocast costs more than it saves on CPU (benchmarks/)

@@ -78,7 +78,7 @@ class BatchLoader:
             order = np.arange(n)
         total = len(self) * self.batch_size * self.world_size
         if total > n:  # pad by wrapping so every rank gets the same number of full-size slices
-            order = np.concatenate([order, order[: total - n]])
+            order = np.resize(order, total)  # repeats the permutation cyclically
         batches = order[:total].reshape(len(self), self.world_size, self.batch_size)[:, self.rank]
         if not self.drop_last and self.world_size == 1:
             batches = [b for b in batches]

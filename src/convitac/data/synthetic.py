@@ -303,7 +303,7 @@ class SyntheticWorld:
         freq = self._grat_freq[fc].view(b, 1, 1, 1)
         ph = 2 * math.pi * torch.rand(b, 1, 1, 1, generator=g)
         grating = torch.sin(math.pi * freq * (u * torch.cos(theta) + v * torch.sin(theta)) + ph)
-        bf = 2.5 * freq
+        bf = 1.5 * freq  # bump lattice; stays below Nyquist down to 32 px frames
         bumps = (torch.cos(math.pi * bf * u + ph) * torch.cos(math.pi * bf * v - ph)).clamp(min=0) ** 2
         smooth = self._noise_bank(g, b, 1, smooth=True)  # (B, 1, H, W) smooth noise
         micro = (

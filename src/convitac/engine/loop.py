@@ -12,6 +12,7 @@ import csv
 import json
 import math
 import subprocess
+import sys
 import time
 from collections.abc import Callable
 from datetime import datetime
@@ -234,6 +235,7 @@ def fit(
             disable=not (progress and fabric.is_global_zero),
             unit="batch",
             leave=False,
+            mininterval=0.5 if sys.stderr.isatty() else 30.0,  # logs get a line every 30 s, not per step
         )
         seen, loss_sum, t0 = 0, 0.0, time.perf_counter()
         for batch in bar:
@@ -253,7 +255,7 @@ def fit(
                 raise FloatingPointError(f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate")
             loss_sum += loss_value * n
             rate = seen * fabric.world_size / (time.perf_counter() - t0)
-            bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}")
+            bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}", refresh=False)
             if global_step % log_every == 0:
                 run_dir.log({"stage": stage, "epoch": epoch, "step": global_step, "loss": loss_value, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate, **metrics})
             if ckpt_every and global_step % ckpt_every == 0:

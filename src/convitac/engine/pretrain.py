@@ -59,14 +59,15 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         v, t = paired_frames(batch["vision"], batch["touch"])
         b = v.shape[0]
         if c.intra_modal:
-            z = encoder(torch.cat([views(v), views(t), views(v), views(t)]))  # (4B, proj)
-            zv, zt, zv2, zt2 = z.split(b)
+            zv, zv2 = encoder(torch.cat([views(v), views(v)])).split(b)  # (B, proj) each
+            zt, zt2 = encoder(torch.cat([views(t), views(t)])).split(b)
             cross = loss_fn(zv, zt)
             intra = 0.5 * (loss_fn(zv, zv2) + loss_fn(zt, zt2))
             return cross + intra, {"cross": float(cross.detach()), "intra": float(intra.detach())}
-        z = encoder(torch.cat([views(v), views(t)]))  # (2B, proj): one pass, shared weights
-        zv, zt = z.split(b)
-        return loss_fn(zv, zt), {}
+        # One pass per modality, so the projector's BatchNorm normalises each modality with its
+        # own batch statistics; a joint pass leaves a constant vision/touch offset that stalled
+        # learning on the synthetic world (see the README's notes on Stage 1).
+        return loss_fn(encoder(views(v)), encoder(views(t))), {}
 
     summary = fit(
         fabric, encoder, optimizer, loader, step, c.epochs, run_dir, stage="pretrain",

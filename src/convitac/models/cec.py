@@ -104,9 +104,9 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         self.conditioning = conditioning
         self.cec_tokens = cec_tokens
         self.residual = residual
-        self.query_proj = nn.Linear(encoder.embed_dim, dim)
-        self.modality = nn.Parameter(torch.zeros(2, dim))
-        nn.init.trunc_normal_(self.modality, std=0.02)
+        # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
+        # and pooling a single projection would sum the two modalities' embeddings into one vector.
+        self.query_proj = nn.ModuleList([nn.Linear(encoder.embed_dim, dim) for _ in range(2)])
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = CrossModalAttention(dim, num_heads, attn_impl)
@@ -157,7 +157,10 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         Returns:
             (B, D) pooled conditioned features [, (B, heads, Lq, Lk) attention weights].
         """
-        q = self.query_proj(tokens.to(fused.dtype)) + self.modality[modality_ids.to(fused.device)]  # (B, Lq, D)
+        tokens = tokens.to(fused.dtype)
+        nv = int((modality_ids == 0).sum())  # tokens are in vision-then-touch order
+        parts = [self.query_proj[0](tokens[:, :nv]), self.query_proj[1](tokens[:, nv:])]
+        q = torch.cat([p for p, n in zip(parts, (nv, tokens.shape[1] - nv)) if n], 1)  # (B, Lq, D)
         kv = fused.mean(1, keepdim=True) if self.cec_tokens == "pooled" else fused  # (B, Lk, D)
         res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
         a, w = res if return_attention else (res, None)

@@ -62,7 +62,7 @@ class ContrastiveEncoder(nn.Module):
         )
         kwargs: dict[str, Any] = dict(num_classes=0, **timm_kwargs)
         if arch != "resnet":
-            kwargs.update(img_size=img_size, global_pool="avg", class_token=False)
+            kwargs.update(img_size=img_size, global_pool="avg", fc_norm=False, class_token=False)
         self.backbone = _create_backbone(timm_name, weights, kwargs)
         self.embed_dim = int(self.backbone.num_features)
         if arch == "resnet":
@@ -73,8 +73,10 @@ class ContrastiveEncoder(nn.Module):
         if token_grid > self.grid and arch != "resnet":
             raise ValueError(f"token_grid {token_grid} exceeds the backbone's patch grid {self.grid}")
         hidden = max(proj_dim, self.embed_dim)
+        # SimCLR's projection head: Linear-BN-ReLU-Linear. The BatchNorm centres the batch, which
+        # matters for ViTs, whose pooled features start out nearly identical across images.
         self.projector = nn.Sequential(
-            nn.Linear(self.embed_dim, hidden), nn.GELU(), nn.Linear(hidden, proj_dim)
+            nn.Linear(self.embed_dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, proj_dim)
         )
 
     @property
@@ -102,13 +104,47 @@ def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]
     if not path.is_file():
         raise FileNotFoundError(f"contrastive encoder weights: no such file {path}")
     try:
-        return timm.create_model(
+        model = timm.create_model(
             timm_name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs
         )
     except (RuntimeError, KeyError, ValueError, OSError) as e:
+        raise ValueError(f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}") from None
+    # timm loads non-strictly once the classifier is dropped (num_classes=0), so a file that
+    # holds none of the backbone's weights would pass silently: check the keys ourselves.
+    missing = sorted(set(_backbone_keys(model)) - set(_file_keys(path)))
+    if missing:
         raise ValueError(
-            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}"
-        ) from None
+            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: "
+            f"{len(missing)} backbone tensors missing, e.g. {missing[:4]}"
+        )
+    return model
+
+
+def _backbone_keys(model: nn.Module) -> list[str]:
+    return [k for k in model.state_dict() if not k.startswith(("head.", "fc.", "classifier."))]
+
+
+def _file_keys(path: Path) -> list[str]:
+    """Tensor names in a checkpoint file, with wrapper prefixes stripped (DINO's ``module.``...)."""
+    if path.suffix == ".safetensors":
+        from safetensors import safe_open
+
+        with safe_open(str(path), "pt") as fh:
+            keys = list(fh.keys())
+    else:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+        for k in ("state_dict", "model", "teacher", "student"):
+            if isinstance(state, dict) and isinstance(state.get(k), dict):
+                state = state[k]
+                break
+        keys = list(state)
+    out = []
+    for k in keys:
+        for p in ("module.", "backbone.", "model."):
+            if k.startswith(p):
+                k = k[len(p) :]
+        out.append(k)
+    return out
 
 
 def _encoder(arch: str, timm_name: str, **defaults: Any):  # type: ignore[no-untyped-def]

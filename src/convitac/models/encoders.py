@@ -65,6 +65,7 @@ class FrameEncoder(nn.Module):
             patch_size=patch_size,
             num_classes=0,
             global_pool="avg",
+            fc_norm=False,  # the final LayerNorm on every token (forward_features), not after pooling
             class_token=False,
             embed_dim=embed_dim,
             depth=depth,

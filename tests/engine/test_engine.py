@@ -1,0 +1,96 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from convitac.config import build_config
+from convitac.data import create_dataset
+from convitac.engine.pretrain import pretrain
+from convitac.engine.train import train
+
+TINY = {
+    "synthetic.num_samples": 160, "synthetic.num_objects": 16, "data.image_size": 32,
+    "data.vision_frames": 2, "data.touch_frames": 2, "model.name": "test_convitac",
+    "contrastive.encoder": "test_vit", "contrastive.epochs": 1, "contrastive.batch_size": 32,
+    "train.epochs": 2, "train.batch_size": 32, "run.progress": "false", "run.precision": "32-true",
+}
+
+
+def _cfg(tmp_path, **over):
+    return build_config(None, {**TINY, "run.out_dir": str(tmp_path), **over})
+
+
+def test_pretrain_then_train_with_cec_writes_a_complete_run(tmp_path):
+    cfg = _cfg(tmp_path, **{"run.name": "pre"})
+    stage1 = pretrain(cfg)
+    assert stage1["encoder"].is_file() and np.isfinite(stage1["loss"])
+    cfg = _cfg(tmp_path, **{"run.name": "tr", "data.val_fraction": 0.15})
+    res = train(cfg, stage1["encoder"])
+    run = res["run_dir"]
+    for f in ("config.yaml", "run.json", "metrics.jsonl", "metrics.csv", "last.ckpt", "best.ckpt", "eval.json", "export/model.safetensors", "export/config.json"):
+        assert (run / f).is_file(), f
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["version"] and meta["git_sha"]
+    assert 0.0 <= res["test"]["accuracy"] <= 1.0 and len(res["test"]["confusion"]) == res["spec"]["num_classes"]
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert any("val_accuracy" in r for r in rows)
+
+
+def test_cec_without_an_encoder_is_a_clear_error(tmp_path):
+    with pytest.raises(ValueError, match="needs a Stage-1 contrastive encoder"):
+        train(_cfg(tmp_path))
+
+
+def test_missing_task_labels_fail_clearly(tmp_path, tiny_data):
+    cfg = _cfg(tmp_path, **{"model.conditioning": "none"})
+    splits = {"train": tiny_data.subset(np.arange(64)), "test": tiny_data.subset(np.arange(64, 96))}
+    splits["train"].labels["grasp"][:] = -1
+    cfg.data.task = "grasp"
+    with pytest.raises(ValueError, match="has no 'grasp' labels"):
+        train(cfg, None, splits)
+
+
+def test_resume_mid_epoch_continues_exactly(tmp_path):
+    over = {"model.conditioning": "none", "train.epochs": 2, "run.ckpt_every": 3, "synthetic.num_samples": 200}
+    full = train(_cfg(tmp_path, **{**over, "run.name": "full"}))
+    ref = torch.load(full["run_dir"] / "last.ckpt", weights_only=True)
+    # interrupted run: copy the mid-epoch checkpoint (step 3 of epoch 0) and resume from it
+    part = _cfg(tmp_path, **{**over, "run.name": "part", "train.epochs": 2})
+    import shutil
+
+    from convitac.engine import loop
+
+    seen = []
+    original = loop.atomic_save
+
+    def spy(obj, path):
+        if obj.get("global_step") == 3:
+            seen.append(path.parent / "step3.ckpt")
+            original(obj, seen[-1])
+        return original(obj, path)
+
+    loop.atomic_save = spy
+    try:
+        train(part)
+    finally:
+        loop.atomic_save = original
+    assert seen and seen[0].is_file()
+    resumed = _cfg(tmp_path, **{**over, "run.name": "resumed", "run.resume": str(seen[0])})
+    shutil.copy(seen[0], tmp_path / "copy.ckpt")
+    res = train(resumed)
+    got = torch.load(res["run_dir"] / "last.ckpt", weights_only=True)
+    assert got["global_step"] == ref["global_step"]
+    for k, v in ref["model"].items():
+        assert torch.allclose(got["model"][k], v, atol=1e-6), k
+
+
+def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
+    # roughness is in the touch micro-geometry: an easy, seeded task for a tiny network
+    cfg = _cfg(tmp_path, **{
+        "model.conditioning": "none", "data.task": "roughness",
+        "synthetic.distractors": 0, "synthetic.num_objects": 64, "synthetic.num_samples": 768,
+        "data.image_size": 48, "train.epochs": 6, "train.lr": 0.003, "data.test_fraction": 0.25,
+    })
+    res = train(cfg)
+    assert res["test"]["accuracy"] > res["test"]["chance"] + 0.25, res["test"]
