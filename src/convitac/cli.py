@@ -125,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = parent.add_parser(name, help=help, description=help, formatter_class=fmt)
         if sections:
             add_config_args(p, sections, preset)
+        if "data" in sections:
+            p.add_argument("--skip-missing", action="store_true", help="skip and count bad samples (same as --data.skip_missing true)")
         p.set_defaults(handler=handler)
         return p
 
@@ -168,6 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     try:
         cfg = config_from_args(args, extra)
+        if getattr(args, "skip_missing", False):
+            cfg.data.skip_missing = True
         return int(args.handler(args, cfg) or 0)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -84,6 +84,39 @@ def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def _apply_dataset_flags(args: argparse.Namespace, cfg: Config) -> None:
+    if args.dataset:
+        cfg.data.dataset = args.dataset
+    if args.root:
+        cfg.data.root = args.root
+    from convitac.data.real import LOADERS
+
+    if cfg.data.dataset not in LOADERS:
+        raise ValueError(f"--dataset must be one of {sorted(LOADERS)}, got {cfg.data.dataset!r}")
+
+
+def cmd_data_prepare(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data.real import prepare
+
+    _apply_dataset_flags(args, cfg)
+    out = prepare(cfg.data.dataset, cfg.data, args.out, progress=cfg.run.progress)
+    print(f"cache ready: train with --data.dataset {cfg.data.dataset} --data.cache {out}")
+    return 0
+
+
+def cmd_data_verify(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data.index import format_problems
+    from convitac.data.real import verify
+
+    _apply_dataset_flags(args, cfg)
+    entries, problems = verify(cfg.data.dataset, cfg.data)
+    if problems:
+        print(format_problems(problems, cfg.data.dataset, cfg.data.root or ""))
+        return 1
+    print(f"{cfg.data.dataset} at {cfg.data.root}: OK, {len(entries)} samples, no problems")
+    return 0
+
+
 def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any) -> None:
     command("pretrain", "Stage 1: SimCLR-pretrain the contrastive encoder", cmd_pretrain, ALL, None)
     p = command("train", "Stage 2: train a classifier (ConViTac with or without CEC) and evaluate it", cmd_train, ALL, None)
@@ -92,6 +125,15 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
     p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
     p.add_argument("--split", default="test", help="which split to score")
     p.add_argument("--out", default=None, help="also write the metrics as JSON here")
+    for name, help_text, handler in (
+        ("prepare", "decode a real dataset once into a resized uint8 cache (resumable)", cmd_data_prepare),
+        ("verify", "check a real dataset tree and list every problem (exit 1 if any)", cmd_data_verify),
+    ):
+        p = command(name, help_text, handler, ("data", "run"), None, dsub)
+        p.add_argument("--dataset", default=None, help="touch_and_go | objectfolder_real | feeling_of_success")
+        p.add_argument("--root", default=None, help="the dataset directory as downloaded")
+        if name == "prepare":
+            p.add_argument("--out", required=True, help="cache directory")
     p = command("export", "write model.safetensors + config.json from a checkpoint", cmd_export)
     p.add_argument("checkpoint", help="a training checkpoint (best.ckpt)")
     p.add_argument("--out", required=True, help="export directory")

@@ -73,12 +73,5 @@ def create_dataset(cfg: Config | None = None, **overrides: Any) -> dict[str, Any
 
 
 def _ensure_real_datasets() -> None:
-    """Import the real-dataset modules so that they register themselves."""
-    import importlib
-
-    for name in ("touch_and_go", "objectfolder_real", "feeling_of_success", "cache"):
-        try:
-            importlib.import_module(f"convitac.data.{name}")
-        except ModuleNotFoundError as e:
-            if e.name != f"convitac.data.{name}":
-                raise
+    """Import the real-dataset registry entries (kept lazy: h5py and PyAV load only when used)."""
+    import convitac.data.real  # noqa: F401
