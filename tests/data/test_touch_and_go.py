@@ -48,8 +48,8 @@ def test_vision_and_touch_pair_by_frame_index_in_run_windows(tag, tmp_path):
         frames = window(idx, (1 if run == 0 else 2, 12), 3, 1)
         assert idx in frames
         for j, f in enumerate(frames):
-            assert abs(float(train.vision[i, j].mean()) - frame_colour(run, f, False)) <= 3
-            assert abs(float(train.touch[i, j].mean()) - frame_colour(run, f, True)) <= 3
+            assert abs(float(train.frames("vision")[i, j].mean()) - frame_colour(run, f, False)) <= 3
+            assert abs(float(train.frames("touch")[i, j].mean()) - frame_colour(run, f, True)) <= 3
 
 
 def test_window_stays_inside_the_run():

@@ -35,7 +35,7 @@ def _loader(name: str) -> ModuleType:
 def cache_expectations(name: str, data: DataConfig) -> dict[str, Any]:
     expect: dict[str, Any] = {"image_size": data.image_size, "frame_stride": data.frame_stride}
     if getattr(_loader(name), "USES_FRAME_COUNTS", False):
-        expect.update(vision_frames=data.vision_frames, touch_frames=data.touch_frames)
+        expect["asked_frames"] = [data.vision_frames, data.touch_frames]  # (Nv, Nt) from the config
     return expect
 
 
@@ -73,7 +73,7 @@ def prepare(name: str, data: DataConfig, out: str | Path, progress: bool = True)
     """``convitac data prepare``: index the tree, then decode every sample once into ``out``."""
     entries, problems = _loader(name).index(data)
     entries = drop_problematic(entries, problems, name, data.root or "", data.skip_missing)
-    params = {k: v for k, v in cache_expectations(name, data).items() if k not in ("image_size", "vision_frames", "touch_frames")}
+    params = {k: v for k, v in cache_expectations(name, data).items() if k != "image_size"}
     return prepare_cache(entries, out, name, data.root or "", data.image_size, params, progress)
 
 

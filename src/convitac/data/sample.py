@@ -70,21 +70,24 @@ class ArrayDataset:
     """Samples held as whole arrays (in memory or memory-mapped): batches are one fancy index.
 
     Attributes:
-        vision: (M, Nv, 3, H, W) uint8.
-        touch: (M, Nt, 3, H, W) uint8.
-        labels: {task: (M,) int64}.
+        vision: (M0, Nv, 3, H, W) uint8, possibly a memory map shared by several subsets.
+        touch: (M0, Nt, 3, H, W) uint8.
+        labels: {task: (M,) int64}, one entry per sample of this dataset.
         meta: {key: list of length M}.
+        rows: (M,) rows of ``vision``/``touch`` that this dataset covers (``None``: all), so that a
+            split of a memory-mapped cache stays a view instead of a copy.
     """
 
     vision: np.ndarray
     touch: np.ndarray
     labels: dict[str, np.ndarray]
     meta: dict[str, list[Any]] = field(default_factory=dict)
+    rows: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        m = len(self.vision)
-        if len(self.touch) != m:
-            raise ValueError(f"vision has {m} samples but touch has {len(self.touch)}")
+        if len(self.touch) != len(self.vision):
+            raise ValueError(f"vision has {len(self.vision)} samples but touch has {len(self.touch)}")
+        m = len(self.vision) if self.rows is None else len(self.rows)
         for task in TASKS:
             self.labels.setdefault(task, np.full(m, UNKNOWN, dtype=np.int64))
         for k, v in list(self.labels.items()) + list(self.meta.items()):
@@ -92,12 +95,16 @@ class ArrayDataset:
                 raise ValueError(f"{k!r} has {len(v)} entries for {m} samples")
 
     def __len__(self) -> int:
-        return len(self.vision)
+        return len(self.vision) if self.rows is None else len(self.rows)
+
+    def _row(self, idx: Any) -> Any:
+        return idx if self.rows is None else self.rows[idx]
 
     def __getitem__(self, i: int) -> Sample:
+        r = self._row(i)
         return make_sample(
-            torch.from_numpy(np.ascontiguousarray(self.vision[i])),
-            torch.from_numpy(np.ascontiguousarray(self.touch[i])),
+            torch.from_numpy(np.array(self.vision[r])),  # a copy: memory maps are read-only
+            torch.from_numpy(np.array(self.touch[r])),
             {t: int(self.labels[t][i]) for t in TASKS},
             {k: v[i] for k, v in self.meta.items()},
         )
@@ -105,22 +112,29 @@ class ArrayDataset:
     def get_batch(self, idx: np.ndarray) -> dict[str, Any]:
         """Batch for sorted or unsorted integer indices, without a per-sample Python loop."""
         idx = np.asarray(idx)
+        r = self._row(idx)
         return {
-            "vision": torch.from_numpy(np.ascontiguousarray(self.vision[idx])),
-            "touch": torch.from_numpy(np.ascontiguousarray(self.touch[idx])),
+            "vision": torch.from_numpy(np.ascontiguousarray(self.vision[r])),
+            "touch": torch.from_numpy(np.ascontiguousarray(self.touch[r])),
             "labels": {t: torch.from_numpy(np.asarray(self.labels[t][idx])) for t in TASKS},
             "meta": {k: [v[i] for i in idx] for k, v in self.meta.items()},
             "index": torch.from_numpy(idx.astype(np.int64)),
         }
 
     def subset(self, idx: np.ndarray) -> ArrayDataset:
-        idx = np.asarray(idx)
+        idx = np.asarray(idx, dtype=np.int64)
         return ArrayDataset(
-            vision=self.vision[idx],
-            touch=self.touch[idx],
+            vision=self.vision,
+            touch=self.touch,
             labels={t: np.asarray(v[idx]) for t, v in self.labels.items()},
             meta={k: [v[i] for i in idx] for k, v in self.meta.items()},
+            rows=self._row(idx),
         )
+
+    def frames(self, modality: str) -> np.ndarray:
+        """(M, N, 3, H, W) frames of this dataset (a copy when it is a subset)."""
+        arr = getattr(self, modality)
+        return arr if self.rows is None else arr[self.rows]
 
     @property
     def object_ids(self) -> list[Any]:
