@@ -12,7 +12,9 @@ torch.set_num_threads(min(2, torch.get_num_threads()))
 def tiny_world():
     from convitac.data.synthetic import SyntheticWorld
 
-    return SyntheticWorld(num_materials=8, num_objects=16, image_size=32, vision_frames=2, touch_frames=2, seed=3)
+    return SyntheticWorld(
+        num_materials=8, num_objects=16, image_size=32, vision_frames=2, touch_frames=2, seed=3
+    )
 
 
 @pytest.fixture(scope="session")

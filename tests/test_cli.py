@@ -6,11 +6,31 @@ from convitac.cli import build_parser, main
 from convitac.data.folder import FolderDataset
 
 TINY = [
-    "--synthetic.num_samples", "96", "--synthetic.num_objects", "16", "--data.image_size", "32",
-    "--data.vision_frames", "2", "--data.touch_frames", "2",
+    "--synthetic.num_samples",
+    "96",
+    "--synthetic.num_objects",
+    "16",
+    "--data.image_size",
+    "32",
+    "--data.vision_frames",
+    "2",
+    "--data.touch_frames",
+    "2",
 ]
-TRAIN = ["--model.name", "test_convitac", "--contrastive.encoder", "test_vit", "--contrastive.epochs", "1",
-         "--train.epochs", "1", "--run.progress", "false", "--run.precision", "32-true"]
+TRAIN = [
+    "--model.name",
+    "test_convitac",
+    "--contrastive.encoder",
+    "test_vit",
+    "--contrastive.epochs",
+    "1",
+    "--train.epochs",
+    "1",
+    "--run.progress",
+    "false",
+    "--run.precision",
+    "32-true",
+]
 
 
 def test_help_lists_every_command_and_option_defaults(capsys):
@@ -35,7 +55,10 @@ def test_data_synth_then_show(tmp_path, capsys):
     assert "Synthetic visual-tactile world" in capsys.readouterr().out
     ds = FolderDataset(tmp_path / "w")
     assert len(ds) == 96
-    assert main(["data", "show", str(tmp_path / "w"), "--out", str(tmp_path / "a.png"), "--num", "4"]) == 0
+    assert (
+        main(["data", "show", str(tmp_path / "w"), "--out", str(tmp_path / "a.png"), "--num", "4"])
+        == 0
+    )
     assert main(["data", "show", "synthetic", "--out", str(tmp_path / "b.png"), *TINY]) == 0
     from PIL import Image
 
@@ -55,7 +78,21 @@ def test_pretrain_train_eval_export_in_process(tmp_path, capsys):
     assert main(["pretrain", *TINY, *TRAIN, *out, "--run.name", "p"]) == 0
     enc = tmp_path / "p" / "contrastive_encoder.safetensors"
     assert enc.is_file()
-    assert main(["train", *TINY, *TRAIN, *out, "--run.name", "t", "--contrastive-encoder", str(tmp_path / "p")]) == 0
+    assert (
+        main(
+            [
+                "train",
+                *TINY,
+                *TRAIN,
+                *out,
+                "--run.name",
+                "t",
+                "--contrastive-encoder",
+                str(tmp_path / "p"),
+            ]
+        )
+        == 0
+    )
     run = tmp_path / "t"
     assert main(["eval", str(run / "best.ckpt"), "--out", str(tmp_path / "m.json")]) == 0
     m = json.loads((tmp_path / "m.json").read_text())

@@ -1,11 +1,26 @@
 import pytest
 import yaml
 
-from convitac.config import Config, build_config, config_from_dict, load_preset, override, preset_names, update
+from convitac.config import (
+    Config,
+    build_config,
+    config_from_dict,
+    load_preset,
+    override,
+    preset_names,
+    update,
+)
 
 
 def test_defaults_and_override_types():
-    cfg = build_config(overrides={"model.fusion": "sws", "train.lr": "1e-3", "data.image_size": "32", "run.progress": "false"})
+    cfg = build_config(
+        overrides={
+            "model.fusion": "sws",
+            "train.lr": "1e-3",
+            "data.image_size": "32",
+            "run.progress": "false",
+        }
+    )
     assert cfg.model.fusion == "sws"
     assert cfg.train.lr == pytest.approx(1e-3)
     assert cfg.data.image_size == 32

@@ -21,7 +21,9 @@ def _type_name(tp: Any) -> str:
     return str(tp).replace("typing.", "").replace("<class '", "").replace("'>", "")
 
 
-def add_config_args(parser: argparse.ArgumentParser, sections: Sequence[str], preset: str | None) -> None:
+def add_config_args(
+    parser: argparse.ArgumentParser, sections: Sequence[str], preset: str | None
+) -> None:
     """Add ``--config`` and one ``--section.key VALUE`` option per config field of ``sections``."""
     parser.add_argument(
         "--config",
@@ -81,7 +83,9 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     world = world_from_config(cfg.data, cfg.synthetic)
     print(world.summary())
     ds = world.generate(cfg.synthetic.num_samples)
-    splits = split_by_group(ds.object_ids, cfg.data.test_fraction, cfg.data.val_fraction, cfg.data.split_seed)
+    splits = split_by_group(
+        ds.object_ids, cfg.data.test_fraction, cfg.data.val_fraction, cfg.data.split_seed
+    )
     manifest = write_folder(ds, args.out, splits)
     counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
     print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
@@ -121,27 +125,60 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     fmt = argparse.ArgumentDefaultsHelpFormatter
 
-    def command(name: str, help: str, handler: Handler, sections: Sequence[str] = (), preset: str | None = None, parent: Any = sub) -> argparse.ArgumentParser:
+    def command(
+        name: str,
+        help: str,
+        handler: Handler,
+        sections: Sequence[str] = (),
+        preset: str | None = None,
+        parent: Any = sub,
+    ) -> argparse.ArgumentParser:
         p = parent.add_parser(name, help=help, description=help, formatter_class=fmt)
         if sections:
             add_config_args(p, sections, preset)
         if "data" in sections:
-            p.add_argument("--skip-missing", action="store_true", help="skip and count bad samples (same as --data.skip_missing true)")
+            p.add_argument(
+                "--skip-missing",
+                action="store_true",
+                help="skip and count bad samples (same as --data.skip_missing true)",
+            )
         p.set_defaults(handler=handler)
         return p
 
-    p = command("demo", "the whole method on the synthetic world: pretrain, train with and without CEC, evaluate", cmd_demo, ("data", "synthetic", "model", "contrastive", "train", "run"), "demo")
+    p = command(
+        "demo",
+        "the whole method on the synthetic world: pretrain, train with and without CEC, evaluate",
+        cmd_demo,
+        ("data", "synthetic", "model", "contrastive", "train", "run"),
+        "demo",
+    )
     p.add_argument("--out", default="runs/demo", help="demo output directory")
     p.add_argument("--quick", action="store_true", help="a much smaller run, for a smoke test")
 
     p = command("list", "list registered models, datasets, encoders or presets", cmd_list)
     p.add_argument("what", choices=["models", "datasets", "encoders", "presets"])
 
-    data = sub.add_parser("data", help="make, look at, prepare and verify datasets", formatter_class=fmt)
+    data = sub.add_parser(
+        "data", help="make, look at, prepare and verify datasets", formatter_class=fmt
+    )
     dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
-    p = command("synth", "write the synthetic world in the folder format (manifest.csv + PNG)", cmd_data_synth, ("data", "synthetic"), None, dsub)
+    p = command(
+        "synth",
+        "write the synthetic world in the folder format (manifest.csv + PNG)",
+        cmd_data_synth,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
     p.add_argument("--out", required=True, help="output directory")
-    p = command("show", "write a contact sheet PNG of samples", cmd_data_show, ("data", "synthetic"), None, dsub)
+    p = command(
+        "show",
+        "write a contact sheet PNG of samples",
+        cmd_data_show,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
     p.add_argument("source", help="a folder-format directory, or 'synthetic'")
     p.add_argument("--out", default="sheet.png", help="PNG path")
     p.add_argument("--num", type=int, default=8, help="number of samples (rows)")
@@ -150,7 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _add_engine_commands(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any) -> None:
+def _add_engine_commands(
+    sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any
+) -> None:
     """Training, evaluation, export and real-dataset commands (see convitac.engine, convitac.data)."""
     from convitac import cli_engine
 

@@ -45,13 +45,12 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     import torch
 
     from convitac.data import create_dataset
-    from convitac.engine.checkpoint import load_model
+    from convitac.engine.checkpoint import load_model_and_spec
     from convitac.engine.evaluate import evaluate, format_confusion
     from convitac.engine.train import select_task
 
     path = Path(args.checkpoint)
-    model = load_model(path)
-    spec = model.spec  # type: ignore[attr-defined]
+    model, spec = load_model_and_spec(path)
     saved = _run_config(path)
     if saved and not args.config:  # evaluate on the data the model was trained for
         base = config_from_dict({k: v for k, v in saved.items() if k in ("data", "synthetic")})
@@ -65,10 +64,20 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     cfg.data.task = spec["task"]
     splits, _ = select_task(create_dataset(cfg), spec["task"], cfg.data.dataset)
     if args.split not in splits:
-        raise ValueError(f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})")
-    m = evaluate(model, splits[args.split], spec["task"], spec["num_classes"], "cuda" if torch.cuda.is_available() else "cpu")
+        raise ValueError(
+            f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})"
+        )
+    m = evaluate(
+        model,
+        splits[args.split],
+        spec["task"],
+        spec["num_classes"],
+        "cuda" if torch.cuda.is_available() else "cpu",
+    )
     print(f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']})")
-    print(f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |")
+    print(
+        f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
+    )
     print(format_confusion(m["confusion"]))
     if args.out:
         Path(args.out).write_text(json.dumps(m, indent=2))
@@ -76,10 +85,10 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
-    from convitac.engine.checkpoint import export_model, load_model
+    from convitac.engine.checkpoint import export_model, load_model_and_spec
 
-    model = load_model(args.checkpoint)
-    out = export_model(model, model.spec, args.out)  # type: ignore[attr-defined]
+    model, spec = load_model_and_spec(args.checkpoint)
+    out = export_model(model, spec, args.out)
     print(f"exported {out / 'model.safetensors'} and {out / 'config.json'}")
     return 0
 
@@ -119,18 +128,42 @@ def cmd_data_verify(args: argparse.Namespace, cfg: Config) -> int:
 
 def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: Any) -> None:
     command("pretrain", "Stage 1: SimCLR-pretrain the contrastive encoder", cmd_pretrain, ALL, None)
-    p = command("train", "Stage 2: train a classifier (ConViTac with or without CEC) and evaluate it", cmd_train, ALL, None)
-    p.add_argument("--contrastive-encoder", default=None, help="Stage-1 encoder file or pretrain run directory")
-    p = command("eval", "evaluate a checkpoint or export directory", cmd_eval, ("data", "synthetic", "run"), None)
+    p = command(
+        "train",
+        "Stage 2: train a classifier (ConViTac with or without CEC) and evaluate it",
+        cmd_train,
+        ALL,
+        None,
+    )
+    p.add_argument(
+        "--contrastive-encoder", default=None, help="Stage-1 encoder file or pretrain run directory"
+    )
+    p = command(
+        "eval",
+        "evaluate a checkpoint or export directory",
+        cmd_eval,
+        ("data", "synthetic", "run"),
+        None,
+    )
     p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
     p.add_argument("--split", default="test", help="which split to score")
     p.add_argument("--out", default=None, help="also write the metrics as JSON here")
     for name, help_text, handler in (
-        ("prepare", "decode a real dataset once into a resized uint8 cache (resumable)", cmd_data_prepare),
-        ("verify", "check a real dataset tree and list every problem (exit 1 if any)", cmd_data_verify),
+        (
+            "prepare",
+            "decode a real dataset once into a resized uint8 cache (resumable)",
+            cmd_data_prepare,
+        ),
+        (
+            "verify",
+            "check a real dataset tree and list every problem (exit 1 if any)",
+            cmd_data_verify,
+        ),
     ):
         p = command(name, help_text, handler, ("data", "run"), None, dsub)
-        p.add_argument("--dataset", default=None, help="touch_and_go | objectfolder_real | feeling_of_success")
+        p.add_argument(
+            "--dataset", default=None, help="touch_and_go | objectfolder_real | feeling_of_success"
+        )
         p.add_argument("--root", default=None, help="the dataset directory as downloaded")
         if name == "prepare":
             p.add_argument("--out", required=True, help="cache directory")

@@ -63,7 +63,9 @@ class ModelConfig:
     name: str = "convitac_tiny"  # a name from `convitac list models`
     fusion: str = "concat"  # add | concat | sws
     conditioning: str = "both"  # none | vision | touch | both (none: the network without CEC)
-    cec_tokens: str = "patch"  # patch | pooled (pooled: the reference release's length-one attention)
+    cec_tokens: str = (
+        "patch"  # patch | pooled (pooled: the reference release's length-one attention)
+    )
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)
@@ -225,7 +227,11 @@ def override(cfg: Config, dotted: str, value: Any) -> Config:
 
 
 def preset_names() -> list[str]:
-    return sorted(p.name[:-5] for p in resources.files("convitac.configs").iterdir() if p.name.endswith(".yaml"))
+    return sorted(
+        p.name[:-5]
+        for p in resources.files("convitac.configs").iterdir()
+        if p.name.endswith(".yaml")
+    )
 
 
 def load_preset(name_or_path: str) -> dict[str, Any]:

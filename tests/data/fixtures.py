@@ -22,7 +22,9 @@ def write_video(path: Path, values: list[int], size: int = 32) -> None:
         s.width = s.height = size
         s.pix_fmt = "yuv420p"
         for v in values:
-            for p in s.encode(av.VideoFrame.from_ndarray(np.full((size, size, 3), v, np.uint8), format="rgb24")):
+            for p in s.encode(
+                av.VideoFrame.from_ndarray(np.full((size, size, 3), v, np.uint8), format="rgb24")
+            ):
                 c.mux(p)
         for p in s.encode():
             c.mux(p)
@@ -51,19 +53,34 @@ def make_touch_and_go(root: Path) -> Path:
         write_video(d / "video.mp4", [frame_colour(r, i, False) for i in range(14)])
         write_video(d / "gelsight.mp4", [frame_colour(r, i, True) for i in range(14)])
     (root / "label.txt").write_text("\n".join(TAG_RUNS) + "\n")
-    (root / "category_reference.txt").write_text("'0': 'Concrete',\n'1' : \"Plastik\"\n 7   Leather\n")
+    (root / "category_reference.txt").write_text(
+        "'0': 'Concrete',\n'1' : \"Plastik\"\n 7   Leather\n"
+    )
     # run 0 frames 1..12 are Leather (7, soft), run 2 frames 2..12 are Wood (3); run 1 is test, Glass (2)
-    train = [f"{TAG_RUNS[0]}/{i:010d}.jpg,7" for i in range(1, 13)] + [f"{TAG_RUNS[2]}/{i:010d}.jpg,3" for i in range(2, 13)]
+    train = [f"{TAG_RUNS[0]}/{i:010d}.jpg,7" for i in range(1, 13)] + [
+        f"{TAG_RUNS[2]}/{i:010d}.jpg,3" for i in range(2, 13)
+    ]
     train.append(f"{TAG_RUNS[0]}/0000000013.jpg,-1")  # Inconclusive: skipped
     test = [f"{TAG_RUNS[1]}/{i:010d}.jpg,2" for i in range(1, 12)]
     (root / "train.txt").write_text("\n".join(train) + "\n\n")
     (root / "test.txt").write_text("\n".join(test))  # last line without a newline
-    (root / "train_rough.txt").write_text("\n".join(f"{TAG_RUNS[0]}/{i:010d}.jpg,1" for i in range(1, 13)) + "\n")
-    (root / "test_rough.txt").write_text("\n".join(f"{TAG_RUNS[1]}/{i:010d}.jpg,0" for i in range(1, 12)) + "\n")
+    (root / "train_rough.txt").write_text(
+        "\n".join(f"{TAG_RUNS[0]}/{i:010d}.jpg,1" for i in range(1, 13)) + "\n"
+    )
+    (root / "test_rough.txt").write_text(
+        "\n".join(f"{TAG_RUNS[1]}/{i:010d}.jpg,0" for i in range(1, 12)) + "\n"
+    )
     return root
 
 
-OF_MATERIALS = {"1": "Ceramic", "2": "Glass", "3": "Wood", "4": "Plastic", "5": "Iron", "6": "Steel"}
+OF_MATERIALS = {
+    "1": "Ceramic",
+    "2": "Glass",
+    "3": "Wood",
+    "4": "Plastic",
+    "5": "Iron",
+    "6": "Steel",
+}
 
 
 def make_objectfolder_benchmark(root: Path) -> Path:
@@ -87,7 +104,9 @@ def make_objectfolder_raw(root: Path, csv_path: Path) -> tuple[Path, Path]:
             for i in range(4):
                 _img(contact / "gelsight" / f"{i}.png", 20 * i + int(obj))
             write_video(contact / "cam_view.mp4", [30 * i + int(obj) for i in range(5)])
-    csv_path.write_text("object,material,hardness,roughness\n1,Ceramic,1,0\n2,wood,1,1\n3,Plastic,,\n4,Steel,1,0\n")
+    csv_path.write_text(
+        "object,material,hardness,roughness\n1,Ceramic,1,0\n2,wood,1,1\n3,Plastic,,\n4,Steel,1,0\n"
+    )
     return root, csv_path
 
 
@@ -106,9 +125,15 @@ def make_feeling_of_success(root: Path, files: int = 3, grasps: int = 4) -> Path
                 grp = data.create_group(f"i{g}")
                 obj = FOS_OBJECTS[(f * grasps + g) % len(FOS_OBJECTS)]
                 for stage in ("before", "during", "after"):
-                    grp.create_dataset(f"kinectA_rgb_{stage}", data=np.full((24, 32, 3), 10 * g + f, np.uint8))
-                    grp.create_dataset(f"gelsightA_{stage}", data=np.full((30, 40, 3), 100 + g, np.uint8))
-                    grp.create_dataset(f"gelsightB_{stage}", data=np.full((30, 40, 3), 200 + g, np.uint8))
+                    grp.create_dataset(
+                        f"kinectA_rgb_{stage}", data=np.full((24, 32, 3), 10 * g + f, np.uint8)
+                    )
+                    grp.create_dataset(
+                        f"gelsightA_{stage}", data=np.full((30, 40, 3), 100 + g, np.uint8)
+                    )
+                    grp.create_dataset(
+                        f"gelsightB_{stage}", data=np.full((30, 40, 3), 200 + g, np.uint8)
+                    )
                 grp.attrs["is_gripping"] = (f + g) % 2
                 grp.attrs["object_name"] = obj.encode()
     return root

@@ -13,8 +13,16 @@ from .fixtures import make_objectfolder_benchmark
 
 
 def _cfg(root, **over):
-    return build_config(None, {"data.dataset": "objectfolder_real", "data.root": str(root), "data.image_size": 16,
-                               "data.protocol": "benchmark", **over})
+    return build_config(
+        None,
+        {
+            "data.dataset": "objectfolder_real",
+            "data.root": str(root),
+            "data.image_size": 16,
+            "data.protocol": "benchmark",
+            **over,
+        },
+    )
 
 
 def test_round_trip_equals_direct_reading(tmp_path):
@@ -23,7 +31,11 @@ def test_round_trip_equals_direct_reading(tmp_path):
     cfg = _cfg(root)
     out = prepare("objectfolder_real", cfg.data, tmp_path / "cache", progress=False)
     head = json.loads((out / "cache.json").read_text())
-    assert head["dataset"] == "objectfolder_real" and head["params"]["image_size"] == 16 and head["root"] == str(root.resolve())
+    assert (
+        head["dataset"] == "objectfolder_real"
+        and head["params"]["image_size"] == 16
+        and head["root"] == str(root.resolve())
+    )
     cfg.data.cache = str(out)
     cached = create_dataset(cfg)["train"]
     assert isinstance(cached.vision, np.memmap)
@@ -41,7 +53,11 @@ def test_second_run_skips_what_is_done(tmp_path, monkeypatch):
     out = prepare("objectfolder_real", cfg.data, tmp_path / "cache", progress=False)
     calls = []
     real = cache_mod.decode_frames
-    monkeypatch.setattr(cache_mod, "decode_frames", lambda frames, size: calls.append(len(frames)) or real(frames, size))
+    monkeypatch.setattr(
+        cache_mod,
+        "decode_frames",
+        lambda frames, size: calls.append(len(frames)) or real(frames, size),
+    )
     prepare("objectfolder_real", cfg.data, out, progress=False)
     assert calls == []  # nothing left to decode
     done = json.loads((out / "done.json").read_text())
@@ -65,8 +81,15 @@ def test_mismatched_parameters_or_source_are_rejected(tmp_path):
     with pytest.raises(DataError, match="image_size=16, but 32 is asked"):
         create_dataset(_cfg(root, **{"data.cache": str(out), "data.image_size": 32}))
     with pytest.raises(DataError, match="other data or parameters"):
-        prepare("objectfolder_real", _cfg(root, **{"data.image_size": 32}).data, out, progress=False)
+        prepare(
+            "objectfolder_real", _cfg(root, **{"data.image_size": 32}).data, out, progress=False
+        )
     with pytest.raises(DataError, match="holds 'objectfolder_real', not 'touch_and_go'"):
-        create_dataset(build_config(None, {"data.dataset": "touch_and_go", "data.cache": str(out), "data.image_size": 16}))
+        create_dataset(
+            build_config(
+                None,
+                {"data.dataset": "touch_and_go", "data.cache": str(out), "data.image_size": 16},
+            )
+        )
     with pytest.raises(DataError, match="no prepared cache"):
         create_dataset(_cfg(root, **{"data.cache": str(tmp_path / "nowhere")}))

@@ -13,8 +13,16 @@ from .fixtures import FOS_OBJECTS, make_feeling_of_success
 
 
 def _cfg(root, **over):
-    return build_config(None, {"data.dataset": "feeling_of_success", "data.root": str(root), "data.image_size": 16,
-                               "data.task": "grasp", **over})
+    return build_config(
+        None,
+        {
+            "data.dataset": "feeling_of_success",
+            "data.root": str(root),
+            "data.image_size": 16,
+            "data.task": "grasp",
+            **over,
+        },
+    )
 
 
 def test_index_reads_attributes_and_prepare_decodes_the_during_stage(tmp_path):
@@ -24,16 +32,26 @@ def test_index_reads_attributes_and_prepare_decodes_the_during_stage(tmp_path):
     with pytest.raises(DataError, match="convitac data prepare"):
         create_dataset(_cfg(root))  # never decoded per item
     cfg = _cfg(root, **{"data.test_fraction": 0.34})
-    cfg.data.cache = str(prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False))
+    cfg.data.cache = str(
+        prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False)
+    )
     s = create_dataset(cfg)
     assert sum(len(v) for v in s.values()) == 12
     assert not set(s["train"].object_ids) & set(s["test"].object_ids)
     ds = s["train"]
-    assert ds.frames("vision").shape[1:] == (1, 3, 16, 16) and ds.frames("touch").shape[1:] == (2, 3, 16, 16)
+    assert ds.frames("vision").shape[1:] == (1, 3, 16, 16) and ds.frames("touch").shape[1:] == (
+        2,
+        3,
+        16,
+        16,
+    )
     for i in range(len(ds)):
         f, g = (int(x.strip("i").split("_")[-1]) for x in ds.meta["sequence_id"][i].split("/"))
         assert round(float(ds.frames("vision")[i, 0].mean())) == 10 * g + f
-        assert round(float(ds.frames("touch")[i, 0].mean())) == 100 + g and round(float(ds.frames("touch")[i, 1].mean())) == 200 + g
+        assert (
+            round(float(ds.frames("touch")[i, 0].mean())) == 100 + g
+            and round(float(ds.frames("touch")[i, 1].mean())) == 200 + g
+        )
         assert ds.labels["grasp"][i] == (f + g) % 2
         assert ds.labels["material"][i] == -1
 
@@ -50,9 +68,13 @@ def test_objects_protocol_uses_explicit_lists(tmp_path):
     lists = tmp_path / "objects.json"
     lists.write_text(json.dumps({"train": FOS_OBJECTS[:4], "test": FOS_OBJECTS[4:]}))
     cfg = _cfg(root, **{"data.protocol": "objects", "data.split_file": str(lists)})
-    cfg.data.cache = str(prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False))
+    cfg.data.cache = str(
+        prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False)
+    )
     s = create_dataset(cfg)
-    assert set(s["train"].object_ids) <= set(FOS_OBJECTS[:4]) and set(s["test"].object_ids) <= set(FOS_OBJECTS[4:])
+    assert set(s["train"].object_ids) <= set(FOS_OBJECTS[:4]) and set(s["test"].object_ids) <= set(
+        FOS_OBJECTS[4:]
+    )
 
 
 def test_problems_name_the_file_and_grasp(tmp_path):
@@ -65,7 +87,11 @@ def test_problems_name_the_file_and_grasp(tmp_path):
     (root / "calandra_corl2017_002.h5").write_bytes(b"truncated download")
     _, problems = verify("feeling_of_success", _cfg(root).data)
     text = "\n".join(map(str, problems))
-    assert "missing_key: " in text and "calandra_corl2017_001.h5:data/i2" in text and "gelsightB_during" in text
+    assert (
+        "missing_key: " in text
+        and "calandra_corl2017_001.h5:data/i2" in text
+        and "gelsightB_during" in text
+    )
     assert "bad_image: " in text and "data/i3" in text
     assert "unreadable_file: " in text and "calandra_corl2017_002.h5" in text
     with pytest.raises(DataError, match="calandra_corl2017_001.h5:data/i2"):

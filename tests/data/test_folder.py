@@ -29,7 +29,9 @@ def test_round_trip_gives_same_tensors_and_labels(folder):
         assert np.array_equal(s["touch"].numpy(), ds.touch[i])
         assert s["labels"] == {t: int(ds.labels[t][i]) for t in ds.labels}
         assert s["meta"]["object_id"] == ds.meta["object_id"][i]
-    assert {k: len(v) for k, v in back.splits().items()} == {k: len(v) for k, v in splits.items() if len(v)}
+    assert {k: len(v) for k, v in back.splits().items()} == {
+        k: len(v) for k, v in splits.items() if len(v)
+    }
 
 
 def test_folder_dataset_through_the_registry(folder):
@@ -53,7 +55,13 @@ def _rewrite(root, fn):
 
 def test_missing_column_is_named(folder):
     root = folder[0]
-    _rewrite(root, lambda rows, f: ([{k: v for k, v in r.items() if k != "touch"} for r in rows], [x for x in f if x != "touch"]))
+    _rewrite(
+        root,
+        lambda rows, f: (
+            [{k: v for k, v in r.items() if k != "touch"} for r in rows],
+            [x for x in f if x != "touch"],
+        ),
+    )
     with pytest.raises(DataError, match=r"missing column\(s\) \['touch'\]"):
         FolderDataset(root)
 

@@ -22,11 +22,21 @@ def test_schema_fills_unknown_labels():
 
 def test_schema_rejects_bad_tensors_and_labels():
     with pytest.raises(ValueError, match=r"vision must be \(N, 3, H, W\) uint8"):
-        make_sample(torch.zeros(3, 8, 8, dtype=torch.uint8), torch.zeros(1, 3, 8, 8, dtype=torch.uint8), {}, {})
+        make_sample(
+            torch.zeros(3, 8, 8, dtype=torch.uint8),
+            torch.zeros(1, 3, 8, 8, dtype=torch.uint8),
+            {},
+            {},
+        )
     with pytest.raises(ValueError, match="touch must be"):
         make_sample(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), torch.zeros(1, 3, 8, 8), {}, {})
     with pytest.raises(ValueError, match="unknown label keys"):
-        _sample_with = make_sample(torch.zeros(1, 3, 8, 8, dtype=torch.uint8), torch.zeros(1, 3, 8, 8, dtype=torch.uint8), {"colour": 1}, {})
+        _sample_with = make_sample(
+            torch.zeros(1, 3, 8, 8, dtype=torch.uint8),
+            torch.zeros(1, 3, 8, 8, dtype=torch.uint8),
+            {"colour": 1},
+            {},
+        )
         del _sample_with
 
 

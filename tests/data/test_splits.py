@@ -8,7 +8,11 @@ def test_split_by_group_is_disjoint_and_complete():
     groups = [f"o{i % 10}" for i in range(100)]
     s = split_by_group(groups, 0.3, 0.1, seed=1)
     sets = {k: {groups[i] for i in v} for k, v in s.items()}
-    assert not sets["train"] & sets["test"] and not sets["train"] & sets["val"] and not sets["val"] & sets["test"]
+    assert (
+        not sets["train"] & sets["test"]
+        and not sets["train"] & sets["val"]
+        and not sets["val"] & sets["test"]
+    )
     assert sum(len(v) for v in s.values()) == 100
     assert len(sets["test"]) == 3 and len(sets["val"]) == 1
     again = split_by_group(groups, 0.3, 0.1, seed=1)

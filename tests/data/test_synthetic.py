@@ -16,8 +16,14 @@ def test_deterministic_for_a_seed_and_prefix_stable(tiny_world):
 
 
 def _kwargs(w, **over):
-    kw = dict(num_materials=w.num_materials, num_objects=w.num_objects, image_size=w.image_size,
-              vision_frames=w.vision_frames, touch_frames=w.touch_frames, seed=w.seed)
+    kw = dict(
+        num_materials=w.num_materials,
+        num_objects=w.num_objects,
+        image_size=w.image_size,
+        vision_frames=w.vision_frames,
+        touch_frames=w.touch_frames,
+        seed=w.seed,
+    )
     kw.update(over)
     return kw
 
@@ -44,7 +50,7 @@ def test_label_balance(tiny_data):
 
 def test_material_is_consistent_per_object(tiny_data):
     by_object = {}
-    for obj, m in zip(tiny_data.meta["object_id"], tiny_data.labels["material"]):
+    for obj, m in zip(tiny_data.meta["object_id"], tiny_data.labels["material"], strict=True):
         by_object.setdefault(obj, set()).add(int(m))
     assert all(len(s) == 1 for s in by_object.values())
     assert len(by_object) == 16
@@ -53,7 +59,7 @@ def test_material_is_consistent_per_object(tiny_data):
 def test_look_and_feel_alike_structure():
     w = SyntheticWorld(num_materials=8)
     mt = w.materials
-    pairs = {(int(a), int(f)) for a, f in zip(mt.appearance, mt.feel)}
+    pairs = {(int(a), int(f)) for a, f in zip(mt.appearance, mt.feel, strict=True)}
     assert len(pairs) == 8  # (appearance, feel) identifies the material
     for m in range(8):
         la, fa = look_alike(m, 8), feel_alike(m, 8)

@@ -17,8 +17,18 @@ def tag(tmp_path):
 
 
 def _cfg(root, **over):
-    return build_config(None, {"data.dataset": "touch_and_go", "data.root": str(root), "data.image_size": 16,
-                               "data.vision_frames": 3, "data.touch_frames": 3, "run.progress": "false", **over})
+    return build_config(
+        None,
+        {
+            "data.dataset": "touch_and_go",
+            "data.root": str(root),
+            "data.image_size": 16,
+            "data.vision_frames": 3,
+            "data.touch_frames": 3,
+            "run.progress": "false",
+            **over,
+        },
+    )
 
 
 def _prepared(tag, tmp_path, **over):
@@ -48,7 +58,9 @@ def test_vision_and_touch_pair_by_frame_index_in_run_windows(tag, tmp_path):
         frames = window(idx, (1 if run == 0 else 2, 12), 3, 1)
         assert idx in frames
         for j, f in enumerate(frames):
-            assert abs(float(train.frames("vision")[i, j].mean()) - frame_colour(run, f, False)) <= 3
+            assert (
+                abs(float(train.frames("vision")[i, j].mean()) - frame_colour(run, f, False)) <= 3
+            )
             assert abs(float(train.frames("touch")[i, j].mean()) - frame_colour(run, f, True)) <= 3
 
 
@@ -72,7 +84,9 @@ def test_extracted_frames_read_directly_and_videos_need_prepare(tag):
 
 
 def test_random_protocol_is_disjoint_by_run(tag, tmp_path):
-    s = create_dataset(_prepared(tag, tmp_path, **{"data.protocol": "random", "data.test_fraction": 0.34}))
+    s = create_dataset(
+        _prepared(tag, tmp_path, **{"data.protocol": "random", "data.test_fraction": 0.34})
+    )
     assert not set(s["train"].object_ids) & set(s["test"].object_ids)
     with pytest.raises(ValueError, match="protocols are"):
         splits_for("touch_and_go", _cfg(tag, **{"data.protocol": "mvitac"}).data)
@@ -94,7 +108,9 @@ def test_category_reference_is_parsed_robustly(tag):
 
 
 def test_verify_finds_every_planted_problem(tag):
-    (tag / "dataset" / TAG_RUNS[0] / "gelsight_frame" / "0000000005.jpg").unlink()  # partial download
+    (
+        tag / "dataset" / TAG_RUNS[0] / "gelsight_frame" / "0000000005.jpg"
+    ).unlink()  # partial download
     (tag / "dataset" / TAG_RUNS[1] / "video_frame" / "0000000003.png").write_bytes(b"garbage")
     with (tag / "train.txt").open("a") as fh:
         fh.write("20220101_000000/0000000004.jpg,25\n")  # label out of range
@@ -103,9 +119,22 @@ def test_verify_finds_every_planted_problem(tag):
     (tag / "dataset" / TAG_RUNS[2] / "gelsight.mp4").write_bytes(b"not a video")
     _, problems = verify("touch_and_go", _cfg(tag).data)
     kinds = {p.kind for p in problems}
-    assert kinds >= {"missing_frame", "unreadable_image", "bad_label", "bad_split_line", "missing_folder", "unreadable_video"}
+    assert kinds >= {
+        "missing_frame",
+        "unreadable_image",
+        "bad_label",
+        "bad_split_line",
+        "missing_folder",
+        "unreadable_video",
+    }
     text = "\n".join(map(str, problems))
-    for needle in ("0000000005.jpg", "0000000003.png", "train.txt:", "20991231_000000", "gelsight.mp4"):
+    for needle in (
+        "0000000005.jpg",
+        "0000000003.png",
+        "train.txt:",
+        "20991231_000000",
+        "gelsight.mp4",
+    ):
         assert needle in text
 
 
@@ -116,10 +145,15 @@ def test_training_on_a_tree_with_problems_fails_unless_skipping(tag, tmp_path):
         prepare("touch_and_go", cfg.data, tmp_path / "c", progress=False)
     cfg.data.skip_missing = True
     cfg.data.cache = str(prepare("touch_and_go", cfg.data, tmp_path / "c", progress=False))
-    assert len(create_dataset(cfg)["train"]) == 23 - 3  # the windows that needed frame 5 were skipped
+    assert (
+        len(create_dataset(cfg)["train"]) == 23 - 3
+    )  # the windows that needed frame 5 were skipped
 
 
 def test_video_shorter_than_the_list_is_reported(tag):
     write_video(tag / "dataset" / TAG_RUNS[2] / "video.mp4", [1, 2, 3])
     _, problems = verify("touch_and_go", _cfg(tag).data)
-    assert any(p.kind == "missing_frame" and "video.mp4" in p.path and "has 3" in p.detail for p in problems)
+    assert any(
+        p.kind == "missing_frame" and "video.mp4" in p.path and "has 3" in p.detail
+        for p in problems
+    )

@@ -17,7 +17,13 @@ from convitac.models import create_contrastive_encoder, create_model
 
 def _spec(enc):
     kwargs = dict(num_classes=3, img_size=32, vision_frames=2, touch_frames=2, conditioning="both")
-    return {"name": "test_convitac", "kwargs": kwargs, "contrastive": enc.config, "task": "material", "num_classes": 3}
+    return {
+        "name": "test_convitac",
+        "kwargs": kwargs,
+        "contrastive": enc.config,
+        "task": "material",
+        "num_classes": 3,
+    }
 
 
 def test_export_round_trip_gives_identical_logits(tmp_path):
@@ -39,8 +45,24 @@ def test_training_checkpoint_loads_with_weights_only(tmp_path):
     opt.step()
     from convitac.engine.checkpoint import rng_state
 
-    spec = {"name": "test_convitac", "kwargs": {"num_classes": 3, "conditioning": "none"}, "contrastive": None, "task": "material", "num_classes": 3}
-    path = atomic_save({"model": model.state_dict(), "optimizer": opt.state_dict(), "epoch": 1, "step_in_epoch": 4, "rng": rng_state(), "spec": spec}, tmp_path / "c.ckpt")
+    spec = {
+        "name": "test_convitac",
+        "kwargs": {"num_classes": 3, "conditioning": "none"},
+        "contrastive": None,
+        "task": "material",
+        "num_classes": 3,
+    }
+    path = atomic_save(
+        {
+            "model": model.state_dict(),
+            "optimizer": opt.state_dict(),
+            "epoch": 1,
+            "step_in_epoch": 4,
+            "rng": rng_state(),
+            "spec": spec,
+        },
+        tmp_path / "c.ckpt",
+    )
     assert not list(tmp_path.glob(".*tmp*"))  # the temporary file was renamed away
     ckpt = load_checkpoint(path)
     assert ckpt["epoch"] == 1 and ckpt["step_in_epoch"] == 4

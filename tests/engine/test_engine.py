@@ -5,15 +5,23 @@ import pytest
 import torch
 
 from convitac.config import build_config
-from convitac.data import create_dataset
 from convitac.engine.pretrain import pretrain
 from convitac.engine.train import train
 
 TINY = {
-    "synthetic.num_samples": 160, "synthetic.num_objects": 16, "data.image_size": 32,
-    "data.vision_frames": 2, "data.touch_frames": 2, "model.name": "test_convitac",
-    "contrastive.encoder": "test_vit", "contrastive.epochs": 1, "contrastive.batch_size": 32,
-    "train.epochs": 2, "train.batch_size": 32, "run.progress": "false", "run.precision": "32-true",
+    "synthetic.num_samples": 160,
+    "synthetic.num_objects": 16,
+    "data.image_size": 32,
+    "data.vision_frames": 2,
+    "data.touch_frames": 2,
+    "model.name": "test_convitac",
+    "contrastive.encoder": "test_vit",
+    "contrastive.epochs": 1,
+    "contrastive.batch_size": 32,
+    "train.epochs": 2,
+    "train.batch_size": 32,
+    "run.progress": "false",
+    "run.precision": "32-true",
 }
 
 
@@ -28,11 +36,24 @@ def test_pretrain_then_train_with_cec_writes_a_complete_run(tmp_path):
     cfg = _cfg(tmp_path, **{"run.name": "tr", "data.val_fraction": 0.15})
     res = train(cfg, stage1["encoder"])
     run = res["run_dir"]
-    for f in ("config.yaml", "run.json", "metrics.jsonl", "metrics.csv", "last.ckpt", "best.ckpt", "eval.json", "export/model.safetensors", "export/config.json"):
+    for f in (
+        "config.yaml",
+        "run.json",
+        "metrics.jsonl",
+        "metrics.csv",
+        "last.ckpt",
+        "best.ckpt",
+        "eval.json",
+        "export/model.safetensors",
+        "export/config.json",
+    ):
         assert (run / f).is_file(), f
     meta = json.loads((run / "run.json").read_text())
     assert meta["version"] and meta["git_sha"]
-    assert 0.0 <= res["test"]["accuracy"] <= 1.0 and len(res["test"]["confusion"]) == res["spec"]["num_classes"]
+    assert (
+        0.0 <= res["test"]["accuracy"] <= 1.0
+        and len(res["test"]["confusion"]) == res["spec"]["num_classes"]
+    )
     rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
     assert any("val_accuracy" in r for r in rows)
 
@@ -52,7 +73,12 @@ def test_missing_task_labels_fail_clearly(tmp_path, tiny_data):
 
 
 def test_resume_mid_epoch_continues_exactly(tmp_path):
-    over = {"model.conditioning": "none", "train.epochs": 2, "run.ckpt_every": 3, "synthetic.num_samples": 200}
+    over = {
+        "model.conditioning": "none",
+        "train.epochs": 2,
+        "run.ckpt_every": 3,
+        "synthetic.num_samples": 200,
+    }
     full = train(_cfg(tmp_path, **{**over, "run.name": "full"}))
     ref = torch.load(full["run_dir"] / "last.ckpt", weights_only=True)
     # interrupted run: copy the mid-epoch checkpoint (step 3 of epoch 0) and resume from it
@@ -87,10 +113,19 @@ def test_resume_mid_epoch_continues_exactly(tmp_path):
 
 def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
     # roughness is in the touch micro-geometry: an easy, seeded task for a tiny network
-    cfg = _cfg(tmp_path, **{
-        "model.conditioning": "none", "data.task": "roughness",
-        "synthetic.distractors": 0, "synthetic.num_objects": 64, "synthetic.num_samples": 768,
-        "data.image_size": 48, "train.epochs": 6, "train.lr": 0.003, "data.test_fraction": 0.25,
-    })
+    cfg = _cfg(
+        tmp_path,
+        **{
+            "model.conditioning": "none",
+            "data.task": "roughness",
+            "synthetic.distractors": 0,
+            "synthetic.num_objects": 64,
+            "synthetic.num_samples": 768,
+            "data.image_size": 48,
+            "train.epochs": 6,
+            "train.lr": 0.003,
+            "data.test_fraction": 0.25,
+        },
+    )
     res = train(cfg)
     assert res["test"]["accuracy"] > res["test"]["chance"] + 0.25, res["test"]

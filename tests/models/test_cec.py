@@ -47,8 +47,8 @@ def test_query_changes_the_attention_output_in_patch_mode():
     _, w1 = cec(fused, tok1, ids, return_attention=True)
     _, w2 = cec(fused, tok2, ids, return_attention=True)
     assert not torch.allclose(w1, w2)  # where the model looks depends on the query
-    a1 = cec.attn(cec.norm_q(cec.query_proj[0](tok1)), cec.norm_kv(fused))
-    a2 = cec.attn(cec.norm_q(cec.query_proj[0](tok2)), cec.norm_kv(fused))
+    a1 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok1)), cec.norm_kv(fused))
+    a2 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok2)), cec.norm_kv(fused))
     assert (a1 - a2).abs().max() > 1e-3  # the attention output itself, not only the residual
 
 
@@ -61,8 +61,8 @@ def test_pooled_mode_is_the_degenerate_length_one_attention():
     _, w = cec(fused, tok1, ids, return_attention=True)
     assert torch.allclose(w, torch.ones_like(w))  # softmax over one key is always 1
     kv = cec.norm_kv(fused.mean(1, keepdim=True))
-    a1 = cec.attn(cec.norm_q(cec.query_proj[0](tok1)), kv)
-    a2 = cec.attn(cec.norm_q(cec.query_proj[0](tok2)), kv)
+    a1 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok1)), kv)
+    a2 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok2)), kv)
     assert torch.allclose(a1, a2, atol=1e-6)  # the query cannot change the attention output
 
 

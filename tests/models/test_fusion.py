@@ -1,7 +1,13 @@
 import pytest
 import torch
 
-from convitac.models.fusion import FUSIONS, AddFusion, ConcatFusion, SoftmaxWeightedSum, create_fusion
+from convitac.models.fusion import (
+    FUSIONS,
+    AddFusion,
+    ConcatFusion,
+    SoftmaxWeightedSum,
+    create_fusion,
+)
 
 
 def test_add_equals_the_sum():
@@ -14,7 +20,9 @@ def test_concat_doubles_tokens_and_keeps_each_modality():
     f = ConcatFusion(8)
     out = f(v, t)
     assert out.shape == (2, 8, 8)
-    assert torch.allclose(out[:, :4] - f.modality[0], v) and torch.allclose(out[:, 4:] - f.modality[1], t)
+    assert torch.allclose(out[:, :4] - f.modality[0], v) and torch.allclose(
+        out[:, 4:] - f.modality[1], t
+    )
 
 
 def test_sws_weights_sum_to_one_and_mix():

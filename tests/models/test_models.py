@@ -29,14 +29,23 @@ def test_every_preset_builds_and_runs(name):
 @pytest.mark.parametrize("frames", [(1, 1), (3, 2)])
 def test_shapes_for_every_ablation_axis(fusion, conditioning, frames):
     nv, nt = frames
-    model = create_model("test_convitac", num_classes=4, fusion=fusion, conditioning=conditioning, vision_frames=nv, touch_frames=nt)
+    model = create_model(
+        "test_convitac",
+        num_classes=4,
+        fusion=fusion,
+        conditioning=conditioning,
+        vision_frames=nv,
+        touch_frames=nt,
+    )
     v, t = _inputs(2, nv, nt)
     assert model(v, t).shape == (2, 4)
 
 
 @pytest.mark.parametrize("cec_tokens", ["patch", "pooled"])
 def test_cached_tokens_give_the_same_output(cec_tokens):
-    model = create_model("test_convitac", num_classes=4, cec_tokens=cec_tokens, vision_frames=2, touch_frames=2).eval()
+    model = create_model(
+        "test_convitac", num_classes=4, cec_tokens=cec_tokens, vision_frames=2, touch_frames=2
+    ).eval()
     v, t = _inputs()
     tokens = model.contrastive_tokens(v, t)
     expected_len = (2 + 2) * (16 if cec_tokens == "patch" else 1)
@@ -45,10 +54,17 @@ def test_cached_tokens_give_the_same_output(cec_tokens):
         assert torch.allclose(model(v, t), model(v, t, tokens), atol=1e-6)
 
 
-@pytest.mark.parametrize("conditioning", ["none", "both"])
+@pytest.mark.parametrize("conditioning", ["none", "vision", "touch", "both"])
 def test_gradients_reach_every_trainable_parameter_and_not_the_frozen_encoder(conditioning):
     torch.manual_seed(0)
-    model = create_model("test_convitac", num_classes=4, fusion="sws", conditioning=conditioning, vision_frames=2, touch_frames=2)
+    model = create_model(
+        "test_convitac",
+        num_classes=4,
+        fusion="sws",
+        conditioning=conditioning,
+        vision_frames=2,
+        touch_frames=2,
+    )
     model.train()
     v, t = _inputs(3)
     loss = torch.nn.functional.cross_entropy(model(v, t), torch.tensor([0, 1, 2]))
@@ -58,14 +74,16 @@ def test_gradients_reach_every_trainable_parameter_and_not_the_frozen_encoder(co
     assert not missing, missing
     for prefix in ("vision_encoder.", "touch_encoder."):
         assert any(n.startswith(prefix) for n in trainable)
-    if conditioning == "both":
+    if conditioning != "none":
         frozen = list(model.cec.encoder.parameters())
         assert frozen and all(not p.requires_grad and p.grad is None for p in frozen)
         assert not model.cec.encoder.training
 
 
 def test_token_grid_pools_a_larger_patch_grid():
-    model = create_model("test_convitac", num_classes=2, img_size=64, token_grid=2, vision_frames=2, touch_frames=2)
+    model = create_model(
+        "test_convitac", num_classes=2, img_size=64, token_grid=2, vision_frames=2, touch_frames=2
+    )
     v, t = _inputs(1, 2, 2, 64)
     assert model.vision_encoder(v).shape == (1, 4, 32)  # 8x8 patches pooled to 2x2 tokens
     with pytest.raises(ValueError, match="token_grid 8 exceeds"):
@@ -95,7 +113,9 @@ def test_contrastive_weights_from_a_local_file(tmp_path):
     for k, v in src.backbone.state_dict().items():
         assert torch.equal(loaded.backbone.state_dict()[k], v)
     with pytest.raises(FileNotFoundError, match="no such file"):
-        convitac.create_contrastive_encoder("test_vit", img_size=32, weights=str(tmp_path / "absent.pth"))
+        convitac.create_contrastive_encoder(
+            "test_vit", img_size=32, weights=str(tmp_path / "absent.pth")
+        )
     bad = tmp_path / "bad.safetensors"
     save_file({"nothing": torch.zeros(1)}, str(bad))
     with pytest.raises(ValueError, match="do not fit timm model"):

@@ -39,7 +39,7 @@ def _resize(arr: np.ndarray, size: int, where: str) -> np.ndarray:
         raise DataError(f"{where}: expected an (H, W, 3) image array, got shape {arr.shape}")
     im = Image.fromarray(np.ascontiguousarray(arr.astype(np.uint8)))
     if im.size != (size, size):
-        im = im.resize((size, size), Image.BILINEAR)
+        im = im.resize((size, size), Image.Resampling.BILINEAR)
     return np.asarray(im).transpose(2, 0, 1)
 
 
@@ -76,7 +76,9 @@ def decode_video(path: Path, indices: Sequence[int], size: int) -> dict[int, np.
     return out
 
 
-def decode_h5(path: Path, keys: Sequence[tuple[str, str]], size: int) -> dict[tuple[str, str], np.ndarray]:
+def decode_h5(
+    path: Path, keys: Sequence[tuple[str, str]], size: int
+) -> dict[tuple[str, str], np.ndarray]:
     import h5py
 
     out = {}
@@ -147,19 +149,30 @@ def prepare_cache(
         old = json.loads((out / "cache.json").read_text())
         if old != header:
             diff = {k: (old.get(k), header[k]) for k in header if old.get(k) != header[k]}
-            raise DataError(f"cache {out} was built from other data or parameters {diff} (was, now); use another --out or delete it")
+            raise DataError(
+                f"cache {out} was built from other data or parameters {diff} (was, now); use another --out or delete it"
+            )
         if (out / "done.json").is_file():
             done = set(json.loads((out / "done.json").read_text()))
     out.mkdir(parents=True, exist_ok=True)
     shape_v = (len(entries), nv, 3, image_size, image_size)
     shape_t = (len(entries), nt, 3, image_size, image_size)
     mode = "r+" if (out / "vision.npy").is_file() and done else "w+"
-    vision = np.lib.format.open_memmap(out / "vision.npy", mode=mode, dtype=np.uint8, shape=shape_v if mode == "w+" else None)
-    touch = np.lib.format.open_memmap(out / "touch.npy", mode=mode, dtype=np.uint8, shape=shape_t if mode == "w+" else None)
+    vision = np.lib.format.open_memmap(
+        out / "vision.npy", mode=mode, dtype=np.uint8, shape=shape_v if mode == "w+" else None
+    )
+    touch = np.lib.format.open_memmap(
+        out / "touch.npy", mode=mode, dtype=np.uint8, shape=shape_t if mode == "w+" else None
+    )
     if mode == "w+":
         _write_json(out / "cache.json", header)
-        index = {"labels": {k: v.tolist() for k, v in labels_array(entries).items()},
-                 "meta": {k: [e.meta.get(k, "") for e in entries] for k in ("dataset", "object_id", "sequence_id", "frame", "split")}}
+        index = {
+            "labels": {k: v.tolist() for k, v in labels_array(entries).items()},
+            "meta": {
+                k: [e.meta.get(k, "") for e in entries]
+                for k in ("dataset", "object_id", "sequence_id", "frame", "split")
+            },
+        }
         _write_json(out / "index.json", index)
     units = group_units(entries)
     todo = [u for u in units if u not in done]
@@ -176,28 +189,40 @@ def prepare_cache(
         done.add(unit)
         _write_json(out / "done.json", sorted(done))
     if progress:
-        print(f"prepared {len(entries)} samples ({len(todo)} units decoded, {len(units) - len(todo)} already done) in {out}")
+        print(
+            f"prepared {len(entries)} samples ({len(todo)} units decoded, {len(units) - len(todo)} already done) in {out}"
+        )
     return out
 
 
-def load_cache(path: str | Path, dataset: str | None = None, expect: dict[str, Any] | None = None) -> tuple[ArrayDataset, list[str]]:
+def load_cache(
+    path: str | Path, dataset: str | None = None, expect: dict[str, Any] | None = None
+) -> tuple[ArrayDataset, list[str]]:
     """Open a finished cache by memory map; returns the dataset and each sample's published split."""
     path = Path(path)
     head_file = path / "cache.json"
     if not head_file.is_file():
-        raise DataError(f"no prepared cache at {path} (expected {head_file}; run `convitac data prepare`)")
+        raise DataError(
+            f"no prepared cache at {path} (expected {head_file}; run `convitac data prepare`)"
+        )
     head = json.loads(head_file.read_text())
     if dataset is not None and head["dataset"] != dataset:
         raise DataError(f"cache {path} holds {head['dataset']!r}, not {dataset!r}")
     for key, value in (expect or {}).items():
         if head["params"].get(key) != value:
-            raise DataError(f"cache {path} was prepared with {key}={head['params'].get(key)!r}, but {value!r} is asked")
+            raise DataError(
+                f"cache {path} was prepared with {key}={head['params'].get(key)!r}, but {value!r} is asked"
+            )
     done = json.loads((path / "done.json").read_text()) if (path / "done.json").is_file() else []
     index = json.loads((path / "index.json").read_text())
     if len(done) != head["units"]:
-        raise DataError(f"cache {path} is incomplete ({len(done)} of {head['units']} units); rerun `convitac data prepare` to finish it")
+        raise DataError(
+            f"cache {path} is incomplete ({len(done)} of {head['units']} units); rerun `convitac data prepare` to finish it"
+        )
     vision = np.load(path / "vision.npy", mmap_mode="r")
     touch = np.load(path / "touch.npy", mmap_mode="r")
     labels = {k: np.asarray(v, dtype=np.int64) for k, v in index["labels"].items()}
     meta = {k: v for k, v in index["meta"].items() if k != "split"}
-    return ArrayDataset(vision=vision, touch=touch, labels=labels, meta=meta), list(index["meta"]["split"])
+    return ArrayDataset(vision=vision, touch=touch, labels=labels, meta=meta), list(
+        index["meta"]["split"]
+    )

@@ -42,7 +42,9 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
     import h5py
 
     if not data.root:
-        raise DataError("feeling_of_success needs data.root: the directory of calandra_corl2017_*.h5 files")
+        raise DataError(
+            "feeling_of_success needs data.root: the directory of calandra_corl2017_*.h5 files"
+        )
     root = Path(data.root)
     problems: list[Problem] = []
     files = sorted(root.glob("*.h5"), key=lambda p: _num(p.stem)) if root.is_dir() else []
@@ -64,22 +66,42 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
                 where = f"{path}:data/{name}"
                 absent = [k for k in (VISION_KEY, *TOUCH_KEYS) if k not in g]
                 if absent or "is_gripping" not in g.attrs:
-                    problems.append(Problem("missing_key", where, f"lacks {absent or ['is_gripping']}"))
+                    problems.append(
+                        Problem("missing_key", where, f"lacks {absent or ['is_gripping']}")
+                    )
                     continue
-                bad = [k for k in (VISION_KEY, *TOUCH_KEYS) if g[k].ndim != 3 or 3 not in (g[k].shape[0], g[k].shape[-1])]
+                bad = [
+                    k
+                    for k in (VISION_KEY, *TOUCH_KEYS)
+                    if g[k].ndim != 3 or 3 not in (g[k].shape[0], g[k].shape[-1])
+                ]
                 if bad:
-                    problems.append(Problem("bad_image", where, f"{bad[0]} has shape {g[bad[0]].shape}, expected (H, W, 3)"))
+                    problems.append(
+                        Problem(
+                            "bad_image",
+                            where,
+                            f"{bad[0]} has shape {g[bad[0]].shape}, expected (H, W, 3)",
+                        )
+                    )
                     continue
                 label = int(bool(g.attrs["is_gripping"]))
                 obj = _text(g.attrs.get("object_name", path.stem))
                 grp = f"data/{name}"
-                entries.append(Entry(
-                    unit=path.name,
-                    vision=[Frame("h5", path, group=grp, key=VISION_KEY)],
-                    touch=[Frame("h5", path, group=grp, key=k) for k in TOUCH_KEYS],
-                    labels={"grasp": label},
-                    meta={"dataset": "feeling_of_success", "object_id": obj, "sequence_id": f"{path.stem}/{name}", "frame": 0, "split": ""},
-                ))
+                entries.append(
+                    Entry(
+                        unit=path.name,
+                        vision=[Frame("h5", path, group=grp, key=VISION_KEY)],
+                        touch=[Frame("h5", path, group=grp, key=k) for k in TOUCH_KEYS],
+                        labels={"grasp": label},
+                        meta={
+                            "dataset": "feeling_of_success",
+                            "object_id": obj,
+                            "sequence_id": f"{path.stem}/{name}",
+                            "frame": 0,
+                            "split": "",
+                        },
+                    )
+                )
     return entries, problems
 
 
@@ -93,7 +115,10 @@ def read_object_lists(path: Path) -> dict[str, list[str]]:
 
 PROTOCOLS = {
     "default": ("random", "object-wise random split (data.test_fraction, data.split_seed)"),
-    "objects": ("objects", "explicit object lists from data.split_file (JSON {train: [...], test: [...]})"),
+    "objects": (
+        "objects",
+        "explicit object lists from data.split_file (JSON {train: [...], test: [...]})",
+    ),
 }
 
 

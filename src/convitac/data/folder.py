@@ -36,10 +36,10 @@ def read_image(path: Path, size: int | None = None, where: str = "") -> np.ndarr
     """Decode one image as (3, H, W) uint8, resized to ``size`` x ``size`` when given."""
     try:
         with Image.open(path) as im:
-            im = im.convert("RGB")
-            if size is not None and im.size != (size, size):
-                im = im.resize((size, size), Image.BILINEAR)
-            arr = np.asarray(im, dtype=np.uint8)
+            rgb = im.convert("RGB")
+            if size is not None and rgb.size != (size, size):
+                rgb = rgb.resize((size, size), Image.Resampling.BILINEAR)
+            arr = np.asarray(rgb, dtype=np.uint8)
     except FileNotFoundError:
         raise DataError(f"{where}missing image file {path}") from None
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
@@ -65,7 +65,9 @@ def write_folder(ds: ArrayDataset, out: str | Path, splits: dict[str, np.ndarray
             names = []
             for f, frame in enumerate(frames):
                 rel = f"{mod}/{i:06d}_{f}.png"
-                Image.fromarray(np.ascontiguousarray(frame.transpose(1, 2, 0))).save(out / rel, compress_level=1)
+                Image.fromarray(np.ascontiguousarray(frame.transpose(1, 2, 0))).save(
+                    out / rel, compress_level=1
+                )
                 names.append(rel)
             paths[mod] = ";".join(names)
         rows.append(
@@ -80,7 +82,9 @@ def write_folder(ds: ArrayDataset, out: str | Path, splits: dict[str, np.ndarray
     manifest = out / MANIFEST
     tmp = manifest.with_suffix(".tmp")
     with tmp.open("w", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=[*REQUIRED[:2], "sequence_id", *REQUIRED[2:], *TASKS])
+        writer = csv.DictWriter(
+            fh, fieldnames=[*REQUIRED[:2], "sequence_id", *REQUIRED[2:], *TASKS]
+        )
         writer.writeheader()
         writer.writerows(rows)
     tmp.replace(manifest)
@@ -93,7 +97,9 @@ def _parse_label(value: str | None, where: str, column: str) -> int:
     try:
         label = int(value)
     except ValueError:
-        raise DataError(f"{where}column {column!r}: expected an integer label or empty, got {value!r}") from None
+        raise DataError(
+            f"{where}column {column!r}: expected an integer label or empty, got {value!r}"
+        ) from None
     if label < UNKNOWN:
         raise DataError(f"{where}column {column!r}: labels are >= 0 or -1 (unknown), got {label}")
     return label
@@ -134,14 +140,19 @@ class FolderDataset:
             for line, raw in enumerate(reader, start=2):
                 where = f"{self.manifest} row {line}: "
                 if None in raw:
-                    raise DataError(f"{where}more cells than the {len(reader.fieldnames or [])} columns")
+                    raise DataError(
+                        f"{where}more cells than the {len(reader.fieldnames or [])} columns"
+                    )
                 if split is not None and raw["split"] != split:
                     continue
                 row = self._parse_row(raw, where)
                 absent = [p for p in row["vision"] + row["touch"] if not p.is_file()]
                 if absent:
                     if not skip_missing:
-                        raise DataError(f"{where}missing image file {absent[0]}" + (f" (+{len(absent) - 1} more)" if len(absent) > 1 else ""))
+                        raise DataError(
+                            f"{where}missing image file {absent[0]}"
+                            + (f" (+{len(absent) - 1} more)" if len(absent) > 1 else "")
+                        )
                     self.skipped.append(f"{where}missing {absent[0]}")
                     continue
                 self.rows.append(row)
@@ -170,7 +181,9 @@ class FolderDataset:
     def _frame_count(self, mod: str) -> int:
         counts = {len(r[mod]) for r in self.rows}
         if len(counts) > 1:
-            raise DataError(f"{self.manifest}: rows list different numbers of {mod} frames: {sorted(counts)}")
+            raise DataError(
+                f"{self.manifest}: rows list different numbers of {mod} frames: {sorted(counts)}"
+            )
         return counts.pop() if counts else 0
 
     def __len__(self) -> int:
@@ -183,9 +196,16 @@ class FolderDataset:
             frames = [read_image(p, self.image_size, row["where"]) for p in row[mod]]
             shapes = {f.shape for f in frames}
             if len(shapes) > 1:
-                raise DataError(f"{row['where']}{mod} frames differ in size {sorted(shapes)}; set data.image_size")
+                raise DataError(
+                    f"{row['where']}{mod} frames differ in size {sorted(shapes)}; set data.image_size"
+                )
             out[mod] = torch.from_numpy(np.stack(frames))
-        meta = {"dataset": "folder", "object_id": row["group"], "sequence_id": row["sequence_id"], "frame": 0}
+        meta = {
+            "dataset": "folder",
+            "object_id": row["group"],
+            "sequence_id": row["sequence_id"],
+            "frame": 0,
+        }
         return make_sample(out["vision"], out["touch"], row["labels"], meta)
 
     @property
@@ -194,9 +214,12 @@ class FolderDataset:
 
     def splits(self) -> dict[str, np.ndarray]:
         names = sorted({r["split"] for r in self.rows})
-        return {n: np.array([i for i, r in enumerate(self.rows) if r["split"] == n], dtype=np.int64) for n in names}
+        return {
+            n: np.array([i for i, r in enumerate(self.rows) if r["split"] == n], dtype=np.int64)
+            for n in names
+        }
 
-    def to_arrays(self, indices: Sequence[int] | None = None) -> ArrayDataset:
+    def to_arrays(self, indices: Sequence[int] | np.ndarray | None = None) -> ArrayDataset:
         """Decode rows into an in-memory :class:`ArrayDataset` (for small sets and tests)."""
         idx = range(len(self)) if indices is None else indices
         samples = [self[i] for i in idx]

@@ -54,7 +54,9 @@ class Entry:
     vision: list[Frame]
     touch: list[Frame]
     labels: dict[str, int]
-    meta: dict[str, Any] = field(default_factory=dict)  # dataset, object_id, sequence_id, frame, split
+    meta: dict[str, Any] = field(
+        default_factory=dict
+    )  # dataset, object_id, sequence_id, frame, split
 
 
 @dataclass(frozen=True)
@@ -69,26 +71,45 @@ class Problem:
         return f"{self.kind}: {self.path}" + (f" ({self.detail})" if self.detail else "")
 
 
-def format_problems(problems: Sequence[Problem], dataset: str, root: str | Path, limit: int | None = None) -> str:
+def format_problems(
+    problems: Sequence[Problem], dataset: str, root: str | Path, limit: int | None = None
+) -> str:
     """Counts per kind, then every problem with its path (``limit`` caps the listing)."""
     counts = Counter(p.kind for p in problems)
-    lines = [f"{dataset} at {root}: {len(problems)} problem(s): " + ", ".join(f"{k} {n}" for k, n in sorted(counts.items()))]
+    lines = [
+        f"{dataset} at {root}: {len(problems)} problem(s): "
+        + ", ".join(f"{k} {n}" for k, n in sorted(counts.items()))
+    ]
     shown = problems if limit is None else problems[:limit]
     lines += [f"  {p}" for p in shown]
     if limit is not None and len(problems) > limit:
-        lines.append(f"  ... and {len(problems) - limit} more (convitac data verify lists them all)")
+        lines.append(
+            f"  ... and {len(problems) - limit} more (convitac data verify lists them all)"
+        )
     return "\n".join(lines)
 
 
-def drop_problematic(entries: list[Entry], problems: Sequence[Problem], dataset: str, root: str | Path, skip: bool) -> list[Entry]:
+def drop_problematic(
+    entries: list[Entry], problems: Sequence[Problem], dataset: str, root: str | Path, skip: bool
+) -> list[Entry]:
     """Fail with the verify message, or (``skip``) drop every entry that touches a problem path."""
     if not problems:
         return entries
     if not skip:
-        raise DataError(format_problems(problems, dataset, root, limit=20) + "\nrerun with --data.skip_missing true to skip and count them")
+        raise DataError(
+            format_problems(problems, dataset, root, limit=20)
+            + "\nrerun with --data.skip_missing true to skip and count them"
+        )
     bad = {p.path for p in problems}
-    kept = [e for e in entries if not any(str(f.path) in bad or f.describe() in bad for f in e.vision + e.touch) and e.meta.get("sequence_id") not in bad]
-    print(f"{dataset}: skipped {len(entries) - len(kept)} of {len(entries)} samples over {len(problems)} problem(s) (data.skip_missing)")
+    kept = [
+        e
+        for e in entries
+        if not any(str(f.path) in bad or f.describe() in bad for f in e.vision + e.touch)
+        and e.meta.get("sequence_id") not in bad
+    ]
+    print(
+        f"{dataset}: skipped {len(entries) - len(kept)} of {len(entries)} samples over {len(problems)} problem(s) (data.skip_missing)"
+    )
     return kept
 
 
@@ -129,7 +150,9 @@ class IndexedDataset:
         where = f"{self.dataset} sample {e.meta.get('sequence_id', i)}: "
         v = np.stack([read_image(f.path, self.image_size, where) for f in e.vision])
         t = np.stack([read_image(f.path, self.image_size, where) for f in e.touch])
-        meta = {k: e.meta[k] for k in ("dataset", "object_id", "sequence_id", "frame") if k in e.meta}
+        meta: dict[str, Any] = {
+            k: e.meta[k] for k in ("dataset", "object_id", "sequence_id", "frame") if k in e.meta
+        }
         return make_sample(torch.from_numpy(v), torch.from_numpy(t), e.labels, meta)
 
     @property

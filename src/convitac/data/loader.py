@@ -73,17 +73,19 @@ class BatchLoader:
         """This rank's batches of the current epoch, as index arrays."""
         n = len(self.dataset)
         if self.shuffle:
-            order = torch.randperm(n, generator=torch.Generator().manual_seed(self.seed + self.epoch)).numpy()
+            order = torch.randperm(
+                n, generator=torch.Generator().manual_seed(self.seed + self.epoch)
+            ).numpy()
         else:
             order = np.arange(n)
         total = len(self) * self.batch_size * self.world_size
         if total > n:  # pad by wrapping so every rank gets the same number of full-size slices
             order = np.resize(order, total)  # repeats the permutation cyclically
         batches = order[:total].reshape(len(self), self.world_size, self.batch_size)[:, self.rank]
+        out = list(batches)
         if not self.drop_last and self.world_size == 1:
-            batches = [b for b in batches]
-            batches[-1] = batches[-1][: n - (len(self) - 1) * self.batch_size]
-        return list(batches)[self.start_step :]
+            out[-1] = out[-1][: n - (len(self) - 1) * self.batch_size]
+        return out[self.start_step :]
 
     def __iter__(self) -> Iterator[dict[str, Any]]:
         plan = self.plan()

@@ -65,7 +65,9 @@ def check_videos(entries: list[Entry]) -> list[Problem]:
             out.append(Problem("unreadable_video", str(path), str(e)[:80]))
             continue
         if top >= n:
-            out.append(Problem("missing_frame", str(path), f"frame {top} listed, the video has {n}"))
+            out.append(
+                Problem("missing_frame", str(path), f"frame {top} listed, the video has {n}")
+            )
     return out
 
 
@@ -93,15 +95,20 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
         ds = IndexedDataset(entries, data.image_size, name)
         published = [e.meta.get("split", "") for e in entries]
     kind = loader.PROTOCOLS[data.protocol][0]
+    idx: dict[str, Any]
     groups = ds.object_ids
     if kind == "lists":
         names = sorted({s for s in published if s})
         if not names:
-            raise DataError(f"{name}: protocol {data.protocol!r} needs the published split files, and none assigned a split")
+            raise DataError(
+                f"{name}: protocol {data.protocol!r} needs the published split files, and none assigned a split"
+            )
         idx = {n: [i for i, s in enumerate(published) if s == n] for n in names}
     elif kind == "objects":
         if not data.split_file:
-            raise ValueError(f"{name} protocol {data.protocol!r} needs data.split_file (JSON object lists)")
+            raise ValueError(
+                f"{name} protocol {data.protocol!r} needs data.split_file (JSON object lists)"
+            )
         idx = split_by_lists(groups, feeling_of_success.read_object_lists(Path(data.split_file)))
     else:
         idx = split_by_group(groups, data.test_fraction, data.val_fraction, data.split_seed)

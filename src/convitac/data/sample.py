@@ -49,7 +49,9 @@ def make_sample(
     if unknown:
         raise ValueError(f"unknown label keys {sorted(unknown)}; tasks are {TASKS}")
     full = {task: int(labels.get(task, UNKNOWN)) for task in TASKS}
-    m = {k: meta.get(k, "") for k in META_KEYS} | {k: v for k, v in meta.items() if k not in META_KEYS}
+    m = {k: meta.get(k, "") for k in META_KEYS} | {
+        k: v for k, v in meta.items() if k not in META_KEYS
+    }
     return Sample(vision=v, touch=t, labels=full, meta=m)
 
 
@@ -86,7 +88,9 @@ class ArrayDataset:
 
     def __post_init__(self) -> None:
         if len(self.touch) != len(self.vision):
-            raise ValueError(f"vision has {len(self.vision)} samples but touch has {len(self.touch)}")
+            raise ValueError(
+                f"vision has {len(self.vision)} samples but touch has {len(self.touch)}"
+            )
         m = len(self.vision) if self.rows is None else len(self.rows)
         for task in TASKS:
             self.labels.setdefault(task, np.full(m, UNKNOWN, dtype=np.int64))

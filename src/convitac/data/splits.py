@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -42,7 +42,9 @@ def split_by_group(
     return {name: np.flatnonzero(which == name) for name in ("train", "val", "test")}
 
 
-def split_by_lists(groups: Sequence[Any], lists: dict[str, Sequence[Any]]) -> dict[str, np.ndarray]:
+def split_by_lists(
+    groups: Sequence[Any], lists: Mapping[str, Sequence[Any]]
+) -> dict[str, np.ndarray]:
     """Split by explicit group lists, e.g. a published protocol's train/test object names.
 
     Samples whose group is in no list are left out; a group listed in two splits is an error.
@@ -54,4 +56,7 @@ def split_by_lists(groups: Sequence[Any], lists: dict[str, Sequence[Any]]) -> di
                 raise ValueError(f"group {m!r} is listed in both {owner[str(m)]!r} and {split!r}")
             owner[str(m)] = split
     keys = [str(g) for g in groups]
-    return {s: np.array([i for i, k in enumerate(keys) if owner.get(k) == s], dtype=np.int64) for s in lists}
+    return {
+        s: np.array([i for i, k in enumerate(keys) if owner.get(k) == s], dtype=np.int64)
+        for s in lists
+    }

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -103,7 +104,9 @@ class SyntheticWorld:
         if num_materials < 4 or num_materials % 2 or num_materials > 2 * len(_COLOURS):
             raise ValueError(f"num_materials must be even and in [4, 16], got {num_materials}")
         if num_objects < num_materials:
-            raise ValueError(f"num_objects ({num_objects}) must be >= num_materials ({num_materials})")
+            raise ValueError(
+                f"num_objects ({num_objects}) must be >= num_materials ({num_materials})"
+            )
         if not 0 <= distractors <= 3:
             raise ValueError(f"distractors must be in [0, 3], got {distractors}")
         if image_size < 16:
@@ -144,7 +147,9 @@ class SyntheticWorld:
         self._pat_freq = torch.linspace(3.0, 7.0, n_classes)[torch.randperm(n_classes, generator=g)]
         self._pat_theta = torch.arange(n_classes) * (math.pi / n_classes)
         # Micro-geometry classes: grating frequency (cycles per sensor), orientation, amplitudes.
-        self._grat_freq = torch.linspace(4.0, 9.0, n_classes)[torch.randperm(n_classes, generator=g)]
+        self._grat_freq = torch.linspace(4.0, 9.0, n_classes)[
+            torch.randperm(n_classes, generator=g)
+        ]
         self._grat_theta = torch.arange(n_classes) * (math.pi / n_classes) + 0.3
         self._bump_amp = 0.15 + 0.55 * rough_of_feel.float()
         self._noise_amp = 0.05 + 0.35 * rough_of_feel.float()
@@ -153,7 +158,9 @@ class SyntheticWorld:
         self.object_material = torch.arange(num_objects) % k
         self.object_radius = 0.13 + 0.07 * torch.rand(num_objects, generator=og)
         self.object_curv = 1.2 + 1.6 * torch.rand(num_objects, generator=og)
-        self.object_shape = (torch.rand(num_objects, generator=og) < 0.5).float()  # 0 disc, 1 square
+        self.object_shape = (
+            torch.rand(num_objects, generator=og) < 0.5
+        ).float()  # 0 disc, 1 square
         self.object_tint = 0.9 + 0.2 * torch.rand(num_objects, 3, generator=og)
         mass = (self.object_radius / 0.2) ** 2
         friction = 0.4 + 0.5 * self.materials.roughness[self.object_material].float()
@@ -196,7 +203,10 @@ class SyntheticWorld:
         s = self.image_size
         vision = np.empty((num_samples, self.vision_frames, 3, s, s), np.uint8)
         touch = np.empty((num_samples, self.touch_frames, 3, s, s), np.uint8)
-        labels = {t: np.empty(num_samples, np.int64) for t in ("material", "hardness", "roughness", "grasp")}
+        labels = {
+            t: np.empty(num_samples, np.int64)
+            for t in ("material", "hardness", "roughness", "grasp")
+        }
         objects = np.empty(num_samples, np.int64)
         end = start + num_samples
         for c0 in range((start // CHUNK) * CHUNK, end, CHUNK):
@@ -209,7 +219,7 @@ class SyntheticWorld:
             for t in labels:
                 labels[t][dst] = chunk[t][src]
             objects[dst] = chunk["object"][src]
-        meta = {
+        meta: dict[str, list[Any]] = {
             "dataset": ["synthetic"] * num_samples,
             "object_id": [f"obj{o:03d}" for o in objects],
             "sequence_id": [f"seq{start + i:06d}" for i in range(num_samples)],
@@ -226,7 +236,9 @@ class SyntheticWorld:
         first = chunk_index * CHUNK
         obj = torch.empty(b, dtype=torch.long)
         for r in range(first // self.num_objects, (first + b - 1) // self.num_objects + 1):
-            perm = torch.randperm(self.num_objects, generator=torch.Generator().manual_seed(self.seed * 31 + r))
+            perm = torch.randperm(
+                self.num_objects, generator=torch.Generator().manual_seed(self.seed * 31 + r)
+            )
             for j in range(self.num_objects):
                 i = r * self.num_objects + j - first
                 if 0 <= i < b:
@@ -260,21 +272,25 @@ class SyntheticWorld:
         img = bg_shade * (0.85 + 0.3 * yy.unsqueeze(0)).expand(b, 3, s, s).clone()  # (B, 3, H, W)
         phase = 2 * math.pi * torch.rand(b, n_obj, generator=g)
         for j in range(n_obj):
-            a = mt.appearance[scene_mat[:, j]]
-            r = radius[:, j].view(b, 1, 1)
+            app = mt.appearance[scene_mat[:, j]]
+            rad = radius[:, j].view(b, 1, 1)
             # Disc (p=2) or rounded square (p=8): an L_p distance, computed on broadcast rows.
             p = (2.0 + 6.0 * shape[:, j]).view(b, 1, 1)
-            dx = (xx - cx[:, j].view(b, 1, 1)).abs() / r
-            dy = (yy - cy[:, j].view(b, 1, 1)).abs() / r
+            dx = (xx - cx[:, j].view(b, 1, 1)).abs() / rad
+            dy = (yy - cy[:, j].view(b, 1, 1)).abs() / rad
             rho = (dx**p + dy**p) ** (1 / p)  # (B, H, W): 1 at the object's edge
-            mask = torch.sigmoid((1 - rho) * (r * s / 1.5))
-            th = self._pat_theta[a].view(b, 1, 1)
-            f = 2 * math.pi * self._pat_freq[a].view(b, 1, 1)
-            stripes = torch.sin(xx * (f * torch.cos(th)) + (yy * (f * torch.sin(th)) + phase[:, j].view(b, 1, 1)))
+            mask = torch.sigmoid((1 - rho) * (rad * s / 1.5))
+            th = self._pat_theta[app].view(b, 1, 1)
+            f = 2 * math.pi * self._pat_freq[app].view(b, 1, 1)
+            stripes = torch.sin(
+                xx * (f * torch.cos(th)) + (yy * (f * torch.sin(th)) + phase[:, j].view(b, 1, 1))
+            )
             shade = (1.0 - 0.3 * rho.clamp(max=1.0) ** 2) * mask  # a little 3-D look, masked
             tex = (0.72 + 0.28 * stripes) * shade  # (B, H, W)
-            colour = (self._colour[a] * tint[:, j]).view(b, 3, 1, 1)
-            img = torch.addcmul(img * (1 - mask).unsqueeze(1), colour, tex.unsqueeze(1))  # (B, 3, H, W)
+            colour = (self._colour[app] * tint[:, j]).view(b, 3, 1, 1)
+            img = torch.addcmul(
+                img * (1 - mask).unsqueeze(1), colour, tex.unsqueeze(1)
+            )  # (B, 3, H, W)
 
         # Contact point: near the touched object's centre.
         px = cx[:, 0] + 0.35 * radius[:, 0] * (torch.rand(b, generator=g) - 0.5)
@@ -292,7 +308,9 @@ class SyntheticWorld:
             body = body * (1 - tip_m)
             # frame = img * (1 - body - tip) + 0.22 * body + red * tip
             keep = (1 - body - tip_m).unsqueeze(1)
-            vis[:, t] = torch.addcmul(img * keep, red, tip_m.unsqueeze(1)).add_(0.22 * body.unsqueeze(1))
+            vis[:, t] = torch.addcmul(img * keep, red, tip_m.unsqueeze(1)).add_(
+                0.22 * body.unsqueeze(1)
+            )
 
         # --- touch: GelSight-style rendering of the pressed height field --------------------
         nt = self.touch_frames
@@ -304,7 +322,9 @@ class SyntheticWorld:
         ph = 2 * math.pi * torch.rand(b, 1, 1, 1, generator=g)
         grating = torch.sin(math.pi * freq * (u * torch.cos(theta) + v * torch.sin(theta)) + ph)
         bf = 1.5 * freq  # bump lattice; stays below Nyquist down to 32 px frames
-        bumps = (torch.cos(math.pi * bf * u + ph) * torch.cos(math.pi * bf * v - ph)).clamp(min=0) ** 2
+        bumps = (torch.cos(math.pi * bf * u + ph) * torch.cos(math.pi * bf * v - ph)).clamp(
+            min=0
+        ) ** 2
         smooth = self._noise_bank(g, b, 1, smooth=True)  # (B, 1, H, W) smooth noise
         micro = (
             0.5 * grating
@@ -335,12 +355,22 @@ class SyntheticWorld:
         # Lambertian response of each light relative to the flat gel, as one small matmul.
         az = torch.tensor([0.0, 2 * math.pi / 3, 4 * math.pi / 3])
         gain = 0.55
-        mix = torch.stack([-gain * 0.8 * torch.cos(az), -gain * 0.8 * torch.sin(az), gain * 0.6 * torch.ones(3), 0.12 * torch.ones(3)], 1)  # (3, 4)
+        mix = torch.stack(
+            [
+                -gain * 0.8 * torch.cos(az),
+                -gain * 0.8 * torch.sin(az),
+                gain * 0.6 * torch.ones(3),
+                0.12 * torch.ones(3),
+            ],
+            1,
+        )  # (3, 4)
         base = torch.tensor([0.45, 0.42, 0.50])
         tac = torch.empty(b, nt, 3, s, s)
         for c in range(3):  # four fused multiply-adds per channel beat a strided einsum here
             ch = torch.add(contact, hu, alpha=float(mix[c, 0] / mix[c, 3]))
-            ch.add_(hv, alpha=float(mix[c, 1] / mix[c, 3])).add_(basis[:, :, 2], alpha=float(mix[c, 2] / mix[c, 3]))
+            ch.add_(hv, alpha=float(mix[c, 1] / mix[c, 3])).add_(
+                basis[:, :, 2], alpha=float(mix[c, 2] / mix[c, 3])
+            )
             torch.add(ch.mul_(float(mix[c, 3])), float(base[c]), out=tac[:, :, c])
         # Marker dots on a lattice, displaced with the gel's local slope.
         spacing = 2.0 / 7

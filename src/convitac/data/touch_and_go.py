@@ -27,8 +27,26 @@ from convitac.data.folder import DataError
 from convitac.data.index import Entry, Frame, Problem, check_images
 
 MATERIALS = (
-    "Concrete", "Plastic", "Glass", "Wood", "Metal", "Brick", "Tile", "Leather", "Synthetic Fabric",
-    "Natural Fabric", "Rubber", "Paper", "Tree", "Grass", "Soil", "Rock", "Gravel", "Sand", "Plants", "Others",
+    "Concrete",
+    "Plastic",
+    "Glass",
+    "Wood",
+    "Metal",
+    "Brick",
+    "Tile",
+    "Leather",
+    "Synthetic Fabric",
+    "Natural Fabric",
+    "Rubber",
+    "Paper",
+    "Tree",
+    "Grass",
+    "Soil",
+    "Rock",
+    "Gravel",
+    "Sand",
+    "Plants",
+    "Others",
 )
 SOFT = frozenset({7, 8, 9, 11, 13})  # Leather, Synthetic Fabric, Natural Fabric, Paper, Grass
 LISTS = {"material": ("train.txt", "test.txt"), "roughness": ("train_rough.txt", "test_rough.txt")}
@@ -40,7 +58,9 @@ def parse_category_reference(path: Path) -> dict[int, str]:
     """Read ``category_reference.txt`` robustly (quotes, stray punctuation, odd spacing)."""
     out = {}
     for line in path.read_text(errors="replace").splitlines():
-        m = re.search(r"(-?\d+)\W+([A-Za-z][A-Za-z ]*[A-Za-z])", line.replace("'", " ").replace('"', " "))
+        m = re.search(
+            r"(-?\d+)\W+([A-Za-z][A-Za-z ]*[A-Za-z])", line.replace("'", " ").replace('"', " ")
+        )
         if m:
             out[int(m.group(1))] = m.group(2).strip()
     return out
@@ -50,7 +70,9 @@ def _list_dir(data: DataConfig, root: Path) -> Path:
     return Path(data.split_file) if data.split_file else root
 
 
-def read_split_list(path: Path, labels_range: range, problems: list[Problem]) -> list[tuple[str, int, int]]:
+def read_split_list(
+    path: Path, labels_range: range, problems: list[Problem]
+) -> list[tuple[str, int, int]]:
     """``[(dir, frame, label)]`` from one list; bad lines become problems, -1 labels are skipped."""
     rows = []
     for n, line in enumerate(path.read_text().splitlines(), start=1):
@@ -64,7 +86,13 @@ def read_split_list(path: Path, labels_range: range, problems: list[Problem]) ->
         if label == -1:
             continue  # "Inconclusive"
         if label not in labels_range:
-            problems.append(Problem("bad_label", f"{path}:{n}", f"label {label} outside {labels_range.start}..{labels_range.stop - 1}"))
+            problems.append(
+                Problem(
+                    "bad_label",
+                    f"{path}:{n}",
+                    f"label {label} outside {labels_range.start}..{labels_range.stop - 1}",
+                )
+            )
             continue
         rows.append((m.group("dir"), int(m.group("idx")), label))
     return rows
@@ -116,7 +144,7 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
     lists = _list_dir(data, root)
     labelled: dict[tuple[str, str, int], dict[str, int]] = defaultdict(dict)
     for task, files in LISTS.items():
-        for split, name in zip(SPLITS, files):
+        for split, name in zip(SPLITS, files, strict=True):
             path = lists / name
             if not path.is_file():
                 if task == "material":
@@ -134,7 +162,9 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
         run_dir = root / "dataset" / d
         if not run_dir.is_dir():
             if d not in missing_dirs:
-                problems.append(Problem("missing_folder", str(run_dir), "listed in the split lists"))
+                problems.append(
+                    Problem("missing_folder", str(run_dir), "listed in the split lists")
+                )
                 missing_dirs.add(d)
             continue
         runs = _runs(indices)
@@ -144,20 +174,38 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
                 labels["hardness"] = 0 if labels["material"] in SOFT else 1
             frames: dict[str, list[Frame]] = {}
             ok = True
-            for mod, folder, video, n in (("vision", "video_frame", "video.mp4", data.vision_frames), ("touch", "gelsight_frame", "gelsight.mp4", data.touch_frames)):
-                srcs = [_frame_source(run_dir, folder, video, j) for j in window(idx, runs[idx], n, data.frame_stride)]
+            for mod, folder, video, n in (
+                ("vision", "video_frame", "video.mp4", data.vision_frames),
+                ("touch", "gelsight_frame", "gelsight.mp4", data.touch_frames),
+            ):
+                srcs = [
+                    _frame_source(run_dir, folder, video, j)
+                    for j in window(idx, runs[idx], n, data.frame_stride)
+                ]
                 if any(s is None for s in srcs):
-                    problems.append(Problem("missing_video", str(run_dir / video), f"and no {folder}/"))
+                    problems.append(
+                        Problem("missing_video", str(run_dir / video), f"and no {folder}/")
+                    )
                     ok = False
                     break
                 frames[mod] = [s for s in srcs if s is not None]
             if not ok:
                 continue
-            entries.append(Entry(
-                unit=f"{d}",
-                vision=frames["vision"], touch=frames["touch"], labels=labels,
-                meta={"dataset": "touch_and_go", "object_id": d, "sequence_id": f"{d}/{idx:010d}", "frame": idx, "split": split},
-            ))
+            entries.append(
+                Entry(
+                    unit=f"{d}",
+                    vision=frames["vision"],
+                    touch=frames["touch"],
+                    labels=labels,
+                    meta={
+                        "dataset": "touch_and_go",
+                        "object_id": d,
+                        "sequence_id": f"{d}/{idx:010d}",
+                        "frame": idx,
+                        "split": split,
+                    },
+                )
+            )
     problems += _frame_problems(entries, verify_images)
     return entries, _dedupe(problems)
 
@@ -180,7 +228,10 @@ def _dedupe(problems: list[Problem]) -> list[Problem]:
 
 PROTOCOLS = {
     "default": ("lists", "the published train/test lists (train.txt, test.txt, *_rough.txt)"),
-    "random": ("random", "random split by recording directory (data.test_fraction, data.split_seed)"),
+    "random": (
+        "random",
+        "random split by recording directory (data.test_fraction, data.split_seed)",
+    ),
 }
 USES_FRAME_COUNTS = True
 

@@ -42,7 +42,9 @@ def _gaussian_blur(x: torch.Tensor, sigma: torch.Tensor, radius: int) -> torch.T
     xc = x.reshape(1, m * 3, *x.shape[-2:])  # (1, M*3, H, W)
     kh = k.repeat_interleave(3, 0).view(m * 3, 1, 1, -1)  # (M*3, 1, 1, K)
     xc = F.conv2d(F.pad(xc, (radius, radius, 0, 0), mode="reflect"), kh, groups=m * 3)
-    xc = F.conv2d(F.pad(xc, (0, 0, radius, radius), mode="reflect"), kh.transpose(-1, -2), groups=m * 3)
+    xc = F.conv2d(
+        F.pad(xc, (0, 0, radius, radius), mode="reflect"), kh.transpose(-1, -2), groups=m * 3
+    )
     return xc.view_as(x)
 
 
@@ -86,7 +88,9 @@ def simclr_augment(
     bright = 1 + jitter * (2 * u(m, 1, 1, 1) - 1)
     contrast = 1 + jitter * (2 * u(m, 1, 1, 1) - 1)
     sat = 1 + jitter * (2 * u(m, 1, 1, 1) - 1)
-    gray = (x * torch.tensor([0.299, 0.587, 0.114], device=dev, dtype=dt).view(1, 3, 1, 1)).sum(1, keepdim=True)
+    gray = (x * torch.tensor([0.299, 0.587, 0.114], device=dev, dtype=dt).view(1, 3, 1, 1)).sum(
+        1, keepdim=True
+    )
     y = x * bright
     y = (y - y.mean((1, 2, 3), keepdim=True)) * contrast + y.mean((1, 2, 3), keepdim=True)
     gy = gray * bright
@@ -94,7 +98,9 @@ def simclr_augment(
     x = torch.lerp(x, y.clamp(0, 1), on)
     # Random grayscale.
     g_on = (u(m) < gray_prob).to(dt).view(m, 1, 1, 1)
-    gray = (x * torch.tensor([0.299, 0.587, 0.114], device=dev, dtype=dt).view(1, 3, 1, 1)).sum(1, keepdim=True)
+    gray = (x * torch.tensor([0.299, 0.587, 0.114], device=dev, dtype=dt).view(1, 3, 1, 1)).sum(
+        1, keepdim=True
+    )
     x = torch.lerp(x, gray.expand_as(x), g_on)
     # Gaussian blur with sigma in [0.1, 2] pixels (scaled to the image), on a random subset.
     radius = max(1, round(h / 20))
@@ -108,4 +114,6 @@ def light_augment(x: torch.Tensor, strength: float = 0.15) -> torch.Tensor:
     b = x.shape[0]
     u = lambda: torch.rand(b, 1, 1, 1, 1, device=x.device, dtype=x.dtype)  # noqa: E731
     mean = x.mean((2, 3, 4), keepdim=True)
-    return ((x - mean) * (1 + strength * (2 * u() - 1)) + mean * (1 + strength * (2 * u() - 1))).clamp(0, 1)
+    return (
+        (x - mean) * (1 + strength * (2 * u() - 1)) + mean * (1 + strength * (2 * u() - 1))
+    ).clamp(0, 1)

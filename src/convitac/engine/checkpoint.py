@@ -61,7 +61,9 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def filter_state_dict(state: dict[str, torch.Tensor], model: nn.Module, strict: bool = True) -> dict[str, torch.Tensor]:
+def filter_state_dict(
+    state: dict[str, torch.Tensor], model: nn.Module, strict: bool = True
+) -> dict[str, torch.Tensor]:
     """Strip wrapper prefixes (``module.``, ...) and check keys against ``model`` (DINO style).
 
     Raises a ``ValueError`` listing missing and unexpected keys when ``strict``; otherwise prints them.
@@ -105,8 +107,13 @@ def build_from_spec(spec: dict[str, Any]) -> nn.Module:
     return create_model(spec["name"], **kwargs)
 
 
-def load_model(path: str | Path) -> nn.Module:
+def load_model(path: str | os.PathLike[str]) -> nn.Module:
     """Load an export directory, or the model of a training checkpoint (``best.ckpt``)."""
+    return load_model_and_spec(path)[0]
+
+
+def load_model_and_spec(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[str, Any]]:
+    """Like :func:`load_model`, also returning the spec (name, kwargs, task, classes)."""
     path = Path(path)
     if path.is_dir():
         cfg_file, weights = path / "config.json", path / "model.safetensors"
@@ -119,13 +126,14 @@ def load_model(path: str | Path) -> nn.Module:
     else:
         ckpt = load_checkpoint(path)
         if "spec" not in ckpt:
-            raise ValueError(f"checkpoint {path} holds no model spec (is it a contrastive-encoder checkpoint?)")
+            raise ValueError(
+                f"checkpoint {path} holds no model spec (is it a contrastive-encoder checkpoint?)"
+            )
         spec = ckpt["spec"]
         model = build_from_spec(spec)
         state = ckpt["model"]
     model.load_state_dict(filter_state_dict(state, model))
-    model.spec = spec  # type: ignore[assignment]
-    return model.eval()
+    return model.eval(), spec
 
 
 def save_encoder(encoder: nn.Module, out: str | Path) -> Path:
@@ -139,7 +147,7 @@ def save_encoder(encoder: nn.Module, out: str | Path) -> Path:
     return out
 
 
-def load_encoder(path: str | Path) -> nn.Module:
+def load_encoder(path: str | Path) -> Any:
     """Load a Stage-1 contrastive encoder written by :func:`save_encoder` (or a run directory)."""
     from convitac.models import ContrastiveEncoder
 
@@ -149,7 +157,9 @@ def load_encoder(path: str | Path) -> nn.Module:
     layout = path.with_suffix(".json")
     for f in (path, layout):
         if not f.is_file():
-            raise FileNotFoundError(f"contrastive encoder: no such file {f} (written by `convitac pretrain`)")
+            raise FileNotFoundError(
+                f"contrastive encoder: no such file {f} (written by `convitac pretrain`)"
+            )
     cfg = json.loads(layout.read_text())
     encoder = ContrastiveEncoder(cfg.pop("arch"), cfg.pop("timm_name"), **cfg)
     try:

@@ -19,19 +19,45 @@ from convitac.engine.pretrain import pretrain
 from convitac.engine.train import train
 from convitac.viz.contact_sheet import contact_sheet
 
-COLUMNS = ["task", "classes", "chance", "acc_no_cec", "acc_cec", "f1_no_cec", "f1_cec",
-           "params_mib_no_cec", "params_mib_cec", "samples_s_no_cec", "samples_s_cec"]
+COLUMNS = [
+    "task",
+    "classes",
+    "chance",
+    "acc_no_cec",
+    "acc_cec",
+    "f1_no_cec",
+    "f1_cec",
+    "params_mib_no_cec",
+    "params_mib_cec",
+    "samples_s_no_cec",
+    "samples_s_cec",
+]
 
 QUICK = {
-    "synthetic.num_samples": 256, "synthetic.num_objects": 16, "data.image_size": 32,
-    "data.vision_frames": 2, "data.touch_frames": 2, "model.name": "test_convitac",
-    "contrastive.encoder": "test_vit", "contrastive.epochs": 1, "train.epochs": 1,
+    "synthetic.num_samples": 256,
+    "synthetic.num_objects": 16,
+    "data.image_size": 32,
+    "data.vision_frames": 2,
+    "data.touch_frames": 2,
+    "model.name": "test_convitac",
+    "contrastive.encoder": "test_vit",
+    "contrastive.epochs": 1,
+    "train.epochs": 1,
 }
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
-    head = ["task", "classes", "chance", "acc w/o CEC", "acc CEC", "F1 w/o CEC", "F1 CEC",
-            "params MiB w/o / CEC", "infer samples/s w/o / CEC"]
+    head = [
+        "task",
+        "classes",
+        "chance",
+        "acc w/o CEC",
+        "acc CEC",
+        "F1 w/o CEC",
+        "F1 CEC",
+        "params MiB w/o / CEC",
+        "infer samples/s w/o / CEC",
+    ]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append(
@@ -42,7 +68,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def run_demo(cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, ...] = TASKS) -> int:
+def run_demo(
+    cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, ...] = TASKS
+) -> int:
     t_start = time.perf_counter()
     cfg = copy.deepcopy(cfg)
     if quick:
@@ -55,9 +83,13 @@ def run_demo(cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, 
     t0 = time.perf_counter()
     splits = create_dataset(cfg)
     n = sum(len(s) for s in splits.values())
-    print(f"generated {n} samples in {time.perf_counter() - t0:.1f}s: "
-          + ", ".join(f"{k} {len(v)} ({len(set(v.object_ids))} objects)" for k, v in splits.items()))
-    sheet = contact_sheet(splits["train"], out_dir / "contact_sheet.png", material_names=world.materials.names)
+    print(
+        f"generated {n} samples in {time.perf_counter() - t0:.1f}s: "
+        + ", ".join(f"{k} {len(v)} ({len(set(v.object_ids))} objects)" for k, v in splits.items())
+    )
+    sheet = contact_sheet(
+        splits["train"], out_dir / "contact_sheet.png", material_names=world.materials.names
+    )
     print(f"contact sheet: {sheet}")
 
     cfg.run.name = "pretrain"
@@ -72,11 +104,19 @@ def run_demo(cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, 
             c.run.name = f"train-{task}-{tag}"
             res = train(c, stage1["encoder"] if cond != "none" else None, splits)
             m = res["test"]
-            row.update({f"acc_{tag}": m["accuracy"], f"f1_{tag}": m["macro_f1"],
-                        f"params_mib_{tag}": res["params_mib"], f"samples_s_{tag}": m["samples_per_s"]})
+            row.update(
+                {
+                    f"acc_{tag}": m["accuracy"],
+                    f"f1_{tag}": m["macro_f1"],
+                    f"params_mib_{tag}": res["params_mib"],
+                    f"samples_s_{tag}": m["samples_per_s"],
+                }
+            )
             row["chance"], row["classes"] = m["chance"], res["spec"]["num_classes"]
         rows.append(row)
-        print(f"{task}: accuracy without CEC {row['acc_no_cec']:.3f}, with CEC {row['acc_cec']:.3f} (chance {row['chance']:.3f})")
+        print(
+            f"{task}: accuracy without CEC {row['acc_no_cec']:.3f}, with CEC {row['acc_cec']:.3f} (chance {row['chance']:.3f})"
+        )
     table = format_table(rows)
     wall = time.perf_counter() - t_start
     print()

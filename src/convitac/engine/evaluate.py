@@ -7,7 +7,11 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchmetrics.classification import MulticlassAccuracy, MulticlassConfusionMatrix, MulticlassF1Score
+from torchmetrics.classification import (
+    MulticlassAccuracy,
+    MulticlassConfusionMatrix,
+    MulticlassF1Score,
+)
 
 from convitac.data.loader import BatchLoader
 from convitac.data.transforms import prepare
@@ -48,7 +52,9 @@ def evaluate(
         t = prepare(batch["touch"].to(device))
         tok = tokens[batch["index"]].to(device) if tokens is not None else None
         t0 = time.perf_counter()
-        with torch.autocast(device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None):
+        with torch.autocast(
+            device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
+        ):
             logits = model(v, t, tok) if tok is not None else model(v, t)
         pred = logits.float().argmax(1).cpu()
         model_time += time.perf_counter() - t0
@@ -76,6 +82,6 @@ def format_confusion(confusion: list[list[int]], names: list[str] | None = None)
     width = max(5, *(len(x) for x in names))
     head = " " * width + " | " + " ".join(f"{x:>{width}}" for x in names)
     rows = [head, "-" * len(head)]
-    for name, row in zip(names, confusion):
+    for name, row in zip(names, confusion, strict=True):
         rows.append(f"{name:>{width}} | " + " ".join(f"{int(c):>{width}}" for c in row))
     return "\n".join(rows)

@@ -51,7 +51,13 @@ def resolve_precision(run: RunConfig, accelerator: str) -> str:
 def autocast_dtype(fabric: Fabric) -> torch.dtype | None:
     """The autocast dtype Fabric's precision plugin uses, for code that runs outside the wrapper."""
     precision = str(getattr(fabric._precision, "precision", ""))
-    return torch.bfloat16 if precision.startswith("bf16") else torch.float16 if precision.startswith("16") else None
+    return (
+        torch.bfloat16
+        if precision.startswith("bf16")
+        else torch.float16
+        if precision.startswith("16")
+        else None
+    )
 
 
 def _devices(text: str) -> int | str | list[int]:
@@ -83,7 +89,11 @@ def setup_fabric(run: RunConfig) -> Fabric:
 def git_sha() -> str:
     try:
         out = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent, capture_output=True, text=True, timeout=5
+            ["git", "rev-parse", "HEAD"],
+            cwd=Path(__file__).parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
         )
     except (OSError, subprocess.TimeoutExpired):
         return "unknown"
@@ -131,7 +141,9 @@ class RunDir:
             w.writerows(rows)
 
 
-def warmup_cosine(total_steps: int, warmup_steps: int, schedule: str = "cosine") -> Callable[[int], float]:
+def warmup_cosine(
+    total_steps: int, warmup_steps: int, schedule: str = "cosine"
+) -> Callable[[int], float]:
     """LR multiplier: linear warm-up to 1, then cosine decay to 0 (or constant)."""
 
     def fn(step: int) -> float:
@@ -146,12 +158,19 @@ def warmup_cosine(total_steps: int, warmup_steps: int, schedule: str = "cosine")
 
 
 def build_optimizer(
-    params: list[torch.nn.Parameter], name: str, lr: float, weight_decay: float, momentum: float = 0.9
+    params: list[torch.nn.Parameter],
+    name: str,
+    lr: float,
+    weight_decay: float,
+    momentum: float = 0.9,
 ) -> torch.optim.Optimizer:
     """AdamW (fused where the device supports it), Adam or SGD; no decay on 1-D params."""
     decay = [p for p in params if p.ndim >= 2]
     no_decay = [p for p in params if p.ndim < 2]
-    groups = [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    groups = [
+        {"params": decay, "weight_decay": weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
     if name == "adamw":
         return torch.optim.AdamW(groups, lr=lr, fused=True)
     if name == "adam":
@@ -203,7 +222,11 @@ def fit(
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, start_step, global_step = ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"]
+        start_epoch, start_step, global_step = (
+            ckpt["epoch"],
+            ckpt["step_in_epoch"],
+            ckpt["global_step"],
+        )
         set_rng_state(ckpt["rng"])
         fabric.print(f"resumed {path} at epoch {start_epoch}, step {start_step}")
 
@@ -235,7 +258,9 @@ def fit(
             disable=not (progress and fabric.is_global_zero),
             unit="batch",
             leave=False,
-            mininterval=0.5 if sys.stderr.isatty() else 30.0,  # logs get a line every 30 s, not per step
+            mininterval=0.5
+            if sys.stderr.isatty()
+            else 30.0,  # logs get a line every 30 s, not per step
         )
         seen, loss_sum, t0 = 0, 0.0, time.perf_counter()
         for batch in bar:
@@ -243,7 +268,9 @@ def fit(
             optimizer.zero_grad(set_to_none=True)
             fabric.backward(loss)
             if grad_clip:
-                fabric.clip_gradients(model, optimizer, max_norm=grad_clip, error_if_nonfinite=False)
+                fabric.clip_gradients(
+                    model, optimizer, max_norm=grad_clip, error_if_nonfinite=False
+                )
             optimizer.step()
             scheduler.step()
             global_step += 1
@@ -252,17 +279,34 @@ def fit(
             seen += n
             loss_value = float(loss.detach())
             if not math.isfinite(loss_value):
-                raise FloatingPointError(f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate")
+                raise FloatingPointError(
+                    f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate"
+                )
             loss_sum += loss_value * n
             rate = seen * fabric.world_size / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}", refresh=False)
             if global_step % log_every == 0:
-                run_dir.log({"stage": stage, "epoch": epoch, "step": global_step, "loss": loss_value, "lr": scheduler.get_last_lr()[0], "samples_per_s": rate, **metrics})
+                run_dir.log(
+                    {
+                        "stage": stage,
+                        "epoch": epoch,
+                        "step": global_step,
+                        "loss": loss_value,
+                        "lr": scheduler.get_last_lr()[0],
+                        "samples_per_s": rate,
+                        **metrics,
+                    }
+                )
             if ckpt_every and global_step % ckpt_every == 0:
                 save("last.ckpt", epoch, step_in_epoch)
         bar.close()
-        summary = {"stage": stage, "epoch": epoch, "step": global_step, "train_loss": loss_sum / max(seen, 1),
-                   "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9)}
+        summary = {
+            "stage": stage,
+            "epoch": epoch,
+            "step": global_step,
+            "train_loss": loss_sum / max(seen, 1),
+            "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
+        }
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
         run_dir.log(summary)

@@ -48,8 +48,16 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
     optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
     encoder, optimizer = fabric.setup(encoder, optimizer)
-    loader = BatchLoader(train, c.batch_size, shuffle=True, drop_last=True, seed=cfg.run.seed,
-                         rank=fabric.global_rank, world_size=fabric.world_size, num_workers=cfg.data.num_workers)
+    loader = BatchLoader(
+        train,
+        c.batch_size,
+        shuffle=True,
+        drop_last=True,
+        seed=cfg.run.seed,
+        rank=fabric.global_rank,
+        world_size=fabric.world_size,
+        num_workers=cfg.data.num_workers,
+    )
 
     def views(x: torch.Tensor) -> torch.Tensor:
         x = to_unit(fabric.to_device(x))
@@ -70,13 +78,26 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         return loss_fn(encoder(views(v)), encoder(views(t))), {}
 
     summary = fit(
-        fabric, encoder, optimizer, loader, step, c.epochs, run_dir, stage="pretrain",
-        warmup_epochs=c.warmup_epochs, grad_clip=cfg.train.grad_clip, log_every=cfg.run.log_every,
-        ckpt_every=cfg.run.ckpt_every, progress=cfg.run.progress, resume=cfg.run.resume,
+        fabric,
+        encoder,
+        optimizer,
+        loader,
+        step,
+        c.epochs,
+        run_dir,
+        stage="pretrain",
+        warmup_epochs=c.warmup_epochs,
+        grad_clip=cfg.train.grad_clip,
+        log_every=cfg.run.log_every,
+        ckpt_every=cfg.run.ckpt_every,
+        progress=cfg.run.progress,
+        resume=cfg.run.resume,
     )
     path = run_dir.path / ENCODER_FILE
     if fabric.is_global_zero:
         save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
-        fabric.print(f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}; encoder written to {path}")
+        fabric.print(
+            f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}; encoder written to {path}"
+        )
     fabric.barrier()
     return {"run_dir": run_dir.path, "encoder": Path(path), "loss": summary.get("train_loss")}

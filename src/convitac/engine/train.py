@@ -44,7 +44,9 @@ def select_task(splits: dict[str, Any], task: str, dataset: str) -> tuple[dict[s
         keep = np.flatnonzero(y >= 0)
         if len(keep) == 0:
             if name == "train":
-                raise ValueError(f"dataset {dataset!r} has no {task!r} labels; choose another data.task")
+                raise ValueError(
+                    f"dataset {dataset!r} has no {task!r} labels; choose another data.task"
+                )
             continue
         out[name] = ds if len(keep) == len(y) else ds.subset(keep)
         top = max(top, int(y[keep].max()))
@@ -60,14 +62,24 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
         touch_frames=int(sample["touch"].shape[0]),
     )
     m = cfg.model
-    for key in ("fusion", "conditioning", "cec_tokens", "token_grid", "drop_rate", "embed_dim", "depth"):
+    for key in (
+        "fusion",
+        "conditioning",
+        "cec_tokens",
+        "token_grid",
+        "drop_rate",
+        "embed_dim",
+        "depth",
+    ):
         if getattr(m, key) is not None:
             kw[key] = getattr(m, key)
     return kw
 
 
 @torch.no_grad()
-def cache_tokens(model: Any, ds: Any, device: torch.device, batch_size: int, dtype: torch.dtype | None) -> torch.Tensor:
+def cache_tokens(
+    model: Any, ds: Any, device: torch.device, batch_size: int, dtype: torch.dtype | None
+) -> torch.Tensor:
     """Frozen ``E^c`` tokens for every sample of ``ds``: (M, Lq, Dc), kept on the CPU in bf16."""
     chunks = []
     for batch in BatchLoader(ds, batch_size):
@@ -77,7 +89,9 @@ def cache_tokens(model: Any, ds: Any, device: torch.device, batch_size: int, dty
     return torch.cat(chunks)
 
 
-def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, Any] | None = None) -> dict[str, Any]:
+def train(
+    cfg: Config, contrastive: str | Path | None = None, splits: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Run Stage 2 and evaluate on the test split.
 
     Returns ``{"run_dir", "test": metrics, "val": metrics or None, "params_mib", "spec"}``.
@@ -85,7 +99,9 @@ def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, 
     fabric = setup_fabric(cfg.run)
     run_dir = RunDir(cfg, "train", fabric)
     task = cfg.data.task
-    splits, num_classes = select_task(splits if splits is not None else create_dataset(cfg), task, cfg.data.dataset)
+    splits, num_classes = select_task(
+        splits if splits is not None else create_dataset(cfg), task, cfg.data.dataset
+    )
     train_ds = splits["train"]
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
     conditioning = kwargs["conditioning"]
@@ -103,7 +119,7 @@ def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, 
                 f"contrastive encoder {contrastive} was trained on {encoder.config['img_size']}px frames, "
                 f"but data.image_size gives {kwargs['img_size']}px"
             )
-    model = create_model(cfg.model.name, **kwargs, contrastive_encoder=encoder)
+    model: Any = create_model(cfg.model.name, **kwargs, contrastive_encoder=encoder)
     spec = {
         "name": cfg.model.name,
         "kwargs": kwargs,
@@ -124,8 +140,16 @@ def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, 
         for name, ds in splits.items():
             caches[name] = cache_tokens(model, ds, device, max(t.batch_size, 64), amp)
 
-    loader = BatchLoader(train_ds, t.batch_size, shuffle=True, drop_last=True, seed=cfg.run.seed,
-                         rank=fabric.global_rank, world_size=fabric.world_size, num_workers=cfg.data.num_workers)
+    loader = BatchLoader(
+        train_ds,
+        t.batch_size,
+        shuffle=True,
+        drop_last=True,
+        seed=cfg.run.seed,
+        rank=fabric.global_rank,
+        world_size=fabric.world_size,
+        num_workers=cfg.data.num_workers,
+    )
 
     def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         v = to_unit(fabric.to_device(batch["vision"]))
@@ -146,19 +170,53 @@ def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, 
         m = evaluate(model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp)
         if m["accuracy"] > best["score"] and fabric.is_global_zero:
             best["score"] = m["accuracy"]
-            atomic_save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "spec": spec, "epoch": epoch, "val_accuracy": m["accuracy"]}, run_dir.path / "best.ckpt")
+            atomic_save(
+                {
+                    "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "spec": spec,
+                    "epoch": epoch,
+                    "val_accuracy": m["accuracy"],
+                },
+                run_dir.path / "best.ckpt",
+            )
         return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
 
     fit(
-        fabric, model, optimizer, loader, step, t.epochs, run_dir, stage="train",
-        warmup_epochs=t.warmup_epochs, schedule=t.schedule, grad_clip=t.grad_clip,
-        log_every=cfg.run.log_every, ckpt_every=cfg.run.ckpt_every, progress=cfg.run.progress,
-        resume=cfg.run.resume, extra_state=lambda: {"spec": spec}, on_epoch_end=on_epoch_end,
+        fabric,
+        model,
+        optimizer,
+        loader,
+        step,
+        t.epochs,
+        run_dir,
+        stage="train",
+        warmup_epochs=t.warmup_epochs,
+        schedule=t.schedule,
+        grad_clip=t.grad_clip,
+        log_every=cfg.run.log_every,
+        ckpt_every=cfg.run.ckpt_every,
+        progress=cfg.run.progress,
+        resume=cfg.run.resume,
+        extra_state=lambda: {"spec": spec},
+        on_epoch_end=on_epoch_end,
     )
     if "val" not in splits and fabric.is_global_zero:  # no validation split: best is the last epoch
-        atomic_save({"model": {k: v.cpu() for k, v in model.state_dict().items()}, "spec": spec, "epoch": t.epochs - 1}, run_dir.path / "best.ckpt")
+        atomic_save(
+            {
+                "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                "spec": spec,
+                "epoch": t.epochs - 1,
+            },
+            run_dir.path / "best.ckpt",
+        )
     fabric.barrier()
-    result: dict[str, Any] = {"run_dir": run_dir.path, "spec": spec, "params_mib": params_mib, "val": None, "test": None}
+    result: dict[str, Any] = {
+        "run_dir": run_dir.path,
+        "spec": spec,
+        "params_mib": params_mib,
+        "val": None,
+        "test": None,
+    }
     if fabric.is_global_zero:
         raw = model.module if hasattr(model, "module") else model
         export_model(raw, spec, run_dir.path / "export")
@@ -167,7 +225,11 @@ def train(cfg: Config, contrastive: str | Path | None = None, splits: dict[str, 
                 # Final numbers run the whole model, frozen encoder included (no token cache).
                 result[name] = evaluate(raw, splits[name], task, num_classes, device, 64, None, amp)
         if result["test"] is not None:
-            (run_dir.path / "eval.json").write_text(json.dumps({k: v for k, v in result["test"].items()}, indent=2))
-            fabric.print(f"test {task}: accuracy {result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} (chance {result['test']['chance']:.3f}, n={result['test']['n']})")
+            (run_dir.path / "eval.json").write_text(
+                json.dumps({k: v for k, v in result["test"].items()}, indent=2)
+            )
+            fabric.print(
+                f"test {task}: accuracy {result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} (chance {result['test']['chance']:.3f}, n={result['test']['n']})"
+            )
             fabric.print(format_confusion(result["test"]["confusion"]))
     return result

@@ -45,7 +45,9 @@ class NTXentLoss(nn.Module):
     def forward(self, z0: torch.Tensor, z1: torch.Tensor) -> torch.Tensor:
         """(B, D) vision projections, (B, D) paired touch projections -> scalar loss."""
         if z0.shape != z1.shape or z0.ndim != 2:
-            raise ValueError(f"expected two (B, D) tensors of one shape, got {tuple(z0.shape)} and {tuple(z1.shape)}")
+            raise ValueError(
+                f"expected two (B, D) tensors of one shape, got {tuple(z0.shape)} and {tuple(z1.shape)}"
+            )
         b = z0.shape[0]
         z0 = F.normalize(z0.float(), dim=1)
         z1 = F.normalize(z1.float(), dim=1)

@@ -11,7 +11,13 @@ from convitac.models.contrastive import ContrastiveEncoder, create_contrastive_e
 from convitac.models.convitac import ConViTac, create_convitac
 from convitac.registry import MODELS
 
-__all__ = ["ConViTac", "ContrastiveEncoder", "create_contrastive_encoder", "create_convitac", "create_model"]
+__all__ = [
+    "ConViTac",
+    "ContrastiveEncoder",
+    "create_contrastive_encoder",
+    "create_convitac",
+    "create_model",
+]
 
 
 def create_model(name: str, **kwargs: Any) -> nn.Module:

@@ -60,13 +60,17 @@ class CrossModalAttention(nn.Module):
         """(B, Lq, D) queries, (B, Lk, D) context -> (B, Lq, D) [, (B, heads, Lq, Lk) weights]."""
         h = self.num_heads
         q = rearrange(self.q(x), "b l (h d) -> b h l d", h=h)  # (B, h, Lq, d)
-        k, v = rearrange(self.kv(context), "b l (two h d) -> two b h l d", two=2, h=h)  # (B, h, Lk, d)
+        k, v = rearrange(
+            self.kv(context), "b l (two h d) -> two b h l d", two=2, h=h
+        )  # (B, h, Lk, d)
         use_sdpa = self.attn_impl == "sdpa" or (self.attn_impl == "auto" and x.device.type != "cpu")
         attn = None
         if use_sdpa and not return_attention:
             out = F.scaled_dot_product_attention(q, k, v)
         else:
-            attn = (q @ k.transpose(-2, -1) * (1.0 / math.sqrt(self.head_dim))).softmax(-1)  # (B, h, Lq, Lk)
+            attn = (q @ k.transpose(-2, -1) * (1.0 / math.sqrt(self.head_dim))).softmax(
+                -1
+            )  # (B, h, Lq, Lk)
             out = attn @ v
         out = self.proj(rearrange(out, "b h l d -> b l (h d)"))  # (B, Lq, D)
         return (out, attn) if return_attention else out  # type: ignore[return-value]
@@ -97,7 +101,9 @@ class ContrastiveEmbeddingConditioning(nn.Module):
     ) -> None:
         super().__init__()
         if conditioning not in CONDITIONING[1:]:
-            raise ValueError(f"conditioning must be one of {CONDITIONING[1:]} here, got {conditioning!r}")
+            raise ValueError(
+                f"conditioning must be one of {CONDITIONING[1:]} here, got {conditioning!r}"
+            )
         if cec_tokens not in CEC_TOKENS:
             raise ValueError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
         self.encoder = encoder.requires_grad_(False).eval()
@@ -106,7 +112,10 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         self.residual = residual
         # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
         # and pooling a single projection would sum the two modalities' embeddings into one vector.
-        self.query_proj = nn.ModuleList([nn.Linear(encoder.embed_dim, dim) for _ in range(2)])
+        self.modalities = ("vision", "touch") if conditioning == "both" else (conditioning,)
+        self.query_proj = nn.ModuleDict(
+            {m: nn.Linear(encoder.embed_dim, dim) for m in self.modalities}
+        )
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = CrossModalAttention(dim, num_heads, attn_impl)
@@ -130,14 +139,20 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         out = []
         for x in seqs:
             b = x.shape[0]
-            tok = self.encoder.forward_tokens(rearrange(x, "b n c h w -> (b n) c h w"))  # ((B N), P, Dc)
+            tok = self.encoder.forward_tokens(
+                rearrange(x, "b n c h w -> (b n) c h w")
+            )  # ((B N), P, Dc)
             if self.cec_tokens == "pooled":
                 tok = tok.mean(1, keepdim=True)  # ((B N), 1, Dc)
             out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=b))
         return torch.cat(out, 1)
 
     def modality_ids(self, num_vision_tokens: int, num_touch_tokens: int) -> torch.Tensor:
-        n = {"vision": (num_vision_tokens, 0), "touch": (0, num_touch_tokens), "both": (num_vision_tokens, num_touch_tokens)}
+        n = {
+            "vision": (num_vision_tokens, 0),
+            "touch": (0, num_touch_tokens),
+            "both": (num_vision_tokens, num_touch_tokens),
+        }
         nv, nt = n[self.conditioning]
         return torch.cat([torch.zeros(nv, dtype=torch.long), torch.ones(nt, dtype=torch.long)])
 
@@ -159,8 +174,8 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         """
         tokens = tokens.to(fused.dtype)
         nv = int((modality_ids == 0).sum())  # tokens are in vision-then-touch order
-        parts = [self.query_proj[0](tokens[:, :nv]), self.query_proj[1](tokens[:, nv:])]
-        q = torch.cat([p for p, n in zip(parts, (nv, tokens.shape[1] - nv)) if n], 1)  # (B, Lq, D)
+        spans = {"vision": tokens[:, :nv], "touch": tokens[:, nv:]}
+        q = torch.cat([self.query_proj[m](spans[m]) for m in self.modalities], 1)  # (B, Lq, D)
         kv = fused.mean(1, keepdim=True) if self.cec_tokens == "pooled" else fused  # (B, Lk, D)
         res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
         a, w = res if return_attention else (res, None)

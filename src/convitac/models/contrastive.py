@@ -58,25 +58,36 @@ class ContrastiveEncoder(nn.Module):
         self.arch = arch
         self.token_grid = token_grid
         self.config: dict[str, Any] = dict(
-            arch=arch, timm_name=timm_name, img_size=img_size, token_grid=token_grid, proj_dim=proj_dim, **timm_kwargs
+            arch=arch,
+            timm_name=timm_name,
+            img_size=img_size,
+            token_grid=token_grid,
+            proj_dim=proj_dim,
+            **timm_kwargs,
         )
         kwargs: dict[str, Any] = dict(num_classes=0, **timm_kwargs)
         if arch != "resnet":
             kwargs.update(img_size=img_size, global_pool="avg", fc_norm=False, class_token=False)
-        self.backbone = _create_backbone(timm_name, weights, kwargs)
-        self.embed_dim = int(self.backbone.num_features)
+        backbone: Any = _create_backbone(timm_name, weights, kwargs)
+        self.backbone = backbone
+        self.embed_dim = int(backbone.num_features)
+        self.prefix = int(getattr(backbone, "num_prefix_tokens", 0))
         if arch == "resnet":
             self.grid = max(1, img_size // 32)
         else:
-            self.grid = img_size // self.backbone.patch_embed.patch_size[0]
-            self.prefix = int(getattr(self.backbone, "num_prefix_tokens", 0))
+            self.grid = img_size // int(backbone.patch_embed.patch_size[0])
         if token_grid > self.grid and arch != "resnet":
-            raise ValueError(f"token_grid {token_grid} exceeds the backbone's patch grid {self.grid}")
+            raise ValueError(
+                f"token_grid {token_grid} exceeds the backbone's patch grid {self.grid}"
+            )
         hidden = max(proj_dim, self.embed_dim)
         # SimCLR's projection head: Linear-BN-ReLU-Linear. The BatchNorm centres the batch, which
         # matters for ViTs, whose pooled features start out nearly identical across images.
-        self.projector = nn.Sequential(
-            nn.Linear(self.embed_dim, hidden), nn.BatchNorm1d(hidden), nn.ReLU(inplace=True), nn.Linear(hidden, proj_dim)
+        self.projector: nn.Module = nn.Sequential(
+            nn.Linear(self.embed_dim, hidden),
+            nn.BatchNorm1d(hidden),
+            nn.ReLU(inplace=True),
+            nn.Linear(hidden, proj_dim),
         )
 
     @property
@@ -108,7 +119,9 @@ def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]
             timm_name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs
         )
     except (RuntimeError, KeyError, ValueError, OSError) as e:
-        raise ValueError(f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}") from None
+        raise ValueError(
+            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}"
+        ) from None
     # timm loads non-strictly once the classifier is dropped (num_classes=0), so a file that
     # holds none of the backbone's weights would pass silently: check the keys ourselves.
     missing = sorted(set(_backbone_keys(model)) - set(_file_keys(path)))
@@ -161,11 +174,35 @@ ENCODERS.register("vit_small")(_encoder("vit", "vit_small_patch16_224"))
 ENCODERS.register("resnet18")(_encoder("resnet", "resnet18"))
 ENCODERS.register("resnet50")(_encoder("resnet", "resnet50"))
 # Small layouts for CPUs: the demo's encoder and the test variants.
-ENCODERS.register("vit_micro")(_encoder("vit", "vit_tiny_patch16_224", embed_dim=96, depth=4, num_heads=3))
-ENCODERS.register("test_vit")(_encoder("vit", "vit_tiny_patch16_224", patch_size=8, embed_dim=32, depth=1, num_heads=2, proj_dim=16))
-ENCODERS.register("test_dino_vit")(_encoder("dino_vit", "vit_small_patch16_224", patch_size=8, embed_dim=32, depth=1, num_heads=2, proj_dim=16))
+ENCODERS.register("vit_micro")(
+    _encoder("vit", "vit_tiny_patch16_224", embed_dim=96, depth=4, num_heads=3)
+)
+ENCODERS.register("test_vit")(
+    _encoder(
+        "vit", "vit_tiny_patch16_224", patch_size=8, embed_dim=32, depth=1, num_heads=2, proj_dim=16
+    )
+)
+ENCODERS.register("test_dino_vit")(
+    _encoder(
+        "dino_vit",
+        "vit_small_patch16_224",
+        patch_size=8,
+        embed_dim=32,
+        depth=1,
+        num_heads=2,
+        proj_dim=16,
+    )
+)
 ENCODERS.register("test_resnet")(
-    _encoder("resnet", "resnet18", layers=(1, 1, 1, 1), channels=(8, 16, 32, 32), stem_width=8, proj_dim=16, token_grid=1)
+    _encoder(
+        "resnet",
+        "resnet18",
+        layers=(1, 1, 1, 1),
+        channels=(8, 16, 32, 32),
+        stem_width=8,
+        proj_dim=16,
+        token_grid=1,
+    )
 )
 
 

@@ -73,12 +73,18 @@ class ConViTac(nn.Module):
         return self.cec(fused, tokens, ids, return_attention=return_attention)
 
     def _query_frames(self, vision: torch.Tensor, touch: torch.Tensor) -> int:
-        return {"vision": vision.shape[1], "touch": touch.shape[1], "both": vision.shape[1] + touch.shape[1]}[self.conditioning]
+        return {
+            "vision": vision.shape[1],
+            "touch": touch.shape[1],
+            "both": vision.shape[1] + touch.shape[1],
+        }[self.conditioning]
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
         return self.head(x, pre_logits=pre_logits)
 
-    def forward(self, vision: torch.Tensor, touch: torch.Tensor, tokens: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, vision: torch.Tensor, touch: torch.Tensor, tokens: torch.Tensor | None = None
+    ) -> torch.Tensor:
         return self.forward_head(self.forward_features(vision, touch, tokens))
 
     def cam_target_layers(self) -> dict[str, nn.Module]:
@@ -120,13 +126,23 @@ def create_convitac(
         raise ValueError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
 
     def encoder(n: int) -> SequenceEncoder:
-        frames = FrameEncoder(img_size, patch_size, embed_dim, depth, num_heads, token_grid=token_grid, drop_path_rate=drop_path_rate)
+        frames = FrameEncoder(
+            img_size,
+            patch_size,
+            embed_dim,
+            depth,
+            num_heads,
+            token_grid=token_grid,
+            drop_path_rate=drop_path_rate,
+        )
         return SequenceEncoder(frames, n)
 
     cec = None
     if conditioning != "none":
         enc = contrastive_encoder or create_contrastive_encoder(contrastive_name, img_size=img_size)
-        cec = ContrastiveEmbeddingConditioning(enc, embed_dim, cec_heads, conditioning, cec_tokens, cec_residual, attn_impl)
+        cec = ContrastiveEmbeddingConditioning(
+            enc, embed_dim, cec_heads, conditioning, cec_tokens, cec_residual, attn_impl
+        )
     return ConViTac(
         vision_encoder=encoder(vision_frames),
         touch_encoder=encoder(touch_frames),
@@ -144,9 +160,17 @@ def _variant(**defaults: Any):  # type: ignore[no-untyped-def]
 
 
 # ViT-S/16 and ViT-Ti/16 layouts per modality; micro for CPU demos; test_* for the test suite.
-MODELS.register("convitac_small")(_variant(embed_dim=384, depth=12, num_heads=6, contrastive_name="dino_vit_s16"))
-MODELS.register("convitac_tiny")(_variant(embed_dim=192, depth=12, num_heads=3, contrastive_name="vit_tiny"))
-MODELS.register("convitac_micro")(_variant(embed_dim=64, depth=2, num_heads=4, contrastive_name="vit_micro"))
+MODELS.register("convitac_small")(
+    _variant(embed_dim=384, depth=12, num_heads=6, contrastive_name="dino_vit_s16")
+)
+MODELS.register("convitac_tiny")(
+    _variant(embed_dim=192, depth=12, num_heads=3, contrastive_name="vit_tiny")
+)
+MODELS.register("convitac_micro")(
+    _variant(embed_dim=64, depth=2, num_heads=4, contrastive_name="vit_micro")
+)
 MODELS.register("test_convitac")(
-    _variant(img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2, contrastive_name="test_vit")
+    _variant(
+        img_size=32, patch_size=8, embed_dim=32, depth=1, num_heads=2, contrastive_name="test_vit"
+    )
 )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing is ever downloaded
 
@@ -60,7 +61,7 @@ class FrameEncoder(nn.Module):
             raise ValueError(f"token_grid {token_grid} exceeds the native patch grid {self.grid}")
         self.token_grid = token_grid
         self.embed_dim = embed_dim
-        self.vit = VisionTransformer(
+        self.vit: Any = VisionTransformer(
             img_size=img_size,
             patch_size=patch_size,
             num_classes=0,

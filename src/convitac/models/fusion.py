@@ -47,7 +47,11 @@ class SoftmaxWeightedSum(nn.Module):
         return w[0] * v + w[1] * t
 
 
-FUSIONS: dict[str, type[nn.Module]] = {"add": AddFusion, "concat": ConcatFusion, "sws": SoftmaxWeightedSum}
+FUSIONS: dict[str, type[nn.Module]] = {
+    "add": AddFusion,
+    "concat": ConcatFusion,
+    "sws": SoftmaxWeightedSum,
+}
 
 
 def create_fusion(name: str, dim: int) -> nn.Module:

@@ -58,7 +58,7 @@ def contact_sheet(
         for mod, gap in (("vision", 8), ("touch", 0)):
             for frame in s[mod].numpy():
                 im = Image.fromarray(np.ascontiguousarray(frame.transpose(1, 2, 0)))
-                im = im.resize((im.width * scale, im.height * scale), Image.NEAREST)
+                im = im.resize((im.width * scale, im.height * scale), Image.Resampling.NEAREST)
                 sheet.paste(im, (x, y))
                 x += im.width
             x += gap
