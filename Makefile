@@ -31,6 +31,8 @@ lint: venv
 
 bench: venv
 	$(BIN)/python benchmarks/bench_synthetic.py
+	$(BIN)/python benchmarks/bench_attention.py
+	$(BIN)/python benchmarks/bench_precision.py
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

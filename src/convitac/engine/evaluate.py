@@ -41,9 +41,10 @@ def evaluate(
     device = torch.device(device)
     was_training = model.training
     model.eval()
-    acc = MulticlassAccuracy(num_classes, average="micro")
-    f1 = MulticlassF1Score(num_classes, average="macro")
-    cm = MulticlassConfusionMatrix(num_classes)
+    # Every caller scores the whole split itself, so no cross-process sync (rank 0 may be alone).
+    acc = MulticlassAccuracy(num_classes, average="micro", sync_on_compute=False)
+    f1 = MulticlassF1Score(num_classes, average="macro", sync_on_compute=False)
+    cm = MulticlassConfusionMatrix(num_classes, sync_on_compute=False)
     labels_all = []
     model_time, n = 0.0, 0
     for batch in BatchLoader(dataset, batch_size):

@@ -30,6 +30,10 @@ CEC_TOKENS = ("patch", "pooled")
 ATTN_IMPLS = ("auto", "sdpa", "math")
 
 
+def _cpu_bf16(x: torch.Tensor) -> bool:
+    return x.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+
+
 class CrossModalAttention(nn.Module):
     """Multi-head attention of queries ``x`` over a ``context`` (vit-pytorch's interface).
 
@@ -37,8 +41,8 @@ class CrossModalAttention(nn.Module):
         dim: model width ``D`` (divisible by ``num_heads``).
         num_heads: 8 in the paper.
         attn_impl: ``sdpa`` (``scaled_dot_product_attention``), ``math`` (explicit softmax) or
-            ``auto``: SDPA on accelerators, the explicit form on CPU, where it measured faster for
-            the short sequences CEC uses (see benchmarks/bench_attention.py).
+            ``auto``: SDPA, except on a CPU under bf16 autocast, where the explicit form measured
+            6-8x faster at CEC's lengths (benchmarks/bench_attention.py; within 10% in fp32).
     """
 
     def __init__(self, dim: int, num_heads: int = 8, attn_impl: str = "auto") -> None:
@@ -63,7 +67,7 @@ class CrossModalAttention(nn.Module):
         k, v = rearrange(
             self.kv(context), "b l (two h d) -> two b h l d", two=2, h=h
         )  # (B, h, Lk, d)
-        use_sdpa = self.attn_impl == "sdpa" or (self.attn_impl == "auto" and x.device.type != "cpu")
+        use_sdpa = self.attn_impl == "sdpa" or (self.attn_impl == "auto" and not _cpu_bf16(x))
         attn = None
         if use_sdpa and not return_attention:
             out = F.scaled_dot_product_attention(q, k, v)
