@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 # torch first, on its own: pip then takes the wheel that fits this platform (override for CUDA etc.).
-TORCH_SPEC ?= torch>=2.4 torchvision>=0.19
+TORCH_SPEC ?= "torch>=2.4" "torchvision>=0.19"
 
 .PHONY: venv demo test test-all lint bench clean
 

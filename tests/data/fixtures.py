@@ -110,7 +110,14 @@ def make_objectfolder_raw(root: Path, csv_path: Path) -> tuple[Path, Path]:
     return root, csv_path
 
 
-FOS_OBJECTS = ["mug", "sponge", "ball", "box", "can", "cup"]
+FOS_OBJECTS = [
+    "cinnamon",
+    "potato",
+    "lime",
+    "unlisted_mug",
+    "metal_can",
+    "soft_zebra",
+]  # MViTac names + one other
 
 
 def make_feeling_of_success(root: Path, files: int = 3, grasps: int = 4) -> Path:

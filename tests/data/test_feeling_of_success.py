@@ -77,6 +77,21 @@ def test_objects_protocol_uses_explicit_lists(tmp_path):
     )
 
 
+def test_mvitac_protocol_ships_the_32_8_object_lists(tmp_path):
+    from convitac.data.feeling_of_success import MVITAC_OBJECTS
+
+    assert len(MVITAC_OBJECTS["train"]) == 32 and len(MVITAC_OBJECTS["test"]) == 8
+    assert not set(MVITAC_OBJECTS["train"]) & set(MVITAC_OBJECTS["test"])
+    root = make_feeling_of_success(tmp_path / "fos")
+    cfg = _cfg(root, **{"data.protocol": "mvitac"})
+    cfg.data.cache = str(
+        prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False)
+    )
+    s = create_dataset(cfg)
+    assert set(s["train"].object_ids) == {"cinnamon", "potato", "lime"}
+    assert set(s["test"].object_ids) == {"metal_can", "soft_zebra"}  # unlisted_mug is left out
+
+
 def test_problems_name_the_file_and_grasp(tmp_path):
     root = make_feeling_of_success(tmp_path / "fos")
     with h5py.File(root / "calandra_corl2017_001.h5", "a") as fh:

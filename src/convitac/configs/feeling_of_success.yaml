@@ -2,7 +2,7 @@ description: The Feeling of Success grasp-outcome prediction, during stage, obje
 data:
   dataset: feeling_of_success
   task: grasp
-  protocol: default  # or objects with data.split_file
+  protocol: default  # or mvitac (MViTac 32/8 objects), objects (data.split_file)
   test_fraction: 0.2
   image_size: 224
 model:

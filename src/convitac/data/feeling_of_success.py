@@ -113,8 +113,58 @@ def read_object_lists(path: Path) -> dict[str, list[str]]:
     return {k: [str(x) for x in v] for k, v in lists.items()}
 
 
+# MViTac's object-wise split (Dave, Lygerakis, Rueckert 2024; lists from their dataset notebook):
+# 32 training and 8 test objects; objects with only successes or only failures were dropped first.
+MVITAC_OBJECTS = {
+    "train": [
+        "cinnamon",
+        "potato",
+        "aspirin",
+        "red_turtle",
+        "happy_fall_stone",
+        "monster_truck",
+        "soft_red_cube",
+        "lime",
+        "ogx_shampoo",
+        "peanut_butter",
+        "chocolate_shake",
+        "webcam_box",
+        "rubics_cube",
+        "muffin",
+        "red_bull",
+        "purple_small_plastic_fruit",
+        "onion",
+        "soft_blue_hexagon",
+        "plastic_cow",
+        "fox_head",
+        "small_coffe_cup",
+        "lemon",
+        "red_apple",
+        "3d_printed_white_ball",
+        "set_small_plastic_men_police_man",
+        "dog_toy_ice_cream_cone",
+        "playdoh_container",
+        "bandaid_box",
+        "emergency_stop_button_for_sawyer",
+        "plastic_duck",
+        "brown_paper_cup_2_upside",
+        "mentos_gum_can",
+    ],
+    "test": [
+        "international_travel_adapter",
+        "3d_printed_blue_connector",
+        "soft_zebra",
+        "fake_flower_in_pot",
+        "metal_can",
+        "french_dip",
+        "metal_cylinder_with_holes",
+        "soft_beer_bottle_holder",
+    ],
+}
+
 PROTOCOLS = {
     "default": ("random", "object-wise random split (data.test_fraction, data.split_seed)"),
+    "mvitac": ("mvitac", "MViTac's 32 train / 8 test object lists (other objects are left out)"),
     "objects": (
         "objects",
         "explicit object lists from data.split_file (JSON {train: [...], test: [...]})",

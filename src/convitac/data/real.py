@@ -110,6 +110,8 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
                 f"{name} protocol {data.protocol!r} needs data.split_file (JSON object lists)"
             )
         idx = split_by_lists(groups, feeling_of_success.read_object_lists(Path(data.split_file)))
+    elif kind == "mvitac":
+        idx = split_by_lists(groups, feeling_of_success.MVITAC_OBJECTS)
     else:
         idx = split_by_group(groups, data.test_fraction, data.val_fraction, data.split_seed)
     return {n: ds.subset(i) for n, i in idx.items() if len(i)}

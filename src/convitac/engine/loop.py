@@ -180,6 +180,22 @@ def build_optimizer(
     raise ValueError(f"optimizer must be one of ['adam', 'adamw', 'sgd'], got {name!r}")
 
 
+def training_loader(
+    fabric: Fabric, dataset: Any, batch_size: int, seed: int, num_workers: int = 0
+) -> BatchLoader:
+    """Shuffled, full batches, this rank's share of every epoch (both stages train from this)."""
+    return BatchLoader(
+        dataset,
+        batch_size,
+        shuffle=True,
+        drop_last=True,
+        seed=seed,
+        rank=fabric.global_rank,
+        world_size=fabric.world_size,
+        num_workers=num_workers,
+    )
+
+
 StepFn = Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, float]]]
 
 

@@ -14,10 +14,9 @@ import torch
 
 from convitac.config import Config
 from convitac.data import create_dataset
-from convitac.data.loader import BatchLoader
 from convitac.data.transforms import normalize, simclr_augment, to_unit
 from convitac.engine.checkpoint import save_encoder
-from convitac.engine.loop import RunDir, build_optimizer, fit, setup_fabric
+from convitac.engine.loop import RunDir, build_optimizer, fit, setup_fabric, training_loader
 from convitac.losses.ntxent import NTXentLoss
 from convitac.models import create_contrastive_encoder
 
@@ -48,16 +47,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
     optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
     encoder, optimizer = fabric.setup(encoder, optimizer)
-    loader = BatchLoader(
-        train,
-        c.batch_size,
-        shuffle=True,
-        drop_last=True,
-        seed=cfg.run.seed,
-        rank=fabric.global_rank,
-        world_size=fabric.world_size,
-        num_workers=cfg.data.num_workers,
-    )
+    loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
     def views(x: torch.Tensor) -> torch.Tensor:
         x = to_unit(fabric.to_device(x))

@@ -22,7 +22,14 @@ from convitac.data.sample import ArrayDataset
 from convitac.data.transforms import light_augment, normalize, prepare, to_unit
 from convitac.engine.checkpoint import atomic_save, export_model, load_encoder
 from convitac.engine.evaluate import evaluate, format_confusion
-from convitac.engine.loop import RunDir, autocast_dtype, build_optimizer, fit, setup_fabric
+from convitac.engine.loop import (
+    RunDir,
+    autocast_dtype,
+    build_optimizer,
+    fit,
+    setup_fabric,
+    training_loader,
+)
 from convitac.models import create_model
 
 
@@ -140,16 +147,7 @@ def train(
         for name, ds in splits.items():
             caches[name] = cache_tokens(model, ds, device, max(t.batch_size, 64), amp)
 
-    loader = BatchLoader(
-        train_ds,
-        t.batch_size,
-        shuffle=True,
-        drop_last=True,
-        seed=cfg.run.seed,
-        rank=fabric.global_rank,
-        world_size=fabric.world_size,
-        num_workers=cfg.data.num_workers,
-    )
+    loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 
     def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         v = to_unit(fabric.to_device(batch["vision"]))
