@@ -20,7 +20,7 @@ def rate(threads: int, frames: int, size: int, n: int = 1024) -> float:
     world = SyntheticWorld(image_size=size, vision_frames=frames, touch_frames=frames)
     world.generate(256)  # warm-up (noise banks, allocator)
     best = 0.0
-    for _ in range(3):
+    for _ in range(5):  # best of 5: the machine is shared and noisy
         t0 = time.perf_counter()
         world.generate(n)
         best = max(best, n / (time.perf_counter() - t0))

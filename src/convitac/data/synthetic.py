@@ -171,7 +171,7 @@ class SyntheticWorld:
         o = torch.randint(num_objects, (4096,), generator=ref)
         depth = 0.55 + 0.45 * torch.rand(4096, generator=ref)
         self._grasp_tau = float(self._grip_margin(o, depth).median())
-        self._banks: dict[str, torch.Tensor] = {}
+        self._banks = self._make_banks()
 
     # ----------------------------------------------------------------------------------------
     def _grip_margin(self, obj: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -298,7 +298,8 @@ class SyntheticWorld:
         nv = self.vision_frames
         half_w = 0.05
         vis = torch.empty(b, nv, 3, s, s)
-        red = torch.tensor([0.95, 0.1, 0.1]).view(1, 3, 1, 1)
+        red = torch.tensor([0.95, 0.1, 0.1]).view(1, 3, 1, 1).expand(b, 3, s, s)
+        grey = torch.tensor(0.22).expand(b, 3, s, s)
         ax = torch.sigmoid((half_w - (xx - px.view(b, 1, 1)).abs()) * (s * 1.5))  # (B, 1, W)
         for t in range(nv):
             tip = (py - 0.12 * (nv - 1 - t) / max(nv - 1, 1)).view(b, 1, 1)  # sensor descends
@@ -306,11 +307,8 @@ class SyntheticWorld:
             tip_d2 = (xx - px.view(b, 1, 1)) ** 2 + (yy - tip) ** 2
             tip_m = torch.sigmoid((half_w * 0.9 - tip_d2.sqrt()) * (s * 1.5))
             body = body * (1 - tip_m)
-            # frame = img * (1 - body - tip) + 0.22 * body + red * tip
-            keep = (1 - body - tip_m).unsqueeze(1)
-            vis[:, t] = torch.addcmul(img * keep, red, tip_m.unsqueeze(1)).add_(
-                0.22 * body.unsqueeze(1)
-            )
+            frame = torch.lerp(img, grey, body.unsqueeze(1))  # (B, 3, H, W)
+            vis[:, t] = frame.lerp_(red, tip_m.unsqueeze(1))
 
         # --- touch: GelSight-style rendering of the pressed height field --------------------
         nt = self.touch_frames
@@ -343,41 +341,33 @@ class SyntheticWorld:
         contact = torch.sigmoid(pen * 40)
         height = torch.addcmul(pen.clamp_(min=0), contact, micro, value=0.06)
         # Shading: surface normal from central differences, three coloured lights (R, G, B).
-        basis = torch.zeros(b, nt, 4, s, s)  # (B, Nt, [n_u, n_v, n_z - 1, contact], H, W)
-        hu, hv = basis[:, :, 0], basis[:, :, 1]
-        torch.sub(height[..., 2:, :], height[..., :-2, :], out=hu[..., 1:-1, :]).mul_(s / 4)
-        torch.sub(height[..., :, 2:], height[..., :, :-2], out=hv[..., :, 1:-1]).mul_(s / 4)
-        inv = torch.rsqrt(1 + hu * hu + hv * hv)  # n_z of the unit normal
-        hu.mul_(inv)
-        hv.mul_(inv)
-        basis[:, :, 2] = inv - 1
-        basis[:, :, 3] = contact
-        # Lambertian response of each light relative to the flat gel, as one small matmul.
-        az = torch.tensor([0.0, 2 * math.pi / 3, 4 * math.pi / 3])
-        gain = 0.55
-        mix = torch.stack(
-            [
-                -gain * 0.8 * torch.cos(az),
-                -gain * 0.8 * torch.sin(az),
-                gain * 0.6 * torch.ones(3),
-                0.12 * torch.ones(3),
-            ],
-            1,
-        )  # (3, 4)
-        base = torch.tensor([0.45, 0.42, 0.50])
+        # Written as in-place passes over (B, Nt, H, W): generation is bound by memory traffic.
+        hu = torch.zeros(b, nt, s, s)
+        hv = torch.zeros(b, nt, s, s)
+        torch.sub(height[..., 2:, :], height[..., :-2, :], out=hu[..., 1:-1, :])
+        torch.sub(height[..., :, 2:], height[..., :, :-2], out=hv[..., :, 1:-1])
+        hu.mul_(s / 4)
+        hv.mul_(s / 4)
+        nz = torch.mul(hu, hu).addcmul_(hv, hv).add_(1).rsqrt_()  # n_z of the unit normal
+        hu.mul_(nz)  # n_u
+        hv.mul_(nz)  # n_v
+        # Lambertian response of each light relative to the flat gel (n = (0, 0, 1)):
+        # I_c = base_c + g * (l_c . n - l_z) + 0.12 * contact, lights at azimuths 0, 120, 240 deg.
+        gain, lxy, lz = 0.55, 0.8, 0.6
+        shared = torch.mul(nz, gain * lz).add_(contact, alpha=0.12)  # terms common to R, G, B
+        base = (0.45, 0.42, 0.50)
         tac = torch.empty(b, nt, 3, s, s)
-        for c in range(3):  # four fused multiply-adds per channel beat a strided einsum here
-            ch = torch.add(contact, hu, alpha=float(mix[c, 0] / mix[c, 3]))
-            ch.add_(hv, alpha=float(mix[c, 1] / mix[c, 3])).add_(
-                basis[:, :, 2], alpha=float(mix[c, 2] / mix[c, 3])
-            )
-            torch.add(ch.mul_(float(mix[c, 3])), float(base[c]), out=tac[:, :, c])
+        for c in range(3):
+            az = 2 * math.pi * c / 3
+            out = tac[:, :, c]
+            torch.add(shared, hu, alpha=-gain * lxy * math.cos(az), out=out)
+            out.add_(hv, alpha=-gain * lxy * math.sin(az)).add_(base[c] - gain * lz)
         # Marker dots on a lattice, displaced with the gel's local slope.
         spacing = 2.0 / 7
-        mu = torch.remainder(u - 0.05 * hu + spacing / 2, spacing) - spacing / 2
-        mv = torch.remainder(v - 0.05 * hv + spacing / 2, spacing) - spacing / 2
-        dots = torch.exp((mu * mu + mv * mv) * (-1 / 0.03**2))
-        tac.mul_((1 - 0.75 * dots).unsqueeze(2))
+        mu = torch.add(u + spacing / 2, hu, alpha=-0.05).remainder_(spacing).sub_(spacing / 2)
+        mv = torch.add(v + spacing / 2, hv, alpha=-0.05).remainder_(spacing).sub_(spacing / 2)
+        dots = mu.mul_(mu).addcmul_(mv, mv).mul_(-1 / 0.03**2).exp_()  # (B, Nt, H, W)
+        tac.mul_(dots.mul_(-0.75).add_(1).unsqueeze(2))
 
         # --- labels -----------------------------------------------------------------------
         margin = self._grip_margin(obj, depth)
@@ -398,25 +388,29 @@ class SyntheticWorld:
             "radius": radius.numpy(),
         }
 
+    def _make_banks(self) -> dict[str, torch.Tensor]:
+        """Fixed banks of noise fields, drawn once from the seed (indexing them beats randn)."""
+        bg = torch.Generator().manual_seed(self.seed * 13 + 1)
+        size = self.image_size
+        white = torch.randn(256, 1, size, size, generator=bg)
+        smooth = torch.nn.functional.avg_pool2d(
+            torch.randn(256, 1, size, size, generator=bg), 5, 1, 2, count_include_pad=False
+        )
+        # "u8": pixel noise in 0..255 units with the +0.5 of rounding folded in.
+        return {"smooth": smooth * 2, "u8": white * (self.noise * 255) + 0.5}
+
     def _noise_bank(self, g: torch.Generator, b: int, n: int, smooth: bool = False) -> torch.Tensor:
-        """(B, n, 1, H, W)-shaped draws from a fixed bank of noise fields (cheaper than randn)."""
-        key = "smooth" if smooth else "white"
-        if key not in self._banks:
-            bg = torch.Generator().manual_seed(self.seed * 13 + (1 if smooth else 2))
-            white = torch.randn(256, 1, self.image_size, self.image_size, generator=bg)
-            if smooth:
-                white = torch.nn.functional.avg_pool2d(white, 5, 1, 2, count_include_pad=False) * 2
-            self._banks[key] = white
-        bank = self._banks[key]
+        """(B, n, H, W) draws from a bank of smooth noise fields."""
+        bank = self._banks["smooth"]
         pick = torch.randint(len(bank), (b * n,), generator=g)
         return bank[pick].view(b, n, self.image_size, self.image_size)
 
     def _to_uint8(self, x: torch.Tensor, g: torch.Generator) -> np.ndarray:
         """Add pixel noise and quantise (B, N, 3, H, W) floats in [0, 1] to uint8."""
         b, n = x.shape[:2]
-        noise = self._noise_bank(g, b, n * 3).view(x.shape)
-        out = noise.mul_(self.noise * 255).add_(x, alpha=255).add_(0.5)  # noise is a fresh copy
-        return out.clamp_(0, 255).to(torch.uint8).numpy()
+        bank = self._banks["u8"]
+        out = bank[torch.randint(len(bank), (b * n * 3,), generator=g)].view(x.shape)
+        return out.add_(x, alpha=255).clamp_(0, 255).to(torch.uint8).numpy()
 
     def render_debug(self, chunk_index: int = 0) -> dict[str, np.ndarray]:
         """One raw chunk with scene geometry (contact point, object centres); for tests."""
