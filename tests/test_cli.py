@@ -28,8 +28,10 @@ TRAIN = [
     "1",
     "--run.progress",
     "false",
-    "--run.precision",
+    "--precision",
     "32-true",
+    "--accelerator",
+    "cpu",
 ]
 
 
@@ -108,3 +110,14 @@ def test_demo_quick(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| material |" in out and "| grasp |" in out
     assert (tmp_path / "results.csv").is_file() and (tmp_path / "contact_sheet.png").is_file()
+
+
+def test_short_device_flags_set_the_run_config():
+    from convitac.cli import config_from_args
+
+    parser = build_parser()
+    args, extra = parser.parse_known_args(
+        ["train", "--precision", "bf16-mixed", "--devices", "2", "--accelerator", "cpu"]
+    )
+    cfg = config_from_args(args, extra)
+    assert (cfg.run.precision, cfg.run.devices, cfg.run.accelerator) == ("bf16-mixed", "2", "cpu")

@@ -142,6 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
                 action="store_true",
                 help="skip and count bad samples (same as --data.skip_missing true)",
             )
+        if "run" in sections:
+            for flag in ("accelerator", "devices", "precision"):
+                p.add_argument(
+                    f"--{flag}",
+                    dest=f"run.{flag}",
+                    default=argparse.SUPPRESS,
+                    help=f"same as --run.{flag}",
+                )
         p.set_defaults(handler=handler)
         return p
 

@@ -129,3 +129,27 @@ def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
     )
     res = train(cfg)
     assert res["test"]["accuracy"] > res["test"]["chance"] + 0.25, res["test"]
+
+
+def test_class_count_comes_from_the_dataset_not_the_labels_seen(tmp_path, tiny_data):
+    from convitac.engine.train import declared_classes, select_task
+
+    cfg = _cfg(tmp_path)
+    assert declared_classes(cfg)["material"] == cfg.synthetic.num_materials
+    few = tiny_data.subset(np.flatnonzero(tiny_data.labels["material"] < 3))  # only classes 0..2
+    _, n = select_task({"train": few}, "material", "synthetic", declared_classes(cfg)["material"])
+    assert n == cfg.synthetic.num_materials
+    cfg.data.dataset = "touch_and_go"
+    assert declared_classes(cfg) == {"material": 20, "hardness": 2, "roughness": 2}
+
+
+def test_pretrain_with_intra_modal_views_logs_both_terms(tmp_path):
+    cfg = _cfg(
+        tmp_path, **{"run.name": "intra", "contrastive.intra_modal": "true", "run.log_every": 1}
+    )
+    res = pretrain(cfg)
+    rows = [
+        json.loads(line) for line in (res["run_dir"] / "metrics.jsonl").read_text().splitlines()
+    ]
+    steps = [r for r in rows if "cross" in r]
+    assert steps and all(np.isfinite(r["cross"]) and np.isfinite(r["intra"]) for r in steps)

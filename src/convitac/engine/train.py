@@ -39,8 +39,23 @@ def task_labels(ds: Any, task: str) -> np.ndarray:
     return np.array([ds[i]["labels"][task] for i in range(len(ds))])
 
 
-def select_task(splits: dict[str, Any], task: str, dataset: str) -> tuple[dict[str, Any], int]:
-    """Keep samples that have a label for ``task``; returns the splits and the class count."""
+def declared_classes(cfg: Config) -> dict[str, int]:
+    """Class counts a dataset defines, whatever subset of classes a split happens to contain."""
+    if cfg.data.dataset == "synthetic":
+        return {"material": cfg.synthetic.num_materials, "hardness": 2, "roughness": 2, "grasp": 2}
+    from convitac.data.real import LOADERS
+
+    loader = LOADERS.get(cfg.data.dataset)
+    return dict(loader.num_classes()) if loader is not None else {}
+
+
+def select_task(
+    splits: dict[str, Any], task: str, dataset: str, declared: int = 0
+) -> tuple[dict[str, Any], int]:
+    """Keep samples that have a label for ``task``; returns the splits and the class count.
+
+    The count is the dataset's ``declared`` one, or more when labels go beyond it.
+    """
     if task not in TASKS:
         raise ValueError(f"data.task must be one of {TASKS}, got {task!r}")
     if "train" not in splits:
@@ -57,7 +72,7 @@ def select_task(splits: dict[str, Any], task: str, dataset: str) -> tuple[dict[s
             continue
         out[name] = ds if len(keep) == len(y) else ds.subset(keep)
         top = max(top, int(y[keep].max()))
-    return out, max(top + 1, 2)
+    return out, max(top + 1, declared, 2)
 
 
 def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[str, Any]:
@@ -107,7 +122,10 @@ def train(
     run_dir = RunDir(cfg, "train", fabric)
     task = cfg.data.task
     splits, num_classes = select_task(
-        splits if splits is not None else create_dataset(cfg), task, cfg.data.dataset
+        splits if splits is not None else create_dataset(cfg),
+        task,
+        cfg.data.dataset,
+        declared_classes(cfg).get(task, 0),
     )
     train_ds = splits["train"]
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
