@@ -63,9 +63,8 @@ class ModelConfig:
     name: str = "convitac_tiny"  # a name from `convitac list models`
     fusion: str = "concat"  # add | concat | sws
     conditioning: str = "both"  # none | vision | touch | both (none: the network without CEC)
-    cec_tokens: str = (
-        "patch"  # patch | pooled (pooled: the reference release's length-one attention)
-    )
+    cec_tokens: str = "patch"  # patch | pooled (the reference release's length-one attention)
+    cec_residual: bool = False  # add the query to the attention output (the reference's form)
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)

@@ -33,9 +33,9 @@ def test_reference_from_equations():
     assert torch.allclose(attn(x, ctx)[0], expected, atol=1e-6)
 
 
-def _cec(mode):
+def _cec(mode, residual=False):
     enc = create_contrastive_encoder("test_vit", img_size=32)
-    return ContrastiveEmbeddingConditioning(enc, 32, 8, "both", mode)
+    return ContrastiveEmbeddingConditioning(enc, 32, 8, "both", mode, residual=residual)
 
 
 def test_query_changes_the_attention_output_in_patch_mode():
@@ -64,6 +64,21 @@ def test_pooled_mode_is_the_degenerate_length_one_attention():
     a1 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok1)), kv)
     a2 = cec.attn(cec.norm_q(cec.query_proj["vision"](tok2)), kv)
     assert torch.allclose(a1, a2, atol=1e-6)  # the query cannot change the attention output
+    # Eq. 7 alone (no residual): the pooled form's output ignores the query entirely ...
+    assert torch.allclose(cec(fused, tok1, ids), cec(fused, tok2, ids), atol=1e-6)
+    # ... and the reference release's residual is the only way the query gets in.
+    ref = _cec("pooled", residual=True)
+    assert not torch.allclose(ref(fused, tok1, ids), ref(fused, tok2, ids))
+
+
+def test_patch_mode_output_depends_on_the_query_without_a_residual():
+    torch.manual_seed(0)
+    cec = _cec("patch")
+    fused = torch.randn(2, 16, 32)
+    ids = cec.modality_ids(16, 16)
+    out1 = cec(fused, torch.randn(2, 32, 32), ids)
+    out2 = cec(fused, torch.randn(2, 32, 32), ids)
+    assert (out1 - out2).abs().max() > 1e-4  # information enters through the attention weights
 
 
 def test_encoder_is_frozen_and_stays_in_eval():

@@ -88,6 +88,7 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
         "fusion",
         "conditioning",
         "cec_tokens",
+        "cec_residual",
         "token_grid",
         "drop_rate",
         "embed_dim",

@@ -89,7 +89,9 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         num_heads: attention heads (8 in the paper).
         conditioning: which modalities' embeddings form the query: ``vision``, ``touch``, ``both``.
         cec_tokens: ``patch`` (attention over tokens) or ``pooled`` (the reference's length one).
-        residual: add the projected query to the attention output (as the reference release does).
+        residual: add the projected query to the attention output, as the reference release does.
+            Off by default, as in Eq. 7: measured on the synthetic world, the residual let the
+            frozen embeddings crowd out the fused path (README, "Notes on choices").
         attn_impl: see :class:`CrossModalAttention`.
     """
 
@@ -100,7 +102,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         num_heads: int = 8,
         conditioning: str = "both",
         cec_tokens: str = "patch",
-        residual: bool = True,
+        residual: bool = False,
         attn_impl: str = "auto",
     ) -> None:
         super().__init__()

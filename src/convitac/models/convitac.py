@@ -109,7 +109,7 @@ def create_convitac(
     conditioning: str = "both",
     cec_tokens: str = "patch",
     cec_heads: int = 8,
-    cec_residual: bool = True,
+    cec_residual: bool = False,
     attn_impl: str = "auto",
     contrastive_encoder: ContrastiveEncoder | None = None,
     contrastive_name: str = "vit_tiny",
