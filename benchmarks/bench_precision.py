@@ -15,7 +15,7 @@ import torch
 from convitac.models import create_model
 
 
-def step_time(name: str, dtype: torch.dtype | None, reps: int = 5) -> float:
+def step_time(name: str, dtype: torch.dtype | None, reps: int = 8) -> float:
     torch.manual_seed(0)
     model = create_model(name, num_classes=8, conditioning="both")
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], fused=True)
