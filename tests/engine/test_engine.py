@@ -153,3 +153,18 @@ def test_pretrain_with_intra_modal_views_logs_both_terms(tmp_path):
     ]
     steps = [r for r in rows if "cross" in r]
     assert steps and all(np.isfinite(r["cross"]) and np.isfinite(r["intra"]) for r in steps)
+
+
+def test_resume_last_needs_a_run_name_and_a_rerun_starts_a_fresh_log(tmp_path):
+    with pytest.raises(ValueError, match="needs --run.name"):
+        train(_cfg(tmp_path, **{"model.conditioning": "none", "run.resume": "last"}))
+    over = {
+        "model.conditioning": "none",
+        "train.epochs": 1,
+        "run.name": "again",
+        "run.log_every": 1000,
+    }
+    train(_cfg(tmp_path, **over))
+    res = train(_cfg(tmp_path, **over))
+    rows = (res["run_dir"] / "metrics.jsonl").read_text().splitlines()
+    assert len(rows) == 1  # one epoch row, not two runs' rows mixed

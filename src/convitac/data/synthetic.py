@@ -323,7 +323,7 @@ class SyntheticWorld:
         bumps = (torch.cos(math.pi * bf * u + ph) * torch.cos(math.pi * bf * v - ph)).clamp(
             min=0
         ) ** 2
-        smooth = self._noise_bank(g, b, 1, smooth=True)  # (B, 1, H, W) smooth noise
+        smooth = self._noise_bank(g, b, 1)  # (B, 1, H, W) smooth noise
         micro = (
             0.5 * grating
             + self._bump_amp[fc].view(b, 1, 1, 1) * bumps
@@ -399,7 +399,7 @@ class SyntheticWorld:
         # "u8": pixel noise in 0..255 units with the +0.5 of rounding folded in.
         return {"smooth": smooth * 2, "u8": white * (self.noise * 255) + 0.5}
 
-    def _noise_bank(self, g: torch.Generator, b: int, n: int, smooth: bool = False) -> torch.Tensor:
+    def _noise_bank(self, g: torch.Generator, b: int, n: int) -> torch.Tensor:
         """(B, n, H, W) draws from a bank of smooth noise fields."""
         bank = self._banks["smooth"]
         pick = torch.randint(len(bank), (b * n,), generator=g)

@@ -104,11 +104,16 @@ class RunDir:
     """A self-describing run directory: resolved config, version, git SHA, metrics."""
 
     def __init__(self, cfg: Config, command: str, fabric: Fabric | None = None) -> None:
+        if cfg.run.resume == "last" and not cfg.run.name:
+            raise ValueError("--run.resume last needs --run.name: the run directory to continue")
         name = cfg.run.name or f"{command}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
         self.path = Path(cfg.run.out_dir) / name
         self.is_main = fabric is None or fabric.is_global_zero
+        self.metrics_file = self.path / "metrics.jsonl"
         if self.is_main:
             self.path.mkdir(parents=True, exist_ok=True)
+            if not cfg.run.resume and self.metrics_file.exists():
+                self.metrics_file.unlink()  # a new run in an old directory starts a new log
             cfg.save(self.path / "config.yaml")
             meta = {
                 "command": command,
@@ -120,7 +125,6 @@ class RunDir:
                 "precision": str(fabric._precision.__class__.__name__) if fabric else "",
             }
             (self.path / "run.json").write_text(json.dumps(meta, indent=2))
-        self.metrics_file = self.path / "metrics.jsonl"
 
     def log(self, row: dict[str, Any]) -> None:
         if self.is_main:
