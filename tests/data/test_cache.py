@@ -93,3 +93,13 @@ def test_mismatched_parameters_or_source_are_rejected(tmp_path):
         )
     with pytest.raises(DataError, match="no prepared cache"):
         create_dataset(_cfg(root, **{"data.cache": str(tmp_path / "nowhere")}))
+
+
+def test_a_missing_optional_package_names_the_extra(monkeypatch):
+    import sys
+
+    from convitac.data.index import optional_module
+
+    monkeypatch.setitem(sys.modules, "av", None)  # makes `import av` fail as if not installed
+    with pytest.raises(DataError, match=r"pip install 'convitac\[video\]'"):
+        optional_module("av", "video", "decoding videos")

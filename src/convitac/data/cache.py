@@ -25,7 +25,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from convitac.data.folder import DataError, read_image
-from convitac.data.index import Entry, Frame, group_units, labels_array
+from convitac.data.index import Entry, Frame, group_units, labels_array, optional_module
 from convitac.data.sample import ArrayDataset
 
 FORMAT = 1
@@ -45,7 +45,7 @@ def _resize(arr: np.ndarray, size: int, where: str) -> np.ndarray:
 
 def decode_video(path: Path, indices: Sequence[int], size: int) -> dict[int, np.ndarray]:
     """Decode the requested frame indices (negative: from the end) of one video in a single pass."""
-    import av
+    av = optional_module("av", "video", "decoding videos")
 
     want = set(i for i in indices if i >= 0)
     need_tail = any(i < 0 for i in indices)
@@ -79,7 +79,7 @@ def decode_video(path: Path, indices: Sequence[int], size: int) -> dict[int, np.
 def decode_h5(
     path: Path, keys: Sequence[tuple[str, str]], size: int
 ) -> dict[tuple[str, str], np.ndarray]:
-    import h5py
+    h5py = optional_module("h5py", "hdf5", "reading HDF5 files")
 
     out = {}
     try:

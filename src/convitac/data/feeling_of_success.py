@@ -19,7 +19,7 @@ from typing import Any
 
 from convitac.config import DataConfig
 from convitac.data.folder import DataError
-from convitac.data.index import Entry, Frame, Problem
+from convitac.data.index import Entry, Frame, Problem, optional_module
 
 VISION_KEY = "kinectA_rgb_during"
 TOUCH_KEYS = ("gelsightA_during", "gelsightB_during")
@@ -39,7 +39,7 @@ def _text(value: Any) -> str:
 
 
 def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], list[Problem]]:
-    import h5py
+    h5py = optional_module("h5py", "hdf5", "The Feeling of Success")
 
     if not data.root:
         raise DataError(

@@ -166,6 +166,18 @@ class IndexedDataset:
         return out
 
 
+def optional_module(name: str, extra: str, purpose: str) -> Any:
+    """Import PyAV / h5py, or say which extra to install instead of a bare ModuleNotFoundError."""
+    import importlib
+
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError:
+        raise DataError(
+            f"{purpose} needs the {name!r} package: pip install 'convitac[{extra}]'"
+        ) from None
+
+
 def labels_array(entries: Sequence[Entry]) -> dict[str, np.ndarray]:
     return {t: np.array([e.labels.get(t, -1) for e in entries], dtype=np.int64) for t in TASKS}
 

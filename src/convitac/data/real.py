@@ -15,7 +15,14 @@ from convitac.config import DataConfig, SyntheticConfig
 from convitac.data import feeling_of_success, objectfolder_real, touch_and_go
 from convitac.data.cache import load_cache, prepare_cache
 from convitac.data.folder import DataError
-from convitac.data.index import Entry, IndexedDataset, Problem, drop_problematic, format_problems
+from convitac.data.index import (
+    Entry,
+    IndexedDataset,
+    Problem,
+    drop_problematic,
+    format_problems,
+    optional_module,
+)
 from convitac.data.splits import split_by_group, split_by_lists
 from convitac.registry import DATASETS
 
@@ -54,7 +61,7 @@ def check_videos(entries: list[Entry]) -> list[Problem]:
                 need[f.path] = max(need.get(f.path, -1), f.index)
     if not need:
         return []
-    import av
+    av = optional_module("av", "video", "checking videos")
 
     out = []
     for path, top in sorted(need.items()):
