@@ -76,3 +76,10 @@ def test_yaml_file_preset_and_round_trip(tmp_path):
 def test_missing_preset_message():
     with pytest.raises(FileNotFoundError, match="neither a YAML file nor a shipped preset"):
         load_preset("no_such_preset")
+
+
+def test_field_comments_feed_the_help():
+    from convitac.config import ModelConfig, field_comments
+
+    notes = field_comments(ModelConfig)
+    assert "add | concat | sws" in notes["fusion"] and "name" in notes

@@ -31,7 +31,7 @@ def add_config_args(
         help=f"preset name ({', '.join(preset_names())}) or YAML path (default: {preset})",
     )
     groups: dict[str, argparse._ArgumentGroup] = {}
-    for key, tp, default in iter_fields(Config()):
+    for key, tp, default, note in iter_fields(Config()):
         section = key.split(".")[0]
         if section not in sections:
             continue
@@ -42,7 +42,7 @@ def add_config_args(
             dest=key,
             default=argparse.SUPPRESS,
             metavar=_type_name(tp).upper().replace(" | NONE", "?"),
-            help=f"(default: {default})",
+            help=f"{note} (default: {default})".replace("%", "%%").strip(),
         )
 
 

@@ -68,7 +68,7 @@ class ModelConfig:
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)
-    drop_rate: float | None = None
+    drop_rate: float | None = None  # dropout before the classifier (preset default when null)
 
 
 @dataclass
@@ -267,10 +267,33 @@ def config_from_dict(values: dict[str, Any]) -> Config:
     return update(Config(), values, source="saved config")
 
 
-def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any]]:
-    """Yield ``(dotted_key, type, default)`` for every leaf; used to build ``--help``."""
+def field_comments(cls: type) -> dict[str, str]:
+    """The ``# comment`` after each field of a config dataclass, for ``--help``."""
+    import inspect
+    import re
+
+    try:
+        source = inspect.getsource(cls)
+    except (OSError, TypeError):  # no source shipped: help without comments
+        return {}
+    out = {}
+    for line in source.splitlines():
+        m = re.match(r"\s+(\w+): [^=]+=.*?#\s*(.+)$", line)
+        if m:
+            out[m.group(1)] = m.group(2).strip()
+    return out
+
+
+def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any, str]]:
+    """Yield ``(dotted_key, type, default, comment)`` for every leaf; used to build ``--help``."""
     for sec in dataclasses.fields(cfg):
         section = getattr(cfg, sec.name)
         hints = _field_types(type(section))
+        notes = field_comments(type(section))
         for f in dataclasses.fields(section):
-            yield f"{sec.name}.{f.name}", hints[f.name], getattr(section, f.name)
+            yield (
+                f"{sec.name}.{f.name}",
+                hints[f.name],
+                getattr(section, f.name),
+                notes.get(f.name, ""),
+            )
