@@ -9,6 +9,15 @@ import numpy as np
 from PIL import Image
 
 
+def real_cfg(dataset: str, root: Path, **over):
+    """A config reading ``dataset`` from ``root`` at 16 px; ``over`` holds dotted overrides."""
+    from convitac.config import build_config
+
+    return build_config(
+        None, {"data.dataset": dataset, "data.root": str(root), "data.image_size": 16, **over}
+    )
+
+
 def frame_colour(run: int, idx: int, touch: bool) -> int:
     """A grey level that encodes (run, frame index, modality), so pairing can be checked."""
     return (run * 60 + idx * 9 + (5 if touch else 0)) % 250

@@ -9,20 +9,11 @@ from convitac.data import create_dataset
 from convitac.data.folder import DataError, read_image
 from convitac.data.real import prepare
 
-from .fixtures import make_objectfolder_benchmark
+from .fixtures import make_objectfolder_benchmark, real_cfg
 
 
 def _cfg(root, **over):
-    return build_config(
-        None,
-        {
-            "data.dataset": "objectfolder_real",
-            "data.root": str(root),
-            "data.image_size": 16,
-            "data.protocol": "benchmark",
-            **over,
-        },
-    )
+    return real_cfg("objectfolder_real", root, **{"data.protocol": "benchmark", **over})
 
 
 def test_round_trip_equals_direct_reading(tmp_path):

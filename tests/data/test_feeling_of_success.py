@@ -4,25 +4,15 @@ import h5py
 import numpy as np
 import pytest
 
-from convitac.config import build_config
 from convitac.data import create_dataset
 from convitac.data.folder import DataError
 from convitac.data.real import prepare, verify
 
-from .fixtures import FOS_OBJECTS, make_feeling_of_success
+from .fixtures import FOS_OBJECTS, make_feeling_of_success, real_cfg
 
 
 def _cfg(root, **over):
-    return build_config(
-        None,
-        {
-            "data.dataset": "feeling_of_success",
-            "data.root": str(root),
-            "data.image_size": 16,
-            "data.task": "grasp",
-            **over,
-        },
-    )
+    return real_cfg("feeling_of_success", root, **{"data.task": "grasp", **over})
 
 
 def test_index_reads_attributes_and_prepare_decodes_the_during_stage(tmp_path):

@@ -1,25 +1,16 @@
 import pytest
 
-from convitac.config import build_config
 from convitac.data import create_dataset
 from convitac.data.folder import DataError
 from convitac.data.objectfolder_real import MATERIALS
 from convitac.data.real import prepare, verify
 
-from .fixtures import OF_MATERIALS, make_objectfolder_benchmark, make_objectfolder_raw
+from .fixtures import OF_MATERIALS, make_objectfolder_benchmark, make_objectfolder_raw, real_cfg
 
 
 def _cfg(root, **over):
-    return build_config(
-        None,
-        {
-            "data.dataset": "objectfolder_real",
-            "data.root": str(root),
-            "data.image_size": 16,
-            "data.vision_frames": 2,
-            "data.touch_frames": 2,
-            **over,
-        },
+    return real_cfg(
+        "objectfolder_real", root, **{"data.vision_frames": 2, "data.touch_frames": 2, **over}
     )
 
 

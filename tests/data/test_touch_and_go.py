@@ -2,13 +2,12 @@ import shutil
 
 import pytest
 
-from convitac.config import build_config
 from convitac.data import create_dataset
 from convitac.data.folder import DataError
 from convitac.data.real import prepare, splits_for, verify
 from convitac.data.touch_and_go import SOFT, parse_category_reference, window
 
-from .fixtures import TAG_RUNS, frame_colour, make_touch_and_go, write_video
+from .fixtures import TAG_RUNS, frame_colour, make_touch_and_go, real_cfg, write_video
 
 
 @pytest.fixture()
@@ -17,17 +16,10 @@ def tag(tmp_path):
 
 
 def _cfg(root, **over):
-    return build_config(
-        None,
-        {
-            "data.dataset": "touch_and_go",
-            "data.root": str(root),
-            "data.image_size": 16,
-            "data.vision_frames": 3,
-            "data.touch_frames": 3,
-            "run.progress": "false",
-            **over,
-        },
+    return real_cfg(
+        "touch_and_go",
+        root,
+        **{"data.vision_frames": 3, "data.touch_frames": 3, "run.progress": "false", **over},
     )
 
 
