@@ -13,7 +13,7 @@ def tiny_world():
     from convitac.data.synthetic import SyntheticWorld
 
     return SyntheticWorld(
-        num_materials=8, num_objects=16, image_size=32, vision_frames=2, touch_frames=2, seed=3
+        num_materials=8, num_objects=24, image_size=32, vision_frames=2, touch_frames=2, seed=3
     )
 
 

@@ -9,7 +9,7 @@ TINY = [
     "--synthetic.num_samples",
     "96",
     "--synthetic.num_objects",
-    "16",
+    "24",
     "--data.image_size",
     "32",
     "--data.vision_frames",

@@ -78,17 +78,34 @@ def cmd_list(args: argparse.Namespace, cfg: Config) -> int:
 def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.data import world_from_config
     from convitac.data.folder import write_folder
-    from convitac.data.splits import split_by_group
 
     world = world_from_config(cfg.data, cfg.synthetic)
     print(world.summary())
     ds = world.generate(cfg.synthetic.num_samples)
-    splits = split_by_group(
-        ds.object_ids, cfg.data.test_fraction, cfg.data.val_fraction, cfg.data.split_seed
-    )
+    splits = world.split_indices(ds)
     manifest = write_folder(ds, args.out, splits)
     counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
     print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
+    return 0
+
+
+def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import world_from_config
+
+    world = world_from_config(cfg.data, cfg.synthetic)
+    lim = world.limits(args.scenes, seed=args.seed)
+    print(
+        f"Best achievable accuracy on held-out objects ({args.scenes} Monte-Carlo scenes, "
+        f"{world.num_materials} materials, {world.distractors} distractors, "
+        f"confuser_prob {world.confuser_prob}):"
+    )
+    print("| task | vision only | touch only | both | +/- |\n|---|---|---|---|---|")
+    for task, row in lim.items():
+        print(
+            f"| {task} | {row['vision']:.4f} | {row['touch']:.4f} | {row['both']:.4f} | "
+            f"{row['error']:.4f} |"
+        )
+    print("| grasp | n/a | n/a | n/a | depends on continuous press depth and size |")
     return 0
 
 
@@ -179,6 +196,16 @@ def build_parser() -> argparse.ArgumentParser:
         dsub,
     )
     p.add_argument("--out", required=True, help="output directory")
+    p = command(
+        "limits",
+        "best achievable accuracy per task from vision only, touch only and both (synthetic world)",
+        cmd_data_limits,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
+    p.add_argument("--scenes", type=int, default=1_000_000, help="Monte-Carlo scene draws")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Monte-Carlo draws")
     p = command(
         "show",
         "write a contact sheet PNG of samples",

@@ -46,7 +46,7 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
 
     from convitac.data import create_dataset
     from convitac.engine.checkpoint import load_model_and_spec
-    from convitac.engine.evaluate import evaluate, format_confusion
+    from convitac.engine.evaluate import format_confusion, precision_dtype, score
     from convitac.engine.train import select_task
 
     path = Path(args.checkpoint)
@@ -67,14 +67,21 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
         raise ValueError(
             f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})"
         )
-    m = evaluate(
+    # The same scoring function and precision as the run's own final evaluation (eval.json).
+    # (--precision overrides it.)
+    precision = getattr(args, "run.precision", None) or spec.get("precision")
+    m = score(
         model,
         splits[args.split],
         spec["task"],
         spec["num_classes"],
         "cuda" if torch.cuda.is_available() else "cpu",
+        precision_dtype(precision),
     )
-    print(f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']})")
+    print(
+        f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']}, "
+        f"precision {precision or '32-true'})"
+    )
     print(
         f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
     )
@@ -147,6 +154,7 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
     )
     p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
     p.add_argument("--split", default="test", help="which split to score")
+
     p.add_argument("--out", default=None, help="also write the metrics as JSON here")
     for name, help_text, handler in (
         (

@@ -33,8 +33,8 @@ class DataConfig:
     vision_frames: int = 3  # Nv
     touch_frames: int = 3  # Nt
     frame_stride: int = 1  # step between frames of one sequence (real video data)
-    test_fraction: float = 0.3  # object-level held-out fraction for random protocols
-    val_fraction: float = 0.0  # object-level validation fraction taken from the training objects
+    test_fraction: float = 0.2  # share of objects held out for test (random protocols, synthetic)
+    val_fraction: float = 0.2  # share for validation (synthetic: of all objects; real: of train's)
     split_seed: int = 0
     split_file: str | None = None  # explicit split list (dataset specific)
     properties_csv: str | None = None  # per-object hardness/roughness labels (ObjectFolder Real)
@@ -47,10 +47,10 @@ class SyntheticConfig:
     """The procedural visual-tactile world (see :mod:`convitac.data.synthetic`)."""
 
     num_samples: int = 3000
-    num_objects: int = 64  # distinct physical objects; splits are by object
-    num_materials: int = 8  # even; materials form look-alike / feel-alike chains
-    distractors: int = 2  # other objects in the camera view
-    confuser_prob: float = 0.7  # chance a distractor looks like the touched material's feel-alike
+    num_objects: int = 80  # distinct physical objects; splits are by object
+    num_materials: int = 8  # 8, 12 or 16: blocks of 2 appearances x 2 micro-geometries
+    distractors: int = 2  # other objects in the camera view (0-3)
+    confuser_prob: float = 0.9  # chance a distractor shows the touched block's other appearance
     noise: float = 0.03  # pixel noise std (0..1 scale)
     label_noise: float = 0.1  # grasp label flip probability
     seed: int = 0
@@ -63,6 +63,9 @@ class ModelConfig:
     name: str = "convitac_tiny"  # a name from `convitac list models`
     fusion: str = "concat"  # add | concat | sws
     conditioning: str = "both"  # none | vision | touch | both (none: the network without CEC)
+    conditioning_source: str = (
+        "stage1"  # stage1 | random_frozen | learned: where CEC's queries come from
+    )
     cec_tokens: str = "patch"  # patch | pooled (the reference release's length-one attention)
     cec_residual: bool = False  # add the query to the attention output (the reference's form)
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)

@@ -10,12 +10,20 @@ from PIL import Image
 
 
 def real_cfg(dataset: str, root: Path, **over):
-    """A config reading ``dataset`` from ``root`` at 16 px; ``over`` holds dotted overrides."""
+    """A config reading ``dataset`` from ``root`` at 16 px; ``over`` holds dotted overrides.
+
+    The fixture trees hold a handful of objects, so no validation split unless a test asks.
+    """
     from convitac.config import build_config
 
-    return build_config(
-        None, {"data.dataset": dataset, "data.root": str(root), "data.image_size": 16, **over}
-    )
+    base = {
+        "data.dataset": dataset,
+        "data.root": str(root),
+        "data.image_size": 16,
+        "data.test_fraction": 0.3,
+        "data.val_fraction": 0.0,
+    }
+    return build_config(None, {**base, **over})
 
 
 def frame_colour(run: int, idx: int, touch: bool) -> int:

@@ -80,6 +80,16 @@ def test_mvitac_protocol_ships_the_32_8_object_lists(tmp_path):
     s = create_dataset(cfg)
     assert set(s["train"].object_ids) == {"cinnamon", "potato", "lime"}
     assert set(s["test"].object_ids) == {"metal_can", "soft_zebra"}  # unlisted_mug is left out
+    # a protocol without a val split gets one carved from its training objects
+    cfg.data.val_fraction = 0.34
+    v = create_dataset(cfg)
+    assert len(set(v["val"].object_ids)) == 1
+    assert set(v["train"].object_ids) | set(v["val"].object_ids) == {"cinnamon", "potato", "lime"}
+    assert not set(v["train"].object_ids) & set(v["val"].object_ids)
+    assert set(v["test"].object_ids) == {"metal_can", "soft_zebra"}
+    cfg.data.val_fraction = 0.9  # 3 training objects cannot give 3 to val and keep one
+    with pytest.raises(ValueError, match="cannot carve data.val_fraction=0.9"):
+        create_dataset(cfg)
 
 
 def test_problems_name_the_file_and_grasp(tmp_path):

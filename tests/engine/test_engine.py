@@ -10,7 +10,7 @@ from convitac.engine.train import train
 
 TINY = {
     "synthetic.num_samples": 160,
-    "synthetic.num_objects": 16,
+    "synthetic.num_objects": 24,
     "data.image_size": 32,
     "data.vision_frames": 2,
     "data.touch_frames": 2,
@@ -120,11 +120,10 @@ def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
             "data.task": "roughness",
             "synthetic.distractors": 0,
             "synthetic.num_objects": 64,
-            "synthetic.num_samples": 768,
+            "synthetic.num_samples": 1024,
             "data.image_size": 48,
             "train.epochs": 6,
             "train.lr": 0.003,
-            "data.test_fraction": 0.25,
         },
     )
     res = train(cfg)

@@ -8,7 +8,6 @@ from convitac.config import Config, DataConfig, SyntheticConfig
 from convitac.data.folder import DataError, FolderDataset
 from convitac.data.loader import BatchLoader
 from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
-from convitac.data.splits import split_by_group
 from convitac.data.synthetic import SyntheticWorld
 from convitac.registry import DATASETS
 
@@ -38,14 +37,18 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
         noise=synthetic.noise,
         label_noise=synthetic.label_noise,
         seed=synthetic.seed,
+        test_fraction=data.test_fraction,
+        val_fraction=data.val_fraction,
+        split_seed=data.split_seed,
     )
 
 
 @DATASETS.register("synthetic")
 def _synthetic(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
-    ds = world_from_config(data, synthetic).generate(synthetic.num_samples)
-    idx = split_by_group(ds.object_ids, data.test_fraction, data.val_fraction, data.split_seed)
-    return {name: ds.subset(i) for name, i in idx.items() if len(i)}
+    world = world_from_config(data, synthetic)
+    ds = world.generate(synthetic.num_samples)
+    # The world's own object split: distractors were drawn from the touched object's split.
+    return {name: ds.subset(i) for name, i in world.split_indices(ds).items() if len(i)}
 
 
 @DATASETS.register("folder")
@@ -55,7 +58,11 @@ def _folder(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
     full = FolderDataset(data.root, image_size=data.image_size, skip_missing=data.skip_missing)
     if full.skipped:
         print(f"skipped {len(full.skipped)} rows with missing files (data.skip_missing=true)")
-    return {name: full.to_arrays(idx) for name, idx in full.splits().items()}
+    from convitac.data.splits import carve_val
+
+    groups = [r["group"] for r in full.rows]
+    idx = carve_val(full.splits(), groups, data.val_fraction, data.split_seed, str(full.manifest))
+    return {name: full.to_arrays(i) for name, i in idx.items() if len(i)}
 
 
 def create_dataset(cfg: Config | None = None, **overrides: Any) -> dict[str, Any]:

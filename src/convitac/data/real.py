@@ -23,7 +23,7 @@ from convitac.data.index import (
     format_problems,
     optional_module,
 )
-from convitac.data.splits import split_by_group, split_by_lists
+from convitac.data.splits import carve_val, split_by_group, split_by_lists
 from convitac.registry import DATASETS
 
 LOADERS: dict[str, ModuleType] = {
@@ -120,7 +120,9 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
     elif kind == "mvitac":
         idx = split_by_lists(groups, feeling_of_success.MVITAC_OBJECTS)
     else:
-        idx = split_by_group(groups, data.test_fraction, data.val_fraction, data.split_seed)
+        idx = split_by_group(groups, data.test_fraction, 0.0, data.split_seed)
+    # Every protocol gets a validation split carved from its training objects (data.val_fraction).
+    idx = carve_val(idx, groups, data.val_fraction, data.split_seed, f"{name}/{data.protocol}")
     return {n: ds.subset(i) for n, i in idx.items() if len(i)}
 
 

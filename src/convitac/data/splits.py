@@ -60,3 +60,32 @@ def split_by_lists(
         s: np.array([i for i, k in enumerate(keys) if owner.get(k) == s], dtype=np.int64)
         for s in lists
     }
+
+
+def carve_val(
+    idx: Mapping[str, Any],
+    groups: Sequence[Any],
+    val_fraction: float,
+    seed: int = 0,
+    source: str = "dataset",
+) -> dict[str, np.ndarray]:
+    """Move ``val_fraction`` of the training groups to a new ``val`` split (by group).
+
+    A protocol that already has a ``val`` split keeps it; ``val_fraction == 0`` changes nothing.
+    """
+    out = {k: np.asarray(v, dtype=np.int64) for k, v in idx.items()}
+    if val_fraction <= 0 or len(out.get("val", [])):
+        return out
+    if "train" not in out or not len(out["train"]):
+        raise ValueError(f"{source}: no training samples to carve a validation split from")
+    train = out["train"]
+    train_groups = [groups[i] for i in train]
+    try:
+        inner = split_by_group(train_groups, val_fraction, 0.0, seed)
+    except ValueError as e:
+        raise ValueError(
+            f"{source}: cannot carve data.val_fraction={val_fraction} of the training objects "
+            f"into a validation split ({e}); set data.val_fraction 0 to train without one"
+        ) from None
+    out["train"], out["val"] = train[inner["train"]], train[inner["test"]]
+    return out

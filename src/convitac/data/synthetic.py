@@ -1,24 +1,35 @@
-"""A procedural visual-tactile world in which the paper's mechanism matters.
+"""A procedural visual-tactile world in which only the pair of modalities identifies the material.
 
 What it models (DESIGN section 6):
 
 * **Materials** have a *visual appearance* (colour and a printed pattern) and a *tactile
   micro-geometry* (a height field: a grating with a frequency and orientation, a bump lattice and
-  smoothed noise), plus hardness and roughness. Materials are arranged in a chain so that material
-  ``m`` shares its appearance with ``m ^ 1`` (a *look-alike*) and its micro-geometry with
-  :func:`feel_alike` ``(m)`` (a *feel-alike*). Vision alone therefore caps material accuracy at
-  50%, touch alone at 50%; only the pair identifies the material.
+  smoothed noise), plus hardness and roughness. Materials come in **blocks of four**, a 2 x 2 of
+  two appearances and two micro-geometries: material ``m = 4b + 2i + j`` has appearance ``2b + i``
+  and feel ``2b + j``. Its *look-alike* is ``m ^ 1`` (same appearance, other feel) and its
+  *feel-alike* ``m ^ 2`` (same feel, other appearance). Hardness and roughness are functions of
+  the feel only (so they are felt, and differ from each other for every valid ``num_materials``).
 * **Scenes** hold the touched object and ``distractors`` other objects. A tactile sensor (a grey
   bar with a red tip) comes down from the top of the image and presses the touched object; only
-  that object's material is the label. With probability ``confuser_prob`` one distractor is the
-  touched material's feel-alike, so a model that does not find the contact region in the image
-  cannot tell which appearance the touch belongs to.
+  that object's material is the label. With probability ``confuser_prob`` the first distractor is
+  a *confuser*: an object of the block's other appearance (random feel), so the scene shows both
+  appearances the touch is compatible with, and only the contact location says which one was
+  touched. Other distractors are drawn uniformly over all materials. Nothing outside the touched
+  object depends on which member of a look-alike pair was touched, so vision alone is capped at
+  50% material accuracy; touch never sees the scene, so touch alone is capped at 50% too
+  (:meth:`SyntheticWorld.limits` computes both from the generator's own sampling).
+* **Splits** are part of the world: objects are assigned to train / val / test (stratified by
+  material) and every distractor is drawn from the touched object's own split, so a held-out
+  object never appears in a training scene in any role.
 * **Touch** is rendered GelSight-style: the object's surface (a sphere of object-specific radius
   carrying the micro-geometry) is pressed into the gel over ``touch_frames`` frames of growing
   depth; softer materials spread into a larger contact area; the height field is shaded by three
   coloured lights, marker dots move with the gel, and pixel noise is added.
 * **Grasp success** depends on friction (roughness), softness, press depth and the object's mass
   (its size in the image), with ``label_noise`` of the labels flipped.
+* **Ground truth for explanations**: every sample's ``meta`` carries ``contact_px`` (the sensor
+  tip's pixel position ``(x, y)`` in each camera frame) and ``contact_mask`` (the ``(H, W)`` bool
+  contact region of the last tactile frame).
 
 Every sample is a deterministic function of ``(seed, index)``: rendering happens in fixed chunks
 with their own generators, so ``generate(n)`` returns a prefix of ``generate(m)`` for ``n <= m``.
@@ -51,14 +62,18 @@ _COLOURS = [
 _FEELS = ["ridged", "pitted", "grooved", "pebbled", "combed", "dimpled", "ribbed", "knurled"]
 
 
-def look_alike(m: int, num_materials: int) -> int:
+SPLITS = ("train", "val", "test")
+VALID_MATERIALS = (8, 12, 16)
+
+
+def look_alike(m: int, num_materials: int = 8) -> int:
     """The material that looks exactly like ``m`` but feels different."""
     return m ^ 1
 
 
-def feel_alike(m: int, num_materials: int) -> int:
+def feel_alike(m: int, num_materials: int = 8) -> int:
     """The material that feels exactly like ``m`` but looks different."""
-    return (m + 1) % num_materials if m % 2 else (m - 1) % num_materials
+    return m ^ 2
 
 
 @dataclass(frozen=True)
@@ -76,7 +91,8 @@ class SyntheticWorld:
     """Generator of visual-tactile samples. See the module docstring for what it models.
 
     Args:
-        num_materials: even number of materials, at most 16.
+        num_materials: 8, 12 or 16 (blocks of four; with 4 materials hardness would have to equal
+            roughness or its complement, since both may depend on the feel only).
         num_objects: distinct objects; object ``o`` is made of material ``o % num_materials``.
         image_size: side of the square vision and touch frames, in pixels.
         vision_frames: ``Nv``, camera frames of the approach and press.
@@ -86,6 +102,9 @@ class SyntheticWorld:
         noise: pixel noise standard deviation on a 0..1 scale.
         label_noise: fraction of grasp labels flipped.
         seed: seeds everything.
+        test_fraction, val_fraction: fractions of each material's objects held out for test and
+            validation (at least one object each when the fraction is above zero).
+        split_seed: seeds the object split.
     """
 
     def __init__(
@@ -96,13 +115,18 @@ class SyntheticWorld:
         vision_frames: int = 3,
         touch_frames: int = 3,
         distractors: int = 2,
-        confuser_prob: float = 0.7,
+        confuser_prob: float = 0.9,
         noise: float = 0.03,
         label_noise: float = 0.1,
         seed: int = 0,
+        test_fraction: float = 0.2,
+        val_fraction: float = 0.2,
+        split_seed: int = 0,
     ) -> None:
-        if num_materials < 4 or num_materials % 2 or num_materials > 2 * len(_COLOURS):
-            raise ValueError(f"num_materials must be even and in [4, 16], got {num_materials}")
+        if num_materials not in VALID_MATERIALS:
+            raise ValueError(
+                f"num_materials must be one of {VALID_MATERIALS} (blocks of four), got {num_materials}"
+            )
         if num_objects < num_materials:
             raise ValueError(
                 f"num_objects ({num_objects}) must be >= num_materials ({num_materials})"
@@ -113,6 +137,8 @@ class SyntheticWorld:
             raise ValueError(f"image_size must be >= 16, got {image_size}")
         if vision_frames < 1 or touch_frames < 1:
             raise ValueError("vision_frames and touch_frames must be >= 1")
+        if not 0 <= confuser_prob <= 1:
+            raise ValueError(f"confuser_prob must be in [0, 1], got {confuser_prob}")
         self.num_materials = num_materials
         self.num_objects = num_objects
         self.image_size = image_size
@@ -126,17 +152,22 @@ class SyntheticWorld:
 
         k = num_materials
         m = torch.arange(k)
-        feel = ((m + 1) % k) // 2
-        n_classes = k // 2
+        n_classes = k // 2  # appearance classes, and feel classes
+        block, i, j = m // 4, (m // 2) % 2, m % 2
+        appearance = 2 * block + i
+        feel = 2 * block + j
         g = torch.Generator().manual_seed(seed * 7919 + 1)
-        # Hardness and roughness belong to the micro-geometry class, balanced over classes.
-        rough_of_feel = torch.arange(n_classes) % 2
-        hard_of_feel = (torch.arange(n_classes) // 2) % 2
-        if n_classes % 4:  # odd class counts: fill hardness alternately from the other end
-            hard_of_feel = torch.flip(torch.arange(n_classes) % 2, [0])
-        names = tuple(f"{_COLOURS[m_ // 2][0]}-{_FEELS[int(feel[m_])]}" for m_ in range(k))
+        # Hardness and roughness are functions of the feel class f = 2b + j: rough = j, and
+        # hard = j XOR (b odd), so within every appearance one material is hard and one soft, and
+        # hardness differs from roughness and from its complement whenever there are two blocks.
+        f = torch.arange(n_classes)
+        rough_of_feel = f % 2
+        hard_of_feel = (f % 2) ^ ((f // 2) % 2)
+        names = tuple(
+            f"{_COLOURS[int(appearance[m_])][0]}-{_FEELS[int(feel[m_])]}" for m_ in range(k)
+        )
         self.materials = MaterialTable(
-            appearance=m // 2,
+            appearance=appearance,
             feel=feel,
             hardness=hard_of_feel[feel],
             roughness=rough_of_feel[feel],
@@ -171,7 +202,122 @@ class SyntheticWorld:
         o = torch.randint(num_objects, (4096,), generator=ref)
         depth = 0.55 + 0.45 * torch.rand(4096, generator=ref)
         self._grasp_tau = float(self._grip_margin(o, depth).median())
+        self.test_fraction, self.val_fraction, self.split_seed = (
+            test_fraction,
+            val_fraction,
+            split_seed,
+        )
+        self.object_split = self._split_objects(test_fraction, val_fraction, split_seed)
+        self._pool, self._pool_size = self._object_pools()
         self._banks = self._make_banks()
+
+    # ----------------------------------------------------------------------------------------
+    def _split_objects(self, test_fraction: float, val_fraction: float, seed: int) -> torch.Tensor:
+        """(num_objects,) split index (0 train, 1 val, 2 test), stratified by material."""
+        if not 0 <= test_fraction < 1 or not 0 <= val_fraction < 1:
+            raise ValueError(
+                f"test_fraction and val_fraction must be in [0, 1), got {test_fraction}, {val_fraction}"
+            )
+        g = torch.Generator().manual_seed(seed * 104729 + 17)
+        split = torch.zeros(self.num_objects, dtype=torch.long)
+        for mat in range(self.num_materials):
+            objs = torch.nonzero(self.object_material == mat).flatten()
+            objs = objs[torch.randperm(len(objs), generator=g)]
+            n_test = max(1, round(test_fraction * len(objs))) if test_fraction > 0 else 0
+            n_val = max(1, round(val_fraction * len(objs))) if val_fraction > 0 else 0
+            if n_test + n_val >= len(objs):
+                raise ValueError(
+                    f"material {mat} has {len(objs)} objects, too few for {n_test} test and "
+                    f"{n_val} val objects plus one for training: raise num_objects "
+                    f"(now {self.num_objects}) or lower the fractions"
+                )
+            split[objs[:n_test]] = 2
+            split[objs[n_test : n_test + n_val]] = 1
+        return split
+
+    def _object_pools(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Objects of each (split, material), padded: ``pool[s, m, :size[s, m]]``."""
+        k = self.num_materials
+        size = torch.zeros(len(SPLITS), k, dtype=torch.long)
+        width = int(torch.bincount(self.object_material).max())
+        pool = torch.zeros(len(SPLITS), k, width, dtype=torch.long)
+        for s_ in range(len(SPLITS)):
+            for mat in range(k):
+                objs = torch.nonzero(
+                    (self.object_split == s_) & (self.object_material == mat)
+                ).flatten()
+                size[s_, mat] = len(objs)
+                pool[s_, mat, : len(objs)] = objs
+        return pool, size
+
+    def split_indices(self, ds: ArrayDataset) -> dict[str, np.ndarray]:
+        """Sample indices of ``ds`` (generated by this world) per split, by touched object."""
+        obj = np.array([int(str(o)[3:]) for o in ds.object_ids])
+        split = self.object_split.numpy()[obj]
+        return {name: np.flatnonzero(split == i) for i, name in enumerate(SPLITS)}
+
+    def sample_scene_materials(self, g: torch.Generator, mat: torch.Tensor) -> torch.Tensor:
+        """Distractor materials ``(B, distractors)`` for touched materials ``mat`` (B,).
+
+        The one place scene composition is drawn, shared by rendering and :meth:`limits`. Slot 0 is
+        a confuser with probability ``confuser_prob``: the block's other appearance, random feel.
+        Every other draw is uniform over all materials, whatever was touched.
+        """
+        b, k = len(mat), self.num_materials
+        d_mat = torch.randint(k, (b, max(self.distractors, 1)), generator=g)
+        if self.distractors:
+            other_look = (mat ^ 2) ^ torch.randint(2, (b,), generator=g)  # (a', random feel)
+            confuse = torch.rand(b, generator=g) < self.confuser_prob
+            d_mat[:, 0] = torch.where(confuse, other_look, d_mat[:, 0])
+        return d_mat[:, : self.distractors]
+
+    def limits(self, num_scenes: int = 1_000_000, seed: int = 0) -> dict[str, dict[str, float]]:
+        """Best achievable accuracy per task from one modality, the other, and both.
+
+        Monte-Carlo over scene draws made by :meth:`sample_scene_materials` (the generator's own
+        sampling). What each modality can observe, for an object it has never seen (object
+        attributes such as tint, size, shape and curvature are drawn independently of the
+        material, so they carry no label information on held-out objects):
+
+        * vision: the touched object's appearance class (the contact is visible) and the
+          appearance classes of the distractors (positions are drawn independently of materials);
+        * touch: the touched object's feel class (which fixes grating, bumps, noise amplitude,
+          hardness and hence the contact spread, and roughness);
+        * both: the material itself, i.e. 1.0 for the material properties.
+
+        The estimate is cross-fitted, so it is not biased upwards the way the plug-in maximum is:
+        the scenes are split in two halves, the best rule (the most frequent label of each
+        observation) is read off one half and scored on the other, both ways, and averaged.
+        ``error`` is three binomial standard errors (a 99.7% half-width). Grasp depends on
+        continuous quantities (press depth, size) and is left out.
+        """
+        g = torch.Generator().manual_seed(seed)
+        mt = self.materials
+        mat = torch.randint(self.num_materials, (num_scenes,), generator=g)
+        d_app = mt.appearance[self.sample_scene_materials(g, mat)].sort(1).values  # multiset
+        a = int(mt.appearance.max()) + 1
+        code = mt.appearance[mat].clone()
+        for c in range(d_app.shape[1]):
+            code = code * a + d_app[:, c]
+        keys = {"vision": code, "touch": mt.feel[mat], "both": mat}
+        half = torch.arange(num_scenes) % 2 == 0
+        out: dict[str, dict[str, float]] = {}
+        for task, y in (
+            ("material", mat),
+            ("hardness", mt.hardness[mat]),
+            ("roughness", mt.roughness[mat]),
+        ):
+            row = {}
+            for name, key in keys.items():
+                hits = 0
+                for fit, score in ((half, ~half), (~half, half)):
+                    rule = _majority_rule(key[fit], y[fit], int(key.max()) + 1)
+                    hits += int((rule[key[score]] == y[score]).sum())
+                row[name] = hits / num_scenes
+            p = max(row["vision"], row["touch"])
+            row["error"] = 3 * math.sqrt(max(p * (1 - p), 0.25 / num_scenes) / num_scenes)
+            out[task] = row
+        return out
 
     # ----------------------------------------------------------------------------------------
     def _grip_margin(self, obj: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -184,7 +330,9 @@ class SyntheticWorld:
         rows = [
             f"Synthetic visual-tactile world: {k} materials, {self.num_objects} objects, "
             f"{self.image_size}px, Nv={self.vision_frames} Nt={self.touch_frames}, "
-            f"{self.distractors} distractors, seed {self.seed}",
+            f"{self.distractors} distractors (confuser p={self.confuser_prob}), seed {self.seed}, "
+            f"objects train/val/test "
+            + "/".join(str(int((self.object_split == i).sum())) for i in range(len(SPLITS))),
             f"{'id':>3} {'material':<18} {'hard':>4} {'rough':>5} {'looks like':>10} {'feels like':>10}",
         ]
         mt = self.materials
@@ -193,7 +341,11 @@ class SyntheticWorld:
                 f"{m:>3} {mt.names[m]:<18} {int(mt.hardness[m]):>4} {int(mt.roughness[m]):>5} "
                 f"{look_alike(m, k):>10} {feel_alike(m, k):>10}"
             )
-        rows.append("Vision alone or touch alone can reach at most 50% material accuracy.")
+        lim = self.limits(50_000)["material"]
+        rows.append(
+            f"Best possible material accuracy (Monte-Carlo over scenes, +/- {lim['error']:.3f}): "
+            f"vision only {lim['vision']:.3f}, touch only {lim['touch']:.3f}, both {lim['both']:.3f}"
+        )
         return "\n".join(rows)
 
     def generate(self, num_samples: int, start: int = 0) -> ArrayDataset:
@@ -208,6 +360,8 @@ class SyntheticWorld:
             for t in ("material", "hardness", "roughness", "grasp")
         }
         objects = np.empty(num_samples, np.int64)
+        tips = np.empty((num_samples, self.vision_frames, 2), np.int64)
+        masks = np.empty((num_samples, s, s), np.bool_)
         end = start + num_samples
         for c0 in range((start // CHUNK) * CHUNK, end, CHUNK):
             chunk = self._render_chunk(c0 // CHUNK)
@@ -219,18 +373,22 @@ class SyntheticWorld:
             for t in labels:
                 labels[t][dst] = chunk[t][src]
             objects[dst] = chunk["object"][src]
+            tips[dst] = chunk["tip_px"][src]
+            masks[dst] = chunk["contact_mask"][src]
         meta: dict[str, list[Any]] = {
             "dataset": ["synthetic"] * num_samples,
             "object_id": [f"obj{o:03d}" for o in objects],
             "sequence_id": [f"seq{start + i:06d}" for i in range(num_samples)],
             "frame": [0] * num_samples,
+            "contact_px": [tips[i] for i in range(num_samples)],  # (Nv, 2) x, y per camera frame
+            "contact_mask": [masks[i] for i in range(num_samples)],  # (H, W) last tactile frame
         }
         return ArrayDataset(vision=vision, touch=touch, labels=labels, meta=meta)
 
     # ----------------------------------------------------------------------------------------
     def _render_chunk(self, chunk_index: int) -> dict[str, np.ndarray]:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + chunk_index * 7 + 11)
-        b, k, s = CHUNK, self.num_materials, self.image_size
+        b, s = CHUNK, self.image_size
         mt = self.materials
         # Which object is touched: objects are visited in shuffled rounds, so counts stay balanced.
         first = chunk_index * CHUNK
@@ -250,16 +408,15 @@ class SyntheticWorld:
         quad = torch.stack([torch.randperm(4, generator=g)[:n_obj] for _ in range(b)])  # (B, n_obj)
         cx = 0.27 + 0.46 * (quad % 2).float() + 0.05 * (torch.rand(b, n_obj, generator=g) - 0.5)
         cy = 0.30 + 0.44 * (quad // 2).float() + 0.05 * (torch.rand(b, n_obj, generator=g) - 0.5)
-        other = torch.randint(self.num_objects, (b, max(self.distractors, 1)), generator=g)
-        d_mat = self.object_material[other]
-        # Distractors never share the touched material; one may be its feel-alike (the confuser).
-        d_mat = torch.where(d_mat == mat[:, None], (d_mat + 2) % k, d_mat)
-        if self.distractors:
-            partner = torch.tensor([feel_alike(int(m), k) for m in range(k)])[mat]
-            confuse = torch.rand(b, generator=g) < self.confuser_prob
-            d_mat[:, 0] = torch.where(confuse, partner, d_mat[:, 0])
-        scene_mat = torch.cat([mat[:, None], d_mat[:, : self.distractors]], 1)  # (B, n_obj)
-        scene_obj = torch.cat([obj[:, None], other[:, : self.distractors]], 1)
+        # Distractors: materials from the shared sampler, then an object of that material from the
+        # touched object's own split (a held-out object never appears in a training scene).
+        d_mat = self.sample_scene_materials(g, mat)  # (B, d)
+        split = self.object_split[obj][:, None].expand_as(d_mat)
+        size = self._pool_size[split, d_mat]
+        pick = (torch.rand(d_mat.shape, generator=g) * size).long()
+        other = self._pool[split, d_mat, pick]  # (B, d)
+        scene_mat = torch.cat([mat[:, None], d_mat], 1)  # (B, n_obj)
+        scene_obj = torch.cat([obj[:, None], other], 1)
         radius = self.object_radius[scene_obj]  # (B, n_obj)
         shape = self.object_shape[scene_obj]
         tint = self.object_tint[scene_obj]  # (B, n_obj, 3)
@@ -296,13 +453,15 @@ class SyntheticWorld:
         px = cx[:, 0] + 0.35 * radius[:, 0] * (torch.rand(b, generator=g) - 0.5)
         py = cy[:, 0] + 0.35 * radius[:, 0] * (torch.rand(b, generator=g) - 0.5)
         nv = self.vision_frames
-        half_w = 0.05
+        half_w = 0.04  # a small contact cue: the sensor is a thin bar with a small tip
         vis = torch.empty(b, nv, 3, s, s)
         red = torch.tensor([0.95, 0.1, 0.1]).view(1, 3, 1, 1).expand(b, 3, s, s)
         grey = torch.tensor(0.22).expand(b, 3, s, s)
         ax = torch.sigmoid((half_w - (xx - px.view(b, 1, 1)).abs()) * (s * 1.5))  # (B, 1, W)
+        tip_y = torch.stack([py - 0.12 * (nv - 1 - t) / max(nv - 1, 1) for t in range(nv)], 1)
+        tip_px = (torch.stack([px[:, None].expand(b, nv), tip_y], 2) * s).long().clamp_(0, s - 1)
         for t in range(nv):
-            tip = (py - 0.12 * (nv - 1 - t) / max(nv - 1, 1)).view(b, 1, 1)  # sensor descends
+            tip = tip_y[:, t].view(b, 1, 1)  # the sensor descends
             body = ax * torch.sigmoid((tip - yy) * (s * 1.5))  # (B, H, W)
             tip_d2 = (xx - px.view(b, 1, 1)) ** 2 + (yy - tip) ** 2
             tip_m = torch.sigmoid((half_w * 0.9 - tip_d2.sqrt()) * (s * 1.5))
@@ -384,8 +543,11 @@ class SyntheticWorld:
             "object": obj.numpy(),
             "contact": torch.stack([px, py], 1).numpy(),
             "scene_material": scene_mat.numpy(),
+            "scene_object": scene_obj.numpy(),
             "centres": torch.stack([cx, cy], 2).numpy(),
             "radius": radius.numpy(),
+            "tip_px": tip_px.numpy(),  # (B, Nv, 2) x, y in pixels
+            "contact_mask": (pen[:, -1] > 0).numpy(),  # (B, H, W), last tactile frame
         }
 
     def _make_banks(self) -> dict[str, torch.Tensor]:
@@ -415,3 +577,14 @@ class SyntheticWorld:
     def render_debug(self, chunk_index: int = 0) -> dict[str, np.ndarray]:
         """One raw chunk with scene geometry (contact point, object centres); for tests."""
         return self._render_chunk(chunk_index)
+
+
+def _majority_rule(key: torch.Tensor, y: torch.Tensor, num_keys: int) -> torch.Tensor:
+    """(num_keys,) the most frequent label of each key (ties: the smaller label; unseen: -1)."""
+    num_labels = int(y.max()) + 1
+    counts = torch.zeros(num_keys * num_labels, dtype=torch.long)
+    counts.index_add_(0, key * num_labels + y, torch.ones_like(key))
+    counts = counts.view(num_keys, num_labels)
+    rule = counts.argmax(1)
+    rule[counts.sum(1) == 0] = -1
+    return rule

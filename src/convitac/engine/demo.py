@@ -35,7 +35,7 @@ COLUMNS = [
 
 QUICK = {
     "synthetic.num_samples": 256,
-    "synthetic.num_objects": 16,
+    "synthetic.num_objects": 24,
     "data.image_size": 32,
     "data.vision_frames": 2,
     "data.touch_frames": 2,

@@ -86,3 +86,54 @@ def format_confusion(confusion: list[list[int]], names: list[str] | None = None)
     for name, row in zip(names, confusion, strict=True):
         rows.append(f"{name:>{width}} | " + " ".join(f"{int(c):>{width}}" for c in row))
     return "\n".join(rows)
+
+
+@torch.no_grad()
+def cache_tokens(
+    model: Any,
+    ds: Any,
+    device: torch.device | str,
+    autocast_dtype: torch.dtype | None,
+    batch_size: int = 64,
+) -> torch.Tensor:
+    """Frozen ``E^c`` tokens for every sample of ``ds``: (M, Lq, Dc) on the CPU.
+
+    Computed under the run's autocast and stored in the dtype autocast computes in (fp32 without
+    it), so cached and uncached evaluation see tokens of the same precision.
+    """
+    device = torch.device(device)
+    chunks = []
+    store = autocast_dtype or torch.float32
+    for batch in BatchLoader(ds, batch_size):
+        v, t = prepare(batch["vision"].to(device)), prepare(batch["touch"].to(device))
+        with torch.autocast(
+            device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
+        ):
+            chunks.append(model.contrastive_tokens(v, t).to(store).cpu())
+    return torch.cat(chunks)
+
+
+def score(
+    model: Any,
+    dataset: Any,
+    task: str,
+    num_classes: int,
+    device: torch.device | str = "cpu",
+    autocast_dtype: torch.dtype | None = None,
+) -> dict[str, Any]:
+    """Score a split the one way every reported number is computed (train's final test, eval).
+
+    With a cacheable CEC the frozen tokens are computed first (:func:`cache_tokens`), exactly as
+    for validation during training; then :func:`evaluate` runs the rest of the model.
+    """
+    cec = getattr(model, "cec", None)
+    tokens = None
+    if cec is not None and cec.cacheable:
+        tokens = cache_tokens(model, dataset, device, autocast_dtype)
+    return evaluate(model, dataset, task, num_classes, device, 64, tokens, autocast_dtype)
+
+
+def precision_dtype(precision: str | None) -> torch.dtype | None:
+    """Autocast dtype of a Fabric precision string (``bf16-mixed`` -> bfloat16)."""
+    p = str(precision or "")
+    return torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None

@@ -17,11 +17,10 @@ import torch.nn.functional as F
 
 from convitac.config import TASKS, Config
 from convitac.data import create_dataset
-from convitac.data.loader import BatchLoader
 from convitac.data.sample import ArrayDataset
-from convitac.data.transforms import light_augment, normalize, prepare, to_unit
-from convitac.engine.checkpoint import atomic_save, export_model, load_encoder
-from convitac.engine.evaluate import evaluate, format_confusion
+from convitac.data.transforms import light_augment, normalize, to_unit
+from convitac.engine.checkpoint import atomic_save, export_model, load_checkpoint, load_encoder
+from convitac.engine.evaluate import cache_tokens, evaluate, format_confusion, score
 from convitac.engine.loop import (
     RunDir,
     autocast_dtype,
@@ -30,7 +29,7 @@ from convitac.engine.loop import (
     setup_fabric,
     training_loader,
 )
-from convitac.models import create_model
+from convitac.models import create_contrastive_encoder, create_model
 
 
 def task_labels(ds: Any, task: str) -> np.ndarray:
@@ -87,6 +86,7 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     for key in (
         "fusion",
         "conditioning",
+        "conditioning_source",
         "cec_tokens",
         "cec_residual",
         "token_grid",
@@ -99,17 +99,34 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     return kw
 
 
-@torch.no_grad()
-def cache_tokens(
-    model: Any, ds: Any, device: torch.device, batch_size: int, dtype: torch.dtype | None
-) -> torch.Tensor:
-    """Frozen ``E^c`` tokens for every sample of ``ds``: (M, Lq, Dc), kept on the CPU in bf16."""
-    chunks = []
-    for batch in BatchLoader(ds, batch_size):
-        v, t = prepare(batch["vision"].to(device)), prepare(batch["touch"].to(device))
-        with torch.autocast(device.type, dtype=dtype or torch.float32, enabled=dtype is not None):
-            chunks.append(model.contrastive_tokens(v, t).to(torch.bfloat16).cpu())
-    return torch.cat(chunks)
+def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_size: int) -> Any:
+    """The frozen encoder CEC's queries come from, per ``model.conditioning_source``.
+
+    ``stage1`` loads the Stage-1 file; ``random_frozen`` builds the ``contrastive.encoder``
+    architecture with random weights (seeded from ``run.seed``); ``learned`` needs none. Built
+    under a forked RNG, so the model's own initialisation does not depend on the source.
+    """
+    source = cfg.model.conditioning_source
+    if cfg.model.conditioning == "none" or source == "learned":
+        return None
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(cfg.run.seed + 1_000_003)
+        if source == "random_frozen":
+            return create_contrastive_encoder(cfg.contrastive.encoder, img_size=img_size)
+        if contrastive is None:
+            raise ValueError(
+                f"conditioning {cfg.model.conditioning!r} needs a Stage-1 contrastive encoder: pass "
+                "--contrastive-encoder PATH (written by `convitac pretrain`), train without CEC "
+                "with --model.conditioning none, or run a control with "
+                "--model.conditioning_source random_frozen|learned"
+            )
+        encoder = load_encoder(contrastive)
+    if encoder.config["img_size"] != img_size:
+        raise ValueError(
+            f"contrastive encoder {contrastive} was trained on {encoder.config['img_size']}px frames, "
+            f"but data.image_size gives {img_size}px"
+        )
+    return encoder
 
 
 def train(
@@ -130,21 +147,12 @@ def train(
     )
     train_ds = splits["train"]
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
-    conditioning = kwargs["conditioning"]
-    encoder = None
-    if conditioning != "none":
-        if contrastive is None:
-            raise ValueError(
-                f"conditioning {conditioning!r} needs a Stage-1 contrastive encoder: pass "
-                "--contrastive-encoder PATH (written by `convitac pretrain`), or train without CEC "
-                "with --model.conditioning none"
-            )
-        encoder = load_encoder(contrastive)
-        if encoder.config["img_size"] != kwargs["img_size"]:
-            raise ValueError(
-                f"contrastive encoder {contrastive} was trained on {encoder.config['img_size']}px frames, "
-                f"but data.image_size gives {kwargs['img_size']}px"
-            )
+    if "val" not in splits:
+        fabric.print(
+            "warning: no validation split (data.val_fraction 0?): best.ckpt is the last epoch, "
+            "and nothing was selected on held-out data"
+        )
+    encoder = contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
     model: Any = create_model(cfg.model.name, **kwargs, contrastive_encoder=encoder)
     spec = {
         "name": cfg.model.name,
@@ -152,6 +160,7 @@ def train(
         "contrastive": encoder.config if encoder is not None else None,
         "task": task,
         "num_classes": num_classes,
+        "precision": str(getattr(fabric._precision, "precision", "32-true")),
     }
     params_mib = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
     t = cfg.train
@@ -161,10 +170,13 @@ def train(
     device = fabric.device
     amp = autocast_dtype(fabric)
 
+    # Frozen E^c tokens, computed once per split when inputs are not augmented; the same function
+    # (and so the same precision) serves training, validation, the final test and `convitac eval`.
     caches: dict[str, torch.Tensor] = {}
-    if model.cec is not None and t.cache_contrastive and not t.augment:
-        for name, ds in splits.items():
-            caches[name] = cache_tokens(model, ds, device, max(t.batch_size, 64), amp)
+    if model.cec is not None and model.cec.cacheable and t.cache_contrastive and not t.augment:
+        for name in ("train", "val"):
+            if name in splits:
+                caches[name] = cache_tokens(model, splits[name], device, amp)
 
     loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 
@@ -180,6 +192,9 @@ def train(
         return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
 
     best = {"score": -1.0}
+    best_path = run_dir.path / "best.ckpt"
+    if cfg.run.resume and best_path.is_file():  # a resumed run keeps its best score and file
+        best["score"] = float(load_checkpoint(best_path).get("val_accuracy", -1.0))
 
     def on_epoch_end(epoch: int) -> dict[str, float]:
         if "val" not in splits:
@@ -194,7 +209,7 @@ def train(
                     "epoch": epoch,
                     "val_accuracy": m["accuracy"],
                 },
-                run_dir.path / "best.ckpt",
+                best_path,
             )
         return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
 
@@ -224,7 +239,7 @@ def train(
                 "spec": spec,
                 "epoch": t.epochs - 1,
             },
-            run_dir.path / "best.ckpt",
+            best_path,
         )
     fabric.barrier()
     result: dict[str, Any] = {
@@ -235,18 +250,23 @@ def train(
         "test": None,
     }
     if fabric.is_global_zero:
+        # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split
+        # is scored once, with the function `convitac eval best.ckpt` uses.
         raw = model.module if hasattr(model, "module") else model
+        best_ckpt = load_checkpoint(best_path)
+        raw.load_state_dict(best_ckpt["model"])
+        result["best_epoch"] = int(best_ckpt["epoch"])
         export_model(raw, spec, run_dir.path / "export")
         for name in ("val", "test"):
             if name in splits:
-                # Final numbers run the whole model, frozen encoder included (no token cache).
-                result[name] = evaluate(raw, splits[name], task, num_classes, device, 64, None, amp)
+                result[name] = score(raw, splits[name], task, num_classes, device, amp)
         if result["test"] is not None:
-            (run_dir.path / "eval.json").write_text(
-                json.dumps({k: v for k, v in result["test"].items()}, indent=2)
-            )
+            report = dict(result["test"], best_epoch=result["best_epoch"], split="test")
+            (run_dir.path / "eval.json").write_text(json.dumps(report, indent=2))
             fabric.print(
-                f"test {task}: accuracy {result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} (chance {result['test']['chance']:.3f}, n={result['test']['n']})"
+                f"test {task} (best.ckpt, epoch {result['best_epoch'] + 1}): accuracy "
+                f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
+                f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
             )
             fabric.print(format_confusion(result["test"]["confusion"]))
     return result

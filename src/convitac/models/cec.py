@@ -12,6 +12,10 @@ followed by mean pooling over the query tokens. With ``cec_tokens="patch"`` the 
 tokens and the query decides where to look. ``cec_tokens="pooled"`` reproduces the reference
 release: one pooled query and one pooled key/value token, where the softmax is identically 1 and
 the query enters only through the residual.
+
+Controls (DESIGN section 7) swap only where the queries come from: a Stage-1 encoder (the real
+thing), the same encoder architecture with random weights, frozen (``random_frozen``, built by the
+caller), or ``learned`` query tokens, free parameters of the same count and no encoder at all.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from torch import nn
 from convitac.models.contrastive import ContrastiveEncoder
 
 CONDITIONING = ("none", "vision", "touch", "both")
+CONDITIONING_SOURCES = ("stage1", "random_frozen", "learned")
 CEC_TOKENS = ("patch", "pooled")
 ATTN_IMPLS = ("auto", "sdpa", "math")
 
@@ -84,7 +89,8 @@ class ContrastiveEmbeddingConditioning(nn.Module):
     """Frozen ``E^c`` tokens attend over the fused features; returns pooled ``(B, D)`` features.
 
     Args:
-        encoder: the contrastive encoder; frozen here (no gradient, kept in ``eval()``).
+        encoder: the contrastive encoder; frozen here (no gradient, kept in ``eval()``). ``None``
+            with ``learned_tokens`` gives the ``learned`` control: the queries are parameters.
         dim: fusion width ``D``.
         num_heads: attention heads (8 in the paper).
         conditioning: which modalities' embeddings form the query: ``vision``, ``touch``, ``both``.
@@ -93,17 +99,20 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             Off by default, as in Eq. 7: measured on the synthetic world, the residual let the
             frozen embeddings crowd out the fused path (README, "Notes on choices").
         attn_impl: see :class:`CrossModalAttention`.
+        learned_tokens: ``(vision, touch)`` query token counts of the ``learned`` control (the
+            counts the encoder would give: frames x P of each conditioning modality).
     """
 
     def __init__(
         self,
-        encoder: ContrastiveEncoder,
+        encoder: ContrastiveEncoder | None,
         dim: int,
         num_heads: int = 8,
         conditioning: str = "both",
         cec_tokens: str = "patch",
         residual: bool = False,
         attn_impl: str = "auto",
+        learned_tokens: tuple[int, int] | None = None,
     ) -> None:
         super().__init__()
         if conditioning not in CONDITIONING[1:]:
@@ -112,46 +121,79 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             )
         if cec_tokens not in CEC_TOKENS:
             raise ValueError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
-        self.encoder = encoder.requires_grad_(False).eval()
+        if encoder is None and learned_tokens is None:
+            raise ValueError("CEC needs a contrastive encoder, or learned_tokens for the control")
+        self.encoder = encoder.requires_grad_(False).eval() if encoder is not None else None
+        self.queries: nn.Parameter | None = None
+        self.learned_tokens = learned_tokens
+        if encoder is None:
+            assert learned_tokens is not None
+            counts = dict(zip(("vision", "touch"), learned_tokens, strict=True))
+            n = sum(counts[m] for m in self._modalities(conditioning))
+            self.queries = nn.Parameter(torch.zeros(n, dim))
+            nn.init.trunc_normal_(self.queries, std=0.02)
+        token_dim = encoder.embed_dim if encoder is not None else dim
         self.conditioning = conditioning
         self.cec_tokens = cec_tokens
         self.residual = residual
         # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
         # and pooling a single projection would sum the two modalities' embeddings into one vector.
-        self.modalities = ("vision", "touch") if conditioning == "both" else (conditioning,)
-        self.query_proj = nn.ModuleDict(
-            {m: nn.Linear(encoder.embed_dim, dim) for m in self.modalities}
-        )
+        self.modalities = self._modalities(conditioning)
+        self.query_proj = nn.ModuleDict({m: nn.Linear(token_dim, dim) for m in self.modalities})
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = CrossModalAttention(dim, num_heads, attn_impl)
 
+    @staticmethod
+    def _modalities(conditioning: str) -> tuple[str, ...]:
+        return ("vision", "touch") if conditioning == "both" else (conditioning,)
+
+    @property
+    def cacheable(self) -> bool:
+        """True when the queries are a frozen function of the input (so can be precomputed)."""
+        return self.encoder is not None
+
     def train(self, mode: bool = True) -> ContrastiveEmbeddingConditioning:
         super().train(mode)
-        self.encoder.eval()  # the frozen encoder never leaves eval mode (BatchNorm, dropout)
+        if self.encoder is not None:
+            self.encoder.eval()  # the frozen encoder never leaves eval mode (BatchNorm, dropout)
         return self
 
-    @torch.no_grad()
     def encode(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor:
-        """Frozen ``E^c`` embeddings ``e^p`` of the conditioning modalities.
+        """The query tokens: frozen ``E^c`` embeddings ``e^p`` of the conditioning modalities.
 
         Args:
             vision: (B, Nv, 3, H, W); touch: (B, Nt, 3, H, W).
         Returns:
             (B, Nv*P + Nt*P, Dc) for ``patch``, (B, Nv + Nt, Dc) for ``pooled`` (fewer tokens for a
-            single conditioning modality), in vision-then-touch order.
+            single conditioning modality), in vision-then-touch order. For the ``learned`` control,
+            the query parameters expanded to the batch (with their gradient).
         """
+        if self.encoder is None:
+            assert self.queries is not None
+            return self.queries.unsqueeze(0).expand(vision.shape[0], -1, -1)
         seqs = {"vision": [vision], "touch": [touch], "both": [vision, touch]}[self.conditioning]
         out = []
-        for x in seqs:
-            b = x.shape[0]
-            tok = self.encoder.forward_tokens(
-                rearrange(x, "b n c h w -> (b n) c h w")
-            )  # ((B N), P, Dc)
-            if self.cec_tokens == "pooled":
-                tok = tok.mean(1, keepdim=True)  # ((B N), 1, Dc)
-            out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=b))
+        with torch.no_grad():
+            for x in seqs:
+                b = x.shape[0]
+                tok = self.encoder.forward_tokens(
+                    rearrange(x, "b n c h w -> (b n) c h w")
+                )  # ((B N), P, Dc)
+                if self.cec_tokens == "pooled":
+                    tok = tok.mean(1, keepdim=True)  # ((B N), 1, Dc)
+                out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=b))
         return torch.cat(out, 1)
+
+    def num_vision_tokens(self, num_tokens: int, vision_frames: int, touch_frames: int) -> int:
+        """How many of ``num_tokens`` query tokens (vision first) belong to the vision frames."""
+        if self.learned_tokens is not None and self.encoder is None:
+            return self.learned_tokens[0] if "vision" in self.modalities else 0
+        if self.conditioning == "vision":
+            return num_tokens
+        if self.conditioning == "touch":
+            return 0
+        return num_tokens * vision_frames // (vision_frames + touch_frames)
 
     def modality_ids(self, num_vision_tokens: int, num_touch_tokens: int) -> torch.Tensor:
         n = {

@@ -9,20 +9,32 @@ Data flow for ``vision (B, Nv, 3, H, W)`` and ``touch (B, Nt, 3, H, W)``::
     f^a = CEC(e^p, f^f) (B, D)      cross-modal attention, pooled (Eq. 5-7)
     y   = head(f^a)     (B, classes)
 
-With ``conditioning="none"`` the same network pools ``f^f`` directly: the "without CEC" baseline.
+With ``conditioning="none"`` the same network pools ``f^f`` directly (the fusion's own pooling:
+token mean, or per-modality means concatenated for ``concat``): the "without CEC" baseline.
+``conditioning_source`` picks where CEC's queries come from: ``stage1`` (the Stage-1 encoder),
+``random_frozen`` (the same architecture, random weights, frozen) or ``learned`` (query parameters).
+
+Every part is initialised from its own seed, drawn in a fixed order from the global generator, so
+the encoders, fusion and head of the variants of one run start from identical weights whether or
+not CEC (or which control) is built.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import torch
 from torch import nn
 
-from convitac.models.cec import CONDITIONING, ContrastiveEmbeddingConditioning
+from convitac.models.cec import (
+    CONDITIONING,
+    CONDITIONING_SOURCES,
+    ContrastiveEmbeddingConditioning,
+)
 from convitac.models.contrastive import ContrastiveEncoder, create_contrastive_encoder
 from convitac.models.encoders import FrameEncoder, SequenceEncoder
-from convitac.models.fusion import create_fusion
+from convitac.models.fusion import Fusion, create_fusion
 from convitac.models.heads import ClassifierHead
 from convitac.registry import MODELS
 
@@ -34,7 +46,7 @@ class ConViTac(nn.Module):
         self,
         vision_encoder: SequenceEncoder,
         touch_encoder: SequenceEncoder,
-        fusion: nn.Module,
+        fusion: Fusion,
         head: ClassifierHead,
         cec: ContrastiveEmbeddingConditioning | None = None,
     ) -> None:
@@ -51,8 +63,13 @@ class ConViTac(nn.Module):
         return self.cec.conditioning if self.cec is not None else "none"
 
     def contrastive_tokens(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor | None:
-        """Frozen ``E^c`` tokens for ``forward(..., tokens=)``; cacheable when inputs are fixed."""
-        return None if self.cec is None else self.cec.encode(vision, touch)
+        """Frozen ``E^c`` tokens for ``forward(..., tokens=)``; cacheable when inputs are fixed.
+
+        ``None`` without CEC and for the ``learned`` control (its queries are parameters).
+        """
+        if self.cec is None or not self.cec.cacheable:
+            return None
+        return self.cec.encode(vision, touch)
 
     def forward_features(
         self,
@@ -64,20 +81,13 @@ class ConViTac(nn.Module):
         """(B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, D) [, attention (B, heads, Lq, Lk)]."""
         fused = self.fusion(self.vision_encoder(vision), self.touch_encoder(touch))  # (B, L, D)
         if self.cec is None:
-            feats = fused.mean(1)
+            feats = self.fusion.pool(fused)  # type: ignore[operator]
             return (feats, None) if return_attention else feats
         if tokens is None:
             tokens = self.cec.encode(vision, touch)
-        p = tokens.shape[1] // self._query_frames(vision, touch)
-        ids = self.cec.modality_ids(vision.shape[1] * p, touch.shape[1] * p)
+        nv = self.cec.num_vision_tokens(tokens.shape[1], vision.shape[1], touch.shape[1])
+        ids = self.cec.modality_ids(nv, tokens.shape[1] - nv)
         return self.cec(fused, tokens, ids, return_attention=return_attention)
-
-    def _query_frames(self, vision: torch.Tensor, touch: torch.Tensor) -> int:
-        return {
-            "vision": vision.shape[1],
-            "touch": touch.shape[1],
-            "both": vision.shape[1] + touch.shape[1],
-        }[self.conditioning]
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
         return self.head(x, pre_logits=pre_logits)
@@ -107,6 +117,7 @@ def create_convitac(
     token_grid: int = 4,
     fusion: str = "concat",
     conditioning: str = "both",
+    conditioning_source: str = "stage1",
     cec_tokens: str = "patch",
     cec_heads: int = 8,
     cec_residual: bool = False,
@@ -119,11 +130,25 @@ def create_convitac(
     """Build ConViTac from keyword hyperparameters (timm style).
 
     ``contrastive_encoder`` is the Stage-1 encoder to condition on; when it is ``None`` and
-    conditioning is on, a randomly initialised ``contrastive_name`` encoder is built (useful for
-    shape checks; real runs pass the pretrained one).
+    conditioning is on (``stage1`` or ``random_frozen``), a randomly initialised
+    ``contrastive_name`` encoder is built and frozen: the ``random_frozen`` control, and what shape
+    checks use. ``learned`` builds no encoder: the queries are parameters, as many as the encoder
+    would give (frames x ``token_grid**2``; one per frame for ``cec_tokens="pooled"``).
     """
     if conditioning not in CONDITIONING:
         raise ValueError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
+    if conditioning_source not in CONDITIONING_SOURCES:
+        raise ValueError(
+            f"conditioning_source must be one of {CONDITIONING_SOURCES}, got {conditioning_source!r}"
+        )
+    # One seed per part, drawn in a fixed order: a part's initial weights do not depend on which
+    # other parts exist (paired runs of the variants share encoders, fusion and head).
+    seeds = torch.randint(2**62, (5,)).tolist()
+
+    def seeded(i: int, build: Callable[[], nn.Module]) -> Any:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seeds[i])
+            return build()
 
     def encoder(n: int) -> SequenceEncoder:
         frames = FrameEncoder(
@@ -137,17 +162,41 @@ def create_convitac(
         )
         return SequenceEncoder(frames, n)
 
+    vision_encoder = seeded(0, lambda: encoder(vision_frames))
+    touch_encoder = seeded(1, lambda: encoder(touch_frames))
+    fuse = seeded(2, lambda: create_fusion(fusion, embed_dim))
     cec = None
     if conditioning != "none":
-        enc = contrastive_encoder or create_contrastive_encoder(contrastive_name, img_size=img_size)
-        cec = ContrastiveEmbeddingConditioning(
-            enc, embed_dim, cec_heads, conditioning, cec_tokens, cec_residual, attn_impl
-        )
+
+        def build_cec() -> ContrastiveEmbeddingConditioning:
+            per_frame = 1 if cec_tokens == "pooled" else token_grid**2
+            learned = conditioning_source == "learned"
+            enc = None
+            if not learned:
+                enc = contrastive_encoder or create_contrastive_encoder(
+                    contrastive_name, img_size=img_size
+                )
+            return ContrastiveEmbeddingConditioning(
+                enc,
+                embed_dim,
+                cec_heads,
+                conditioning,
+                cec_tokens,
+                cec_residual,
+                attn_impl,
+                learned_tokens=(vision_frames * per_frame, touch_frames * per_frame)
+                if learned
+                else None,
+            )
+
+        cec = seeded(3, build_cec)
+    head_dim = fuse.pooled_dim if cec is None else embed_dim
+    head = seeded(4, lambda: ClassifierHead(head_dim, num_classes, drop_rate))
     return ConViTac(
-        vision_encoder=encoder(vision_frames),
-        touch_encoder=encoder(touch_frames),
-        fusion=create_fusion(fusion, embed_dim),
-        head=ClassifierHead(embed_dim, num_classes, drop_rate),
+        vision_encoder=vision_encoder,
+        touch_encoder=touch_encoder,
+        fusion=fuse,
+        head=head,
         cec=cec,
     )
 
