@@ -100,6 +100,16 @@ def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.study import run_study
+
+    variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
+    res = run_study(cfg, variants, args.seeds, args.out, args.reference, cfg.run.progress)
+    print(res["files"]["md"].read_text())
+    print("files: " + ", ".join(str(f) for f in res["files"].values()))
+    return 0
+
+
 def _apply_dataset_flags(args: argparse.Namespace, cfg: Config) -> None:
     if args.dataset:
         cfg.data.dataset = args.dataset
@@ -175,6 +185,34 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
         p.add_argument("--root", default=None, help="the dataset directory as downloaded")
         if name == "prepare":
             p.add_argument("--out", required=True, help="cache directory")
+    p = command(
+        "study",
+        "variants x seeds: train each variant on each seed's world, select on val, test once, "
+        "compare in pairs (results.csv, results.md, study.png; resumable)",
+        cmd_study,
+        ALL,
+        "demo",
+    )
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["no_cec,learned,random_frozen,cec"],
+        help="built-in variants, comma- or space-separated: no_cec, learned, random_frozen, cec, "
+        "cec_residual, cec_shared_proj, cec_stage1_aug",
+    )
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="a custom variant NAME:section.key=value,... (repeatable)",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="seeds")
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="variant the others are paired against (default: the first)",
+    )
+    p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
     p = command("export", "write model.safetensors + config.json from a checkpoint", cmd_export)
     p.add_argument("checkpoint", help="a training checkpoint (best.ckpt)")
     p.add_argument("--out", required=True, help="export directory")

@@ -4,10 +4,11 @@ data:
   image_size: 64
   vision_frames: 3
   touch_frames: 3
-  test_fraction: 0.3
+  test_fraction: 0.2  # objects: 60% train, 20% val (selects best.ckpt), 20% test
+  val_fraction: 0.2
 synthetic:
   num_samples: 3000
-  num_objects: 64
+  num_objects: 80
 model:
   name: convitac_micro
 contrastive:

@@ -89,6 +89,7 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
         "conditioning_source",
         "cec_tokens",
         "cec_residual",
+        "cec_shared_proj",
         "token_grid",
         "drop_rate",
         "embed_dim",
@@ -163,6 +164,9 @@ def train(
         "precision": str(getattr(fabric._precision, "precision", "32-true")),
     }
     params_mib = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
+    trainable_mib = (
+        sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad) / 2**20
+    )
     t = cfg.train
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)
@@ -246,6 +250,7 @@ def train(
         "run_dir": run_dir.path,
         "spec": spec,
         "params_mib": params_mib,
+        "trainable_mib": trainable_mib,
         "val": None,
         "test": None,
     }

@@ -101,6 +101,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         attn_impl: see :class:`CrossModalAttention`.
         learned_tokens: ``(vision, touch)`` query token counts of the ``learned`` control (the
             counts the encoder would give: frames x P of each conditioning modality).
+        shared_proj: one query projection for both modalities instead of one per modality.
     """
 
     def __init__(
@@ -113,6 +114,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         residual: bool = False,
         attn_impl: str = "auto",
         learned_tokens: tuple[int, int] | None = None,
+        shared_proj: bool = False,
     ) -> None:
         super().__init__()
         if conditioning not in CONDITIONING[1:]:
@@ -139,7 +141,11 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
         # and pooling a single projection would sum the two modalities' embeddings into one vector.
         self.modalities = self._modalities(conditioning)
-        self.query_proj = nn.ModuleDict({m: nn.Linear(token_dim, dim) for m in self.modalities})
+        if shared_proj:  # one projection for both modalities (the alternative design note)
+            proj = nn.Linear(token_dim, dim)
+            self.query_proj = nn.ModuleDict({m: proj for m in self.modalities})
+        else:
+            self.query_proj = nn.ModuleDict({m: nn.Linear(token_dim, dim) for m in self.modalities})
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = CrossModalAttention(dim, num_heads, attn_impl)

@@ -121,6 +121,7 @@ def create_convitac(
     cec_tokens: str = "patch",
     cec_heads: int = 8,
     cec_residual: bool = False,
+    cec_shared_proj: bool = False,
     attn_impl: str = "auto",
     contrastive_encoder: ContrastiveEncoder | None = None,
     contrastive_name: str = "vit_tiny",
@@ -187,6 +188,7 @@ def create_convitac(
                 learned_tokens=(vision_frames * per_frame, touch_frames * per_frame)
                 if learned
                 else None,
+                shared_proj=cec_shared_proj,
             )
 
         cec = seeded(3, build_cec)

@@ -1,0 +1,1 @@
+"""Experiments: the study runner (variants x seeds -> paired statistics) and its statistics."""
