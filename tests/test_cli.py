@@ -99,6 +99,13 @@ def test_pretrain_train_eval_export_in_process(tmp_path, capsys):
     assert main(["eval", str(run / "best.ckpt"), "--out", str(tmp_path / "m.json")]) == 0
     m = json.loads((tmp_path / "m.json").read_text())
     assert 0 <= m["accuracy"] <= 1
+    # `convitac eval best.ckpt` reproduces the run's own eval.json exactly (speed aside)
+    report = json.loads((run / "eval.json").read_text())
+    for key in ("accuracy", "macro_f1", "confusion", "chance", "n"):
+        assert m[key] == report[key], key
+    import torch
+
+    assert report["best_epoch"] == torch.load(run / "best.ckpt", weights_only=True)["epoch"]
     assert main(["eval", str(run / "export")]) == 0
     assert main(["export", str(run / "best.ckpt"), "--out", str(tmp_path / "exp")]) == 0
     assert (tmp_path / "exp" / "model.safetensors").is_file()

@@ -167,3 +167,55 @@ def test_resume_last_needs_a_run_name_and_a_rerun_starts_a_fresh_log(tmp_path):
     res = train(_cfg(tmp_path, **over))
     rows = (res["run_dir"] / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 1  # one epoch row, not two runs' rows mixed
+
+
+def test_resume_keeps_the_best_score_and_checkpoint(tmp_path):
+    over = {"model.conditioning": "none", "train.epochs": 2, "run.name": "r"}
+    res = train(_cfg(tmp_path, **over))
+    best = res["run_dir"] / "best.ckpt"
+    # pretend the interrupted run had already found an unbeatable checkpoint at epoch 0
+    state = torch.load(best, weights_only=True)
+    state.update(val_accuracy=2.0, epoch=0)
+    torch.save(state, best)
+    last = torch.load(res["run_dir"] / "last.ckpt", weights_only=True)
+    last.update(epoch=1, step_in_epoch=0)  # resume with one epoch left to run
+    torch.save(last, res["run_dir"] / "last.ckpt")
+    again = train(_cfg(tmp_path, **{**over, "run.resume": "last"}))
+    kept = torch.load(best, weights_only=True)
+    assert kept["val_accuracy"] == 2.0 and kept["epoch"] == 0  # not overwritten by a worse epoch
+    assert again["best_epoch"] == 0
+
+
+@pytest.mark.parametrize("source", ["learned", "random_frozen"])
+def test_controls_train_without_stage1_and_reload(tmp_path, source):
+    from convitac.engine.checkpoint import load_model
+
+    cfg = _cfg(
+        tmp_path,
+        **{"model.conditioning_source": source, "train.epochs": 1, "run.name": source},
+    )
+    res = train(cfg)  # no contrastive encoder file: the controls need none
+    assert res["test"] is not None and res["spec"]["kwargs"]["conditioning_source"] == source
+    model = load_model(res["run_dir"] / "export")
+    if source == "learned":
+        assert model.cec.encoder is None and model.cec.queries.shape[0] == 2 * 2 * 16
+    else:
+        assert not any(p.requires_grad for p in model.cec.encoder.parameters())
+
+
+def test_eval_json_and_export_come_from_best_ckpt(tmp_path):
+    from convitac.engine.checkpoint import load_model
+
+    res = train(
+        _cfg(tmp_path, **{"model.conditioning": "none", "train.epochs": 3, "run.name": "b"})
+    )
+    run = res["run_dir"]
+    best = torch.load(run / "best.ckpt", weights_only=True)
+    exported = load_model(run / "export").state_dict()
+    for k, v in best["model"].items():
+        assert torch.equal(exported[k], v), k
+    report = json.loads((run / "eval.json").read_text())
+    assert report["best_epoch"] == best["epoch"] == res["best_epoch"]
+    assert report["accuracy"] == res["test"]["accuracy"]
+    # val accuracy recorded at selection time equals the reported val score of best.ckpt
+    assert best["val_accuracy"] == pytest.approx(res["val"]["accuracy"])

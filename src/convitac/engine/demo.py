@@ -1,8 +1,10 @@
 """``convitac demo``: the whole method on the synthetic world, in a few minutes on a CPU.
 
 Stage 1 pretrains the contrastive encoder once on the training objects; then, for every task,
-ConViTac is trained with CEC (vision+touch conditioning) and the same network without it, both
-are evaluated on held-out objects, and one table compares them.
+ConViTac is trained with CEC (vision+touch conditioning) and the same network without it (same
+data, schedule and initial weights of the shared parts); each keeps its best epoch on the val
+objects and is tested once, on the test objects, and one table compares them. This is one seed:
+``convitac study`` repeats the comparison, with controls, over several.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ COLUMNS = [
     "task",
     "classes",
     "chance",
+    "val_no_cec",
+    "val_cec",
     "acc_no_cec",
     "acc_cec",
     "f1_no_cec",
@@ -51,6 +55,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         "task",
         "classes",
         "chance",
+        "val acc w/o / CEC",
         "acc w/o CEC",
         "acc CEC",
         "F1 w/o CEC",
@@ -61,7 +66,8 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         lines.append(
-            f"| {r['task']} | {r['classes']} | {r['chance']:.3f} | {r['acc_no_cec']:.3f} | {r['acc_cec']:.3f} | "
+            f"| {r['task']} | {r['classes']} | {r['chance']:.3f} | {r['val_no_cec']:.3f} / {r['val_cec']:.3f} | "
+            f"{r['acc_no_cec']:.3f} | {r['acc_cec']:.3f} | "
             f"{r['f1_no_cec']:.3f} | {r['f1_cec']:.3f} | {r['params_mib_no_cec']:.2f} / {r['params_mib_cec']:.2f} | "
             f"{r['samples_s_no_cec']:.0f} / {r['samples_s_cec']:.0f} |"
         )
@@ -106,6 +112,7 @@ def run_demo(
             m = res["test"]
             row.update(
                 {
+                    f"val_{tag}": res["val"]["accuracy"] if res["val"] else float("nan"),
                     f"acc_{tag}": m["accuracy"],
                     f"f1_{tag}": m["macro_f1"],
                     f"params_mib_{tag}": res["params_mib"],
@@ -120,8 +127,15 @@ def run_demo(
     table = format_table(rows)
     wall = time.perf_counter() - t_start
     print()
-    print(f"ConViTac on the synthetic world (held-out objects), {wall:.0f}s wall")
+    print(
+        f"ConViTac on the synthetic world (best epoch on val objects, test objects), {wall:.0f}s wall"
+    )
     print(table)
+    print(
+        "\nThis is one seed: an anecdote. For the evidence (4 variants incl. controls x 5 seeds, "
+        "paired intervals, ~10 min here):\n"
+        f"  convitac study --config demo --out {out_dir.parent / 'study'}"
+    )
     (out_dir / "results.md").write_text(table + f"\n\nwall time: {wall:.0f}s\n")
     with (out_dir / "results.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=COLUMNS)
