@@ -41,16 +41,12 @@ def _run_config(checkpoint: Path) -> dict[str, Any]:
     return {}
 
 
-def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
-    import torch
-
+def _data_for(path: Path, args: argparse.Namespace, cfg: Config, task: str) -> dict[str, Any]:
+    """The splits a saved model was trained on (its run's config), with any data flags given."""
+    from convitac.config import override
     from convitac.data import create_dataset
-    from convitac.engine.checkpoint import load_model_and_spec
-    from convitac.engine.evaluate import format_confusion, precision_dtype, score
     from convitac.engine.train import select_task
 
-    path = Path(args.checkpoint)
-    model, spec = load_model_and_spec(path)
     saved = _run_config(path)
     if saved and not args.config:  # evaluate on the data the model was trained for
         base = config_from_dict({k: v for k, v in saved.items() if k in ("data", "synthetic")})
@@ -58,15 +54,25 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
             setattr(cfg, section, getattr(base, section))
         for key, value in vars(args).items():
             if key.startswith(("data.", "synthetic.")):
-                from convitac.config import override
-
                 override(cfg, key, value)
-    cfg.data.task = spec["task"]
-    splits, _ = select_task(create_dataset(cfg), spec["task"], cfg.data.dataset)
+    cfg.data.task = task
+    splits, _ = select_task(create_dataset(cfg), task, cfg.data.dataset)
     if args.split not in splits:
         raise ValueError(
             f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})"
         )
+    return splits
+
+
+def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
+    import torch
+
+    from convitac.engine.checkpoint import load_model_and_spec
+    from convitac.engine.evaluate import format_confusion, precision_dtype, score
+
+    path = Path(args.checkpoint)
+    model, spec = load_model_and_spec(path)
+    splits = _data_for(path, args, cfg, spec["task"])
     # The same scoring function and precision as the run's own final evaluation (eval.json).
     # (--precision overrides it.)
     precision = getattr(args, "run.precision", None) or spec.get("precision")
@@ -88,6 +94,77 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     print(format_confusion(m["confusion"]))
     if args.out:
         Path(args.out).write_text(json.dumps(m, indent=2))
+    return 0
+
+
+def _model_path(path: Path) -> Path:
+    """A run directory means its export; a checkpoint or export directory is taken as is."""
+    if path.is_dir() and (path / "export" / "config.json").is_file():
+        return path / "export"
+    return path
+
+
+def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.checkpoint import load_model_and_spec
+    from convitac.explain.report import explain, format_scores, label_of
+
+    paths = [Path(args.model)] + ([Path(args.compare)] if args.compare else [])
+    loaded = [load_model_and_spec(_model_path(p)) for p in paths]
+    tasks = {spec["task"] for _, spec in loaded}
+    if len(tasks) > 1:
+        raise ValueError(f"--compare needs models of one task, got {sorted(tasks)}")
+    task = tasks.pop()
+    splits = _data_for(_model_path(paths[0]), args, cfg, task)
+    entries = []
+    for (model, spec), p in zip(loaded, paths, strict=True):
+        label = label_of(spec)
+        if any(label == e[0] for e in entries):
+            label = f"{label} ({p.name})"
+        entries.append((label, model))
+    # sws/add/concat and CEC-or-not ordered as given; the no-CEC model first reads like the paper
+    entries.sort(key=lambda e: e[0] != "without CEC")
+    names = None
+    if cfg.data.dataset == "synthetic" and task == "material":
+        from convitac.data import world_from_config
+
+        names = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
+    res = explain(
+        entries,
+        splits[args.split],
+        args.out,
+        n=args.n,
+        max_score=args.max_score,
+        contact_radius=args.contact_radius,
+        class_names=names,
+        task=task,
+    )
+    if res["scores"]:
+        print(format_scores(res["scores"]))
+    else:
+        print("no ground-truth contact in this data: pictures only")
+    print("wrote " + ", ".join(str(f) for f in res["files"]))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.bench import bench, format_bench, write_bench
+
+    rows = bench(
+        model=args.model,
+        image_size=args.image_size,
+        frames=args.frames,
+        batch_size=args.batch_size,
+        repeats=args.repeats,
+        precisions=args.precisions,
+        device=args.device,
+    )
+    print(
+        f"{args.model} at {args.image_size} px, {args.frames}+{args.frames} frames, median of "
+        f"{args.repeats} interleaved repeats (warm-up excluded), on {args.device}:"
+    )
+    print(format_bench(rows))
+    if args.out:
+        print(f"wrote {write_bench(rows, args.out)}")
     return 0
 
 
@@ -213,6 +290,34 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
         help="variant the others are paired against (default: the first)",
     )
     p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
+    p = command(
+        "explain",
+        "Grad-CAM per modality, CEC attention and PCA, scored against the true contact",
+        cmd_explain,
+        ("data", "synthetic"),
+        None,
+    )
+    p.add_argument("model", help="a run directory, best.ckpt or an export directory")
+    p.add_argument("--compare", default=None, help="a second model (e.g. the run without CEC)")
+    p.add_argument("--split", default="test", help="which split to explain and score")
+    p.add_argument("--n", type=int, default=16, help="samples in the pictures")
+    p.add_argument("--max-score", type=int, default=None, help="score at most this many samples")
+    p.add_argument(
+        "--contact-radius",
+        type=float,
+        default=0.12,
+        help="vision contact region: disc around the sensor tip, radius as a share of the image side",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p = command("bench", "parameters, latency and throughput with and without CEC", cmd_bench)
+    p.add_argument("--model", default="convitac_small", help="a registered ConViTac model")
+    p.add_argument("--image-size", type=int, default=224)
+    p.add_argument("--frames", type=int, default=2, help="frames per modality")
+    p.add_argument("--batch-size", type=int, default=8, help="batch of the throughput run")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None, help="also write the rows to FILE.csv or FILE.json")
     p = command("export", "write model.safetensors + config.json from a checkpoint", cmd_export)
     p.add_argument("checkpoint", help="a training checkpoint (best.ckpt)")
     p.add_argument("--out", required=True, help="export directory")

@@ -293,11 +293,32 @@ def format_summary(
             f"| {v} | {t.k} | {t.mean:+.3f} | [{t.low:+.3f}, {t.high:+.3f}] | {t.wins}/{t.k} | "
             f"{va.mean:+.3f} | [{va.low:+.3f}, {va.high:+.3f}] |"
         )
-    lines += ["", "Per seed, test accuracy:", ""]
     variants = list(summary)
+    by = {(int(r["seed"]), r["variant"]): r for r in rows}
+    if len(variants) > 2:
+        lines += [
+            "",
+            "Every pair (row - column), test accuracy: mean difference [95% t interval] wins/K:",
+            "",
+            "| row - column | " + " | ".join(variants[:-1]) + " |",
+            "|---|" + "---|" * (len(variants) - 1),
+        ]
+        for i, a in enumerate(variants[1:], 1):
+            cells = []
+            for b in variants[:-1]:
+                pair = [s for s in seeds if (s, a) in by and (s, b) in by]
+                if variants.index(b) >= i or not pair:
+                    cells.append("")
+                    continue
+                d = paired(
+                    [float(by[s, a]["test_accuracy"]) for s in pair],
+                    [float(by[s, b]["test_accuracy"]) for s in pair],
+                )
+                cells.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}] {d.wins}/{d.k}")
+            lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines += ["", "Per seed, test accuracy:", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
     lines.append("|---|" + "---|" * len(variants))
-    by = {(int(r["seed"]), r["variant"]): r for r in rows}
     for s in seeds:
         cells = [
             f"{float(by[s, v]['test_accuracy']):.3f}" if (s, v) in by else "-" for v in variants

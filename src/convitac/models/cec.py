@@ -141,11 +141,11 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
         # and pooling a single projection would sum the two modalities' embeddings into one vector.
         self.modalities = self._modalities(conditioning)
-        if shared_proj:  # one projection for both modalities (the alternative design note)
-            proj = nn.Linear(token_dim, dim)
-            self.query_proj = nn.ModuleDict({m: proj for m in self.modalities})
-        else:
-            self.query_proj = nn.ModuleDict({m: nn.Linear(token_dim, dim) for m in self.modalities})
+        # One projection for both modalities is the alternative design note; stored once (no
+        # shared tensors, so the model still exports to safetensors).
+        self.shared_proj = shared_proj
+        keys = ("shared",) if shared_proj else self.modalities
+        self.query_proj = nn.ModuleDict({k: nn.Linear(token_dim, dim) for k in keys})
         self.norm_q = nn.LayerNorm(dim)
         self.norm_kv = nn.LayerNorm(dim)
         self.attn = CrossModalAttention(dim, num_heads, attn_impl)
@@ -229,7 +229,8 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         tokens = tokens.to(fused.dtype)
         nv = int((modality_ids == 0).sum())  # tokens are in vision-then-touch order
         spans = {"vision": tokens[:, :nv], "touch": tokens[:, nv:]}
-        q = torch.cat([self.query_proj[m](spans[m]) for m in self.modalities], 1)  # (B, Lq, D)
+        proj = {m: self.query_proj["shared" if self.shared_proj else m] for m in self.modalities}
+        q = torch.cat([proj[m](spans[m]) for m in self.modalities], 1)  # (B, Lq, D)
         kv = fused.mean(1, keepdim=True) if self.cec_tokens == "pooled" else fused  # (B, Lk, D)
         res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
         a, w = res if return_attention else (res, None)

@@ -1,0 +1,280 @@
+"""``convitac explain``: pictures per modality, with and without CEC, and the scores behind them.
+
+For each model: Grad-CAM of the predicted class on the last camera frame and the last tactile
+frame, and (with CEC) where the queries attend in the fused features. Scored against the true
+contact over the whole split: vision's region is a disc around the sensor tip in the last camera
+frame (``meta["contact_px"]``, radius ``contact_radius`` x image size), touch's region is the
+contact mask of the last tactile frame (``meta["contact_mask"]``). Two numbers per map: the share
+of its mass inside the region (a uniform map scores the region's area share, printed beside it)
+and the pointing-game hit rate (is the maximum inside the region).
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from convitac.data.transforms import prepare
+from convitac.explain.attention import cec_attention_maps
+from convitac.explain.gradcam import modality_cams
+from convitac.explain.pca import pca_2d
+from convitac.explain.scores import disc_mask, energy_share, pointing_hit
+
+MODALITIES = ("vision", "touch")
+SCORE_COLUMNS = [
+    "model",
+    "map",
+    "modality",
+    "n",
+    "energy_in_contact",
+    "energy_std",
+    "pointing_hit_rate",
+    "pointing_std",
+    "region_area",
+]
+
+
+def label_of(spec: dict[str, Any]) -> str:
+    kw = spec.get("kwargs", {})
+    cond = kw.get("conditioning", "both")
+    if cond == "none":
+        return "without CEC"
+    source = kw.get("conditioning_source", "stage1")
+    return "with CEC" if source == "stage1" else f"CEC ({source})"
+
+
+def contact_regions(ds: Any, idx: np.ndarray, size: int, radius: float) -> dict[str, np.ndarray]:
+    """Ground-truth regions ``{"vision": (B, H, W), "touch": (B, H, W)}`` or ``{}`` without meta."""
+    meta = getattr(ds, "meta", {})
+    if "contact_px" not in meta or "contact_mask" not in meta:
+        return {}
+    vis = np.stack([disc_mask(np.asarray(meta["contact_px"][i])[-1], size, radius) for i in idx])
+    tac = np.stack([np.asarray(meta["contact_mask"][i], bool) for i in idx])
+    return {"vision": vis, "touch": tac}
+
+
+def _maps(model: nn.Module, batch: dict[str, Any], device: torch.device) -> dict[str, np.ndarray]:
+    v = prepare(batch["vision"].to(device))
+    t = prepare(batch["touch"].to(device))
+    cams = modality_cams(model, v, t)
+    maps = {f"gradcam/{m}": cams[m][:, -1] for m in MODALITIES}  # last frame of each modality
+    att = cec_attention_maps(model, v, t)
+    if att is not None:
+        maps.update({f"attention/{m}": att[m] for m in MODALITIES})
+    return maps
+
+
+def explain(
+    entries: Sequence[tuple[str, nn.Module]],
+    ds: Any,
+    out: str | Path,
+    n: int = 16,
+    max_score: int | None = None,
+    contact_radius: float = 0.12,
+    class_names: Sequence[str] | None = None,
+    task: str = "material",
+    device: str = "cpu",
+    batch_size: int = 32,
+) -> dict[str, Any]:
+    """Write per-modality PNGs, a grid PNG, a PCA PNG and (with ground truth) ``scores.csv``.
+
+    Args:
+        entries: ``(label, model)`` pairs, e.g. ``[("without CEC", m0), ("with CEC", m1)]``.
+        ds: the split to explain (an ArrayDataset); ``n`` samples are drawn, ``max_score`` (all
+            by default) are scored.
+    Returns:
+        ``{"files": [...], "scores": rows}``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dev = torch.device(device)
+    size = int(ds[0]["vision"].shape[-1])
+    m_total = len(ds) if max_score is None else min(len(ds), max_score)
+    show = np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int)
+    pictures: dict[str, dict[str, np.ndarray]] = {}
+    sums: dict[tuple[str, str], list[tuple[float, bool]]] = {}
+    features: dict[str, list[np.ndarray]] = {}
+    labels: list[np.ndarray] = []
+    has_truth = bool(contact_regions(ds, np.arange(1), size, contact_radius * size))
+    areas = {m: [] for m in MODALITIES}
+    for name, model in entries:
+        model.to(dev).eval()
+        pictures[name] = _maps(model, ds.get_batch(show), dev)
+        features[name] = []
+    for start in range(0, m_total, batch_size):
+        idx = np.arange(start, min(start + batch_size, m_total))
+        batch = ds.get_batch(idx)
+        labels.append(batch["labels"][task].numpy())
+        regions = contact_regions(ds, idx, size, contact_radius * size)
+        for m in regions:
+            areas[m].extend(regions[m].mean((1, 2)).tolist())
+        for name, model in entries:
+            with torch.no_grad():
+                v, t = prepare(batch["vision"].to(dev)), prepare(batch["touch"].to(dev))
+                features[name].append(model.forward_features(v, t).float().cpu().numpy())  # type: ignore[operator]
+            if not regions:
+                continue
+            for key, maps in _maps(model, batch, dev).items():
+                modality = key.split("/")[1]
+                rows = sums.setdefault((name, key), [])
+                for cam, mask in zip(maps, regions[modality], strict=True):
+                    rows.append((energy_share(cam, mask), pointing_hit(cam, mask)))
+    files = _figures(pictures, ds, show, out, contact_radius, size, has_truth)
+    files.append(_pca_figure(features, np.concatenate(labels), out / "pca.png", class_names))
+    score_rows = []
+    for (name, key), vals in sums.items():
+        e = np.array([v[0] for v in vals])
+        p = np.array([v[1] for v in vals], dtype=float)
+        kind, modality = key.split("/")
+        score_rows.append(
+            {
+                "model": name,
+                "map": kind,
+                "modality": modality,
+                "n": len(vals),
+                "energy_in_contact": float(e.mean()),
+                "energy_std": float(e.std()),
+                "pointing_hit_rate": float(p.mean()),
+                "pointing_std": float(p.std()),
+                "region_area": float(np.mean(areas[modality])),
+            }
+        )
+    if score_rows:
+        with (out / "scores.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=SCORE_COLUMNS)
+            w.writeheader()
+            w.writerows(score_rows)
+        files.append(out / "scores.csv")
+    return {"files": files, "scores": score_rows}
+
+
+def format_scores(rows: Sequence[dict[str, Any]]) -> str:
+    lines = [
+        "| model | map | modality | n | energy in contact | pointing hit rate | region area (uniform map) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['model']} | {r['map']} | {r['modality']} | {r['n']} | "
+            f"{r['energy_in_contact']:.3f} ± {r['energy_std']:.3f} | "
+            f"{r['pointing_hit_rate']:.3f} ± {r['pointing_std']:.3f} | {r['region_area']:.3f} |"
+        )
+    return "\n".join(lines)
+
+
+def _frame(ds: Any, i: int, modality: str) -> np.ndarray:
+    return np.asarray(ds[int(i)][modality][-1].permute(1, 2, 0).numpy())  # (H, W, 3) uint8
+
+
+def _figures(
+    pictures: dict[str, dict[str, np.ndarray]],
+    ds: Any,
+    show: np.ndarray,
+    out: Path,
+    radius: float,
+    size: int,
+    has_truth: bool,
+) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    files = []
+    columns = [
+        (name, key)
+        for name, maps in pictures.items()
+        for key in ("gradcam", "attention")
+        if any(k.startswith(key) for k in maps)
+    ]
+
+    def panel(axes_row: Any, i: int, j: int, modality: str) -> None:
+        img = _frame(ds, i, modality)
+        axes_row[0].imshow(img)
+        if has_truth:
+            if modality == "vision":
+                xy = np.asarray(ds.meta["contact_px"][i])[-1]
+                axes_row[0].add_patch(
+                    plt.Circle(xy, radius * size, fill=False, color="white", lw=1)
+                )
+            else:
+                axes_row[0].contour(
+                    np.asarray(ds.meta["contact_mask"][i]), [0.5], colors="white", linewidths=0.8
+                )
+        for c, (name, key) in enumerate(columns, 1):
+            axes_row[c].imshow(img)
+            axes_row[c].imshow(
+                pictures[name][f"{key}/{modality}"][j], cmap="jet", alpha=0.5, vmin=0, vmax=1
+            )
+
+    titles = ["input"] + [
+        f"{'Grad-CAM' if k == 'gradcam' else 'attention'}\n{n}" for n, k in columns
+    ]
+    for modality in MODALITIES:
+        fig, axes = plt.subplots(
+            len(show), len(titles), figsize=(1.6 * len(titles), 1.6 * len(show)), squeeze=False
+        )
+        for j, i in enumerate(show):
+            panel(axes[j], int(i), j, modality)
+        for c, t in enumerate(titles):
+            axes[0, c].set_title(t, fontsize=7)
+        for ax in axes.flat:
+            ax.set_axis_off()
+        fig.suptitle(f"{modality}: last frame", fontsize=9)
+        fig.tight_layout()
+        path = out / f"gradcam_{modality}.png"
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        files.append(path)
+    # the grid: both modalities side by side for the first few samples
+    k = min(len(show), 6)
+    fig, axes = plt.subplots(
+        k, 2 * len(titles), figsize=(1.5 * 2 * len(titles), 1.5 * k), squeeze=False
+    )
+    for j in range(k):
+        panel(axes[j, : len(titles)], int(show[j]), j, "vision")
+        panel(axes[j, len(titles) :], int(show[j]), j, "touch")
+    for c, t in enumerate(titles):
+        axes[0, c].set_title("vision " + t, fontsize=6)
+        axes[0, len(titles) + c].set_title("touch " + t, fontsize=6)
+    for ax in axes.flat:
+        ax.set_axis_off()
+    fig.tight_layout()
+    path = out / "grid.png"
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    files.append(path)
+    return files
+
+
+def _pca_figure(
+    features: dict[str, list[np.ndarray]],
+    labels: np.ndarray,
+    path: Path,
+    class_names: Sequence[str] | None,
+) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(features), figsize=(3.6 * len(features), 3.4), squeeze=False)
+    for ax, (name, chunks) in zip(axes[0], features.items(), strict=True):
+        xy, ratio = pca_2d(np.concatenate(chunks))
+        sc = ax.scatter(xy[:, 0], xy[:, 1], c=labels, cmap="tab20", s=6)
+        ax.set_xlabel(f"PC1 ({100 * ratio[0]:.1f}% of variance)")
+        ax.set_ylabel(f"PC2 ({100 * ratio[1]:.1f}%)")
+        ax.set_title(f"{name}: pooled features", fontsize=9)
+    handles, _ = sc.legend_elements()
+    names = list(class_names) if class_names else [str(c) for c in np.unique(labels)]
+    fig.legend(handles, names[: len(handles)], fontsize=6, loc="center right")
+    fig.tight_layout(rect=(0, 0, 0.85, 1))
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
