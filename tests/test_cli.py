@@ -107,9 +107,20 @@ def test_pretrain_train_eval_export_in_process(tmp_path, capsys):
 
     assert report["best_epoch"] == torch.load(run / "best.ckpt", weights_only=True)["epoch"]
     assert main(["eval", str(run / "export")]) == 0
+    assert "accuracy" in capsys.readouterr().out
+    # explain the CEC run against a run without CEC, scored against the true contact
+    assert (
+        main(["train", *TINY, *TRAIN, *out, "--run.name", "n", "--model.conditioning", "none"]) == 0
+    )
+    ex = tmp_path / "ex"
+    assert (
+        main(["explain", str(run), "--compare", str(tmp_path / "n"), "--n", "2", "--out", str(ex)])
+        == 0
+    )
+    assert all((ex / f).is_file() for f in ("grid.png", "pca.png", "scores.csv"))
+    assert "energy in contact" in capsys.readouterr().out
     assert main(["export", str(run / "best.ckpt"), "--out", str(tmp_path / "exp")]) == 0
     assert (tmp_path / "exp" / "model.safetensors").is_file()
-    assert "accuracy" in capsys.readouterr().out
 
 
 def test_demo_quick(tmp_path, capsys):
