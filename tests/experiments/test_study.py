@@ -6,21 +6,11 @@ import math
 import pytest
 
 from convitac.config import build_config
+from convitac.engine.demo import QUICK
 from convitac.experiments.stats import paired, t_quantile_975
 from convitac.experiments.study import parse_variant, run_study
 
-TINY = {
-    "synthetic.num_samples": 192,
-    "synthetic.num_objects": 24,
-    "data.image_size": 32,
-    "data.vision_frames": 2,
-    "data.touch_frames": 2,
-    "model.name": "test_convitac",
-    "contrastive.encoder": "test_vit",
-    "contrastive.epochs": 1,
-    "train.epochs": 1,
-    "run.progress": "false",
-}
+TINY = {**QUICK, "synthetic.num_samples": 192, "run.progress": "false"}
 
 
 def _hand_check(out, variants, reference):
