@@ -115,7 +115,7 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
         raise ValueError(f"--compare needs models of one task, got {sorted(tasks)}")
     task = tasks.pop()
     splits = _data_for(_model_path(paths[0]), args, cfg, task)
-    entries = []
+    entries: list[tuple[str, Any]] = []
     for (model, spec), p in zip(loaded, paths, strict=True):
         label = label_of(spec)
         if any(label == e[0] for e in entries):

@@ -102,7 +102,7 @@ def explain(
     features: dict[str, list[np.ndarray]] = {}
     labels: list[np.ndarray] = []
     has_truth = bool(contact_regions(ds, np.arange(1), size, contact_radius * size))
-    areas = {m: [] for m in MODALITIES}
+    areas: dict[str, list[float]] = {m: [] for m in MODALITIES}
     for name, model in entries:
         model.to(dev).eval()
         pictures[name] = _maps(model, ds.get_batch(show), dev)
