@@ -19,7 +19,7 @@ contrastive:
   temperature: 0.2
   augment: false  # the cross-modal pair is the view; SimCLR's augmentations stalled Stage 1 here
 train:
-  epochs: 6
+  epochs: 12  # re-decided on val over 3 seeds for both sides: 6 left most runs still improving
   batch_size: 64
   lr: 0.001
 run:
