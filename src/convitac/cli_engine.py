@@ -275,7 +275,7 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
         nargs="+",
         default=["no_cec,learned,random_frozen,cec"],
         help="built-in variants, comma- or space-separated: no_cec, learned, random_frozen, cec, "
-        "cec_residual, cec_shared_proj, cec_stage1_aug",
+        "cec_residual, cec_per_modality_proj, cec_stage1_aug",
     )
     p.add_argument(
         "--variant",

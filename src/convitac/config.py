@@ -68,7 +68,7 @@ class ModelConfig:
     )
     cec_tokens: str = "patch"  # patch | pooled (the reference release's length-one attention)
     cec_residual: bool = False  # add the query to the attention output (the reference's form)
-    cec_shared_proj: bool = False  # one query projection for both modalities (default: one each)
+    cec_shared_proj: bool = True  # one query projection for both modalities (false: one each)
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)

@@ -35,7 +35,9 @@ def test_reference_from_equations():
 
 def _cec(mode, residual=False):
     enc = create_contrastive_encoder("test_vit", img_size=32)
-    return ContrastiveEmbeddingConditioning(enc, 32, 8, "both", mode, residual=residual)
+    return ContrastiveEmbeddingConditioning(
+        enc, 32, 8, "both", mode, residual=residual, shared_proj=False
+    )
 
 
 def test_query_changes_the_attention_output_in_patch_mode():

@@ -36,7 +36,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "random_frozen": {"model.conditioning": "both", "model.conditioning_source": "random_frozen"},
     "cec": {"model.conditioning": "both", "model.conditioning_source": "stage1"},
     "cec_residual": {"model.conditioning": "both", "model.cec_residual": True},
-    "cec_shared_proj": {"model.conditioning": "both", "model.cec_shared_proj": True},
+    "cec_per_modality_proj": {"model.conditioning": "both", "model.cec_shared_proj": False},
     "cec_stage1_aug": {"model.conditioning": "both", "contrastive.augment": True},
 }
 

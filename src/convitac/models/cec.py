@@ -101,7 +101,8 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         attn_impl: see :class:`CrossModalAttention`.
         learned_tokens: ``(vision, touch)`` query token counts of the ``learned`` control (the
             counts the encoder would give: frames x P of each conditioning modality).
-        shared_proj: one query projection for both modalities instead of one per modality.
+        shared_proj: one query projection for both modalities (Eq. 5's single projection of
+            ``e^p``; chosen on val over 5 seeds, README "Notes on choices"), or one per modality.
     """
 
     def __init__(
@@ -114,7 +115,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         residual: bool = False,
         attn_impl: str = "auto",
         learned_tokens: tuple[int, int] | None = None,
-        shared_proj: bool = False,
+        shared_proj: bool = True,
     ) -> None:
         super().__init__()
         if conditioning not in CONDITIONING[1:]:
@@ -138,11 +139,9 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         self.conditioning = conditioning
         self.cec_tokens = cec_tokens
         self.residual = residual
-        # One projection per modality: e^p's vision and touch tokens come from one shared encoder,
-        # and pooling a single projection would sum the two modalities' embeddings into one vector.
         self.modalities = self._modalities(conditioning)
-        # One projection for both modalities is the alternative design note; stored once (no
-        # shared tensors, so the model still exports to safetensors).
+        # One projection for both modalities, or one each (the alternative); stored once either
+        # way (no shared tensors, so the model exports to safetensors).
         self.shared_proj = shared_proj
         keys = ("shared",) if shared_proj else self.modalities
         self.query_proj = nn.ModuleDict({k: nn.Linear(token_dim, dim) for k in keys})

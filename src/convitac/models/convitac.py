@@ -121,7 +121,7 @@ def create_convitac(
     cec_tokens: str = "patch",
     cec_heads: int = 8,
     cec_residual: bool = False,
-    cec_shared_proj: bool = False,
+    cec_shared_proj: bool = True,
     attn_impl: str = "auto",
     contrastive_encoder: ContrastiveEncoder | None = None,
     contrastive_name: str = "vit_tiny",
