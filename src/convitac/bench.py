@@ -145,8 +145,9 @@ def format_bench(rows: Sequence[dict[str, Any]]) -> str:
             a, b = by[False, p], by[True, p]
             lines.append(
                 f"\n{p}: CEC adds {100 * (b['params_mib'] / a['params_mib'] - 1):+.1f}% parameters "
-                f"(paper +35.4%) and changes throughput by "
-                f"{100 * (b['samples_s'] / a['samples_s'] - 1):+.1f}% (paper -16.6% FPS)"
+                f"(paper: 168.07 -> 259.86 MiB, +54.6%; its text's +35.4% is the increase as a share "
+                f"of the larger size) and changes throughput by "
+                f"{100 * (b['samples_s'] / a['samples_s'] - 1):+.1f}% (paper: 38.17 -> 31.85 FPS, -16.6%)"
             )
     return "\n".join(lines)
 

@@ -128,7 +128,7 @@ def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
 def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.engine.demo import run_demo
 
-    return run_demo(cfg, out_dir=Path(args.out), quick=args.quick)
+    return run_demo(cfg, out_dir=Path(args.out), quick=args.quick, tasks=tuple(args.tasks))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -179,6 +179,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="runs/demo", help="demo output directory")
     p.add_argument("--quick", action="store_true", help="a much smaller run, for a smoke test")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["material", "grasp"],
+        help="tasks to train (material, hardness, roughness, grasp)",
+    )
 
     p = command("list", "list registered models, datasets, encoders or presets", cmd_list)
     p.add_argument("what", choices=["models", "datasets", "encoders", "presets"])

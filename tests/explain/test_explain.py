@@ -92,7 +92,7 @@ def test_bench_runs_on_the_test_model(tmp_path):
     assert by[True, "fp32"]["frozen_mib"] > 0 == by[False, "fp32"]["frozen_mib"]
     assert by[True, "fp32"]["params_mib"] > by[False, "fp32"]["params_mib"]
     assert all(r["samples_s"] > 0 and r["latency_ms_b1"] > 0 for r in rows)
-    assert "paper" in format_bench(rows) and "+35.4%" in format_bench(rows)
+    assert "paper" in format_bench(rows) and "-16.6%" in format_bench(rows)
     assert write_bench(rows, tmp_path / "b.json").is_file()
     with pytest.raises(ValueError, match="csv or .json"):
         write_bench(rows, tmp_path / "b.txt")

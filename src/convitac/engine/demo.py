@@ -74,10 +74,17 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+DEMO_TASKS = ("material", "grasp")  # the two that need more than touch; hardness and
+# roughness are felt (touch alone reaches 1.0): `convitac demo --tasks material hardness ...`
+
+
 def run_demo(
-    cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, ...] = TASKS
+    cfg: Config, out_dir: Path, quick: bool = False, tasks: tuple[str, ...] = DEMO_TASKS
 ) -> int:
     t_start = time.perf_counter()
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ValueError(f"unknown task(s) {unknown}; tasks are {TASKS}")
     cfg = copy.deepcopy(cfg)
     if quick:
         for k, v in QUICK.items():
@@ -133,7 +140,7 @@ def run_demo(
     print(table)
     print(
         "\nThis is one seed: an anecdote. For the evidence (4 variants incl. controls x 5 seeds, "
-        "paired intervals, ~10 min here):\n"
+        "paired intervals, ~20 min here):\n"
         f"  convitac study --config demo --out {out_dir.parent / 'study'}"
     )
     (out_dir / "results.md").write_text(table + f"\n\nwall time: {wall:.0f}s\n")
