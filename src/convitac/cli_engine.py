@@ -149,6 +149,13 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
 def cmd_bench(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.bench import bench, format_bench, write_bench
 
+    if args.config:  # a preset or YAML gives the defaults; explicit flags still win
+        args.model = args.model or cfg.model.name
+        args.image_size = args.image_size or cfg.data.image_size
+        args.frames = args.frames or cfg.data.vision_frames
+    args.model = args.model or "convitac_small"
+    args.image_size = args.image_size or 224
+    args.frames = args.frames or 2
     rows = bench(
         model=args.model,
         image_size=args.image_size,
@@ -309,10 +316,18 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
         help="vision contact region: disc around the sensor tip, radius as a share of the image side",
     )
     p.add_argument("--out", required=True, help="output directory")
-    p = command("bench", "parameters, latency and throughput with and without CEC", cmd_bench)
-    p.add_argument("--model", default="convitac_small", help="a registered ConViTac model")
-    p.add_argument("--image-size", type=int, default=224)
-    p.add_argument("--frames", type=int, default=2, help="frames per modality")
+    p = command(
+        "bench",
+        "parameters, latency and throughput with and without CEC",
+        cmd_bench,
+        ("data", "model"),
+        None,
+    )
+    p.add_argument(
+        "--model", default=None, help="a registered ConViTac model (default: convitac_small)"
+    )
+    p.add_argument("--image-size", type=int, default=None, help="frame side (default: 224)")
+    p.add_argument("--frames", type=int, default=None, help="frames per modality (default: 2)")
     p.add_argument("--batch-size", type=int, default=8, help="batch of the throughput run")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])

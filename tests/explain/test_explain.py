@@ -96,3 +96,15 @@ def test_bench_runs_on_the_test_model(tmp_path):
     assert write_bench(rows, tmp_path / "b.json").is_file()
     with pytest.raises(ValueError, match="csv or .json"):
         write_bench(rows, tmp_path / "b.txt")
+
+
+def test_bench_command_takes_its_defaults_from_a_preset(tmp_path, capsys):
+    from convitac.cli import main
+
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("data:\n  image_size: 32\n  vision_frames: 2\nmodel:\n  name: test_convitac\n")
+    out = tmp_path / "b.csv"
+    args = ["bench", "--config", str(cfg), "--repeats", "1", "--batch-size", "2", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "test_convitac at 32 px, 2+2 frames" in text and out.is_file()
