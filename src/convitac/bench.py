@@ -18,15 +18,11 @@ from typing import Any
 
 import torch
 
-from convitac.models import create_model
+from convitac.models import create_model, param_mib
 
 # The paper's numbers: parameters (MiB) and FPS without / with CEC, on an RTX 3080Ti.
 PAPER = {"none": {"params_mib": 168.07, "fps": 38.17}, "both": {"params_mib": 259.86, "fps": 31.85}}
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
-
-
-def _mib(params: Any) -> float:
-    return sum(p.numel() * p.element_size() for p in params) / 2**20
 
 
 def _timed(
@@ -99,7 +95,7 @@ def bench(
     rows = []
     for c, p in cells:
         m = models[c]
-        trainable = _mib(q for q in m.parameters() if q.requires_grad)
+        trainable = param_mib(q for q in m.parameters() if q.requires_grad)
         lat, thr = latency[c, p], throughput[c, p]
         rows.append(
             {
@@ -108,9 +104,9 @@ def bench(
                 "precision": p,
                 "image_size": image_size,
                 "frames": frames,
-                "params_mib": _mib(m.parameters()),
+                "params_mib": param_mib(m.parameters()),
                 "trainable_mib": trainable,
-                "frozen_mib": _mib(m.parameters()) - trainable,
+                "frozen_mib": param_mib(m.parameters()) - trainable,
                 "latency_ms_b1": 1000 * statistics.median(lat),
                 "latency_ms_min": 1000 * min(lat),
                 "latency_ms_max": 1000 * max(lat),

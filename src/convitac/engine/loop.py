@@ -27,6 +27,7 @@ from convitac import __version__
 from convitac.config import Config, RunConfig
 from convitac.data.loader import BatchLoader
 from convitac.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
+from convitac.engine.evaluate import precision_dtype
 
 
 def cpu_has_bf16() -> bool:
@@ -50,14 +51,7 @@ def resolve_precision(run: RunConfig, accelerator: str) -> str:
 
 def autocast_dtype(fabric: Fabric) -> torch.dtype | None:
     """The autocast dtype Fabric's precision plugin uses, for code that runs outside the wrapper."""
-    precision = str(getattr(fabric._precision, "precision", ""))
-    return (
-        torch.bfloat16
-        if precision.startswith("bf16")
-        else torch.float16
-        if precision.startswith("16")
-        else None
-    )
+    return precision_dtype(getattr(fabric._precision, "precision", ""))
 
 
 def _devices(text: str) -> int | str | list[int]:

@@ -29,7 +29,7 @@ from convitac.engine.loop import (
     setup_fabric,
     training_loader,
 )
-from convitac.models import create_contrastive_encoder, create_model
+from convitac.models import create_contrastive_encoder, create_model, param_mib
 
 
 def task_labels(ds: Any, task: str) -> np.ndarray:
@@ -163,10 +163,8 @@ def train(
         "num_classes": num_classes,
         "precision": str(getattr(fabric._precision, "precision", "32-true")),
     }
-    params_mib = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
-    trainable_mib = (
-        sum(p.numel() * p.element_size() for p in model.parameters() if p.requires_grad) / 2**20
-    )
+    params_mib = param_mib(model.parameters())
+    trainable_mib = param_mib(p for p in model.parameters() if p.requires_grad)
     t = cfg.train
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)

@@ -49,11 +49,16 @@ def label_of(spec: dict[str, Any]) -> str:
     return "with CEC" if source == "stage1" else f"CEC ({source})"
 
 
+def has_contact_truth(ds: Any) -> bool:
+    meta = getattr(ds, "meta", {})
+    return "contact_px" in meta and "contact_mask" in meta
+
+
 def contact_regions(ds: Any, idx: np.ndarray, size: int, radius: float) -> dict[str, np.ndarray]:
     """Ground-truth regions ``{"vision": (B, H, W), "touch": (B, H, W)}`` or ``{}`` without meta."""
-    meta = getattr(ds, "meta", {})
-    if "contact_px" not in meta or "contact_mask" not in meta:
+    if not has_contact_truth(ds):
         return {}
+    meta = ds.meta
     vis = np.stack([disc_mask(np.asarray(meta["contact_px"][i])[-1], size, radius) for i in idx])
     tac = np.stack([np.asarray(meta["contact_mask"][i], bool) for i in idx])
     return {"vision": vis, "touch": tac}
@@ -101,7 +106,7 @@ def explain(
     sums: dict[tuple[str, str], list[tuple[float, bool]]] = {}
     features: dict[str, list[np.ndarray]] = {}
     labels: list[np.ndarray] = []
-    has_truth = bool(contact_regions(ds, np.arange(1), size, contact_radius * size))
+    has_truth = has_contact_truth(ds)
     areas: dict[str, list[float]] = {m: [] for m in MODALITIES}
     for name, model in entries:
         model.to(dev).eval()

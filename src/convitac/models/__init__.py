@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Any
 
 from torch import nn
@@ -17,7 +18,13 @@ __all__ = [
     "create_contrastive_encoder",
     "create_convitac",
     "create_model",
+    "param_mib",
 ]
+
+
+def param_mib(params: Iterable[nn.Parameter]) -> float:
+    """Size of ``params`` in MiB (``numel * element_size``)."""
+    return sum(p.numel() * p.element_size() for p in params) / 2**20
 
 
 def create_model(name: str, **kwargs: Any) -> nn.Module:
