@@ -73,6 +73,7 @@ class ModelConfig:
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)
     drop_rate: float | None = None  # dropout before the classifier (preset default when null)
+    kwargs: dict[str, Any] = field(default_factory=dict)  # more factory arguments, e.g. baselines'
 
 
 @dataclass
@@ -89,6 +90,9 @@ class ContrastiveConfig:
     lr: float = 1e-3
     weight_decay: float = 0.05
     warmup_epochs: float = 1.0
+    dino_epochs: int = 0  # DINO self-distillation of the backbone before SimCLR (0: none)
+    dino_out_dim: int = 1024  # DINO head output (prototypes)
+    dino_momentum: float = 0.996  # teacher EMA, raised to 1 on a cosine over the DINO epochs
 
 
 @dataclass
@@ -107,6 +111,19 @@ class TrainConfig:
     label_smoothing: float = 0.0
     augment: bool = False  # light batched augmentation (flips, colour) in stage 2
     cache_contrastive: bool = True  # precompute frozen E^c tokens once when not augmenting
+
+
+@dataclass
+class ProbeConfig:
+    """The frozen linear probe of a self-supervised baseline (``convitac probe``)."""
+
+    preset: str = (
+        "mvitac"  # mvitac (concat, Adam 1e-3, 100 epochs) | touch_and_go (touch, SGD 1.0, 60)
+    )
+    features: str | None = None  # concat | touch | vision (null: the preset's)
+    epochs: int | None = None  # null: the preset's
+    lr: float | None = None  # null: the preset's
+    batch_size: int = 256
 
 
 @dataclass
@@ -134,6 +151,7 @@ class Config:
     model: ModelConfig = field(default_factory=ModelConfig)
     contrastive: ContrastiveConfig = field(default_factory=ContrastiveConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
     run: RunConfig = field(default_factory=RunConfig)
 
     def to_dict(self) -> dict[str, Any]:
@@ -182,6 +200,10 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
             except ValueError:
                 pass
         raise ValueError(f"{key}: expected a number, got {value!r}")
+    if typing.get_origin(inner) is dict or inner is dict:
+        if isinstance(value, dict):
+            return {str(k): v for k, v in value.items()}
+        raise ValueError(f"{key}: expected a mapping such as '{{name: value}}', got {value!r}")
     if inner is str:
         if isinstance(value, (dict, list)):
             raise ValueError(f"{key}: expected a string, got {value!r}")

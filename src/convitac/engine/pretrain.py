@@ -3,20 +3,32 @@
 Each training sample gives one (vision frame, touch frame) pair taken at the same point of its
 sequences; both are augmented independently on the device and encoded by the one shared encoder.
 Only the training split is used, so held-out objects stay unseen in both stages.
+
+With ``contrastive.dino_epochs > 0`` the backbone is first trained by DINO self-distillation on
+the training frames of both modalities (the paper's E^c starts from DINO weights; offline, this
+is how a DINO row differs from a plain ViT row), then SimCLR continues from it.
+
+For a self-supervised baseline (``--model.name vt_cmc|ssvtp|mvitac``) the same command pretrains
+the baseline's two encoders with its own objective (:func:`pretrain_baseline`); its linear probe
+is then ``convitac probe RUN``.
 """
 
 from __future__ import annotations
 
+import copy
+import math
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch import nn
 
 from convitac.config import Config
 from convitac.data import create_dataset
 from convitac.data.transforms import normalize, simclr_augment, to_unit
 from convitac.engine.checkpoint import save_encoder
 from convitac.engine.loop import RunDir, build_optimizer, fit, setup_fabric, training_loader
+from convitac.losses.contrastive import DINOLoss
 from convitac.losses.ntxent import NTXentLoss
 from convitac.models import create_contrastive_encoder
 
@@ -36,7 +48,19 @@ def paired_frames(vision: torch.Tensor, touch: torch.Tensor) -> tuple[torch.Tens
 
 
 def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run Stage 1; returns ``{"run_dir", "encoder", "loss"}`` (encoder path on disk)."""
+    """Run Stage 1; returns ``{"run_dir", "encoder", "loss"}`` (encoder path on disk).
+
+    For a self-supervised baseline this is :func:`pretrain_baseline` (``encoder`` is then its
+    export directory).
+    """
+    from convitac.models.baselines import SSL_BASELINES, base_name
+
+    if base_name(cfg.model.name) in SSL_BASELINES:
+        return pretrain_baseline(cfg, splits)
+    if base_name(cfg.model.name):
+        raise ValueError(
+            f"{cfg.model.name} is trained end to end: use `convitac train --model.name {cfg.model.name}`"
+        )
     fabric = setup_fabric(cfg.run)
     run_dir = RunDir(cfg, "pretrain", fabric)
     splits = splits if splits is not None else create_dataset(cfg)
@@ -44,6 +68,13 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights)
+    if c.dino_epochs > 0:
+        if cfg.run.resume:  # SimCLR's checkpoint holds the whole encoder; DINO's stage is redone
+            raise ValueError(
+                "resuming a Stage 1 with contrastive.dino_epochs > 0 is not supported: rerun it "
+                "without --run.resume"
+            )
+        dino_pretrain(cfg, fabric, encoder, train, run_dir)
     loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
     optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
     encoder, optimizer = fabric.setup(encoder, optimizer)
@@ -91,3 +122,185 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         )
     fabric.barrier()
     return {"run_dir": run_dir.path, "encoder": Path(path), "loss": summary.get("train_loss")}
+
+
+# --------------------------------------------------------------------------------------------
+def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Pretrain a self-supervised baseline's encoders with its own loss (``model.ssl_loss``).
+
+    Reads the ``contrastive`` section for the schedule (epochs, batch size, lr, weight decay,
+    warm-up) and ``contrastive.augment`` for the views (each baseline's published family: random
+    resized crop 0.2-1 and flip, plus grayscale p=0.2 for SSVTP and MViTac). Writes ``export/``
+    (``model.safetensors`` + ``config.json``) for ``convitac probe``. Returns ``{"run_dir",
+    "encoder": export dir, "loss"}``.
+    """
+    from convitac.engine.checkpoint import export_model
+    from convitac.engine.train import model_kwargs, spec_kwargs, write_weights_report
+    from convitac.models import create_model
+
+    fabric = setup_fabric(cfg.run)
+    run_dir = RunDir(cfg, "pretrain", fabric)
+    splits = splits if splits is not None else create_dataset(cfg)
+    train = splits["train"]
+    c = cfg.contrastive
+    kwargs = model_kwargs(cfg, 2, train[0])
+    kwargs.update(pretraining=True, num_samples=len(train))
+    model: Any = create_model(cfg.model.name, **kwargs)
+    write_weights_report(model, run_dir.path)
+    gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = build_optimizer(trainable, "adamw", c.lr, c.weight_decay)
+    model, optimizer = fabric.setup(model, optimizer)
+    raw: Any = model.module if hasattr(model, "module") else model
+    loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
+
+    def view(x: torch.Tensor) -> torch.Tensor:
+        if not c.augment:
+            return normalize(x)
+        aug = simclr_augment(
+            x, crop_scale=(0.2, 1.0), jitter_prob=0.0, gray_prob=gray, blur_prob=0.0
+        )
+        return normalize(aug)
+
+    def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        v, t = paired_frames(batch["vision"], batch["touch"])
+        v, t = to_unit(fabric.to_device(v)), to_unit(fabric.to_device(t))
+        index = fabric.to_device(torch.as_tensor(batch["index"]))
+        return raw.ssl_loss(v, t, index, view)
+
+    summary = fit(
+        fabric,
+        model,
+        optimizer,
+        loader,
+        step,
+        c.epochs,
+        run_dir,
+        stage="pretrain",
+        warmup_epochs=c.warmup_epochs,
+        grad_clip=cfg.train.grad_clip,
+        log_every=cfg.run.log_every,
+        ckpt_every=cfg.run.ckpt_every,
+        progress=cfg.run.progress,
+        resume=cfg.run.resume,
+    )
+    out = run_dir.path / "export"
+    if fabric.is_global_zero:
+        spec = {
+            "name": cfg.model.name,
+            "kwargs": spec_kwargs(kwargs),
+            "task": None,
+            "stage": "pretrain",
+        }
+        export_model(raw, spec, out)
+        fabric.print(
+            f"pretraining of {cfg.model.name} done: loss {summary.get('train_loss', float('nan')):.4f}; "
+            f"encoders in {out} (next: convitac probe {run_dir.path})"
+        )
+    fabric.barrier()
+    return {"run_dir": run_dir.path, "encoder": out, "loss": summary.get("train_loss")}
+
+
+class _DINO(nn.Module):
+    """Student backbone + head and an EMA teacher copy (DINO, Caron et al. 2021)."""
+
+    def __init__(self, encoder: Any, out_dim: int) -> None:
+        super().__init__()
+        dim = encoder.embed_dim
+        hidden, bottleneck = max(2 * dim, 256), max(dim // 2, 64)
+        self.backbone = encoder.backbone  # only the backbone (and the DINO head) trains here
+        self.head = DINOHead(dim, out_dim, hidden, bottleneck)
+        self.teacher_backbone = copy.deepcopy(encoder.backbone)
+        self.teacher_head = copy.deepcopy(self.head)
+        for p in (*self.teacher_backbone.parameters(), *self.teacher_head.parameters()):
+            p.requires_grad_(False)
+
+    def pooled(self, backbone: nn.Module, x: torch.Tensor) -> torch.Tensor:
+        feats = backbone.forward_features(x)  # type: ignore[operator]
+        if feats.ndim == 4:  # a CNN feature map
+            return feats.mean((2, 3))
+        prefix = int(getattr(backbone, "num_prefix_tokens", 0))
+        return feats[:, prefix:].mean(1)
+
+    @torch.no_grad()
+    def update_teacher(self, m: float) -> None:
+        for student, teacher in (
+            (self.backbone, self.teacher_backbone),
+            (self.head, self.teacher_head),
+        ):
+            for ps, pt in zip(student.parameters(), teacher.parameters(), strict=True):
+                pt.mul_(m).add_(ps.detach(), alpha=1 - m)
+            for bs, bt in zip(student.buffers(), teacher.buffers(), strict=True):
+                bt.copy_(bs)
+
+
+class DINOHead(nn.Module):
+    """DINO's projection head: 3-layer MLP with GELU, L2-normalised bottleneck, weight-normed output."""
+
+    def __init__(self, dim: int, out_dim: int, hidden: int, bottleneck: int) -> None:
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(dim, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, hidden),
+            nn.GELU(),
+            nn.Linear(hidden, bottleneck),
+        )
+        self.last = nn.utils.parametrizations.weight_norm(
+            nn.Linear(bottleneck, out_dim, bias=False)
+        )
+        self.last.parametrizations.weight.original0.data.fill_(1.0)  # type: ignore[union-attr]
+        self.last.parametrizations.weight.original0.requires_grad_(False)  # type: ignore[union-attr]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.last(nn.functional.normalize(self.mlp(x), dim=-1))
+
+
+def dino_pretrain(
+    cfg: Config, fabric: Any, encoder: Any, train: Any, run_dir: RunDir
+) -> dict[str, Any]:
+    """DINO self-distillation of ``encoder.backbone`` on the training frames (in place).
+
+    Frames of both modalities are pooled into one image set (the encoder is shared by both);
+    two global views per frame (SimCLR's augmentation family, crops 0.4-1); student temperature
+    0.1, teacher 0.04, centre momentum 0.9; the teacher's EMA momentum rises from
+    ``dino_momentum`` to 1 on a cosine. No local crops (small images). Logged as stage ``dino``.
+    """
+    c = cfg.contrastive
+    dino = _DINO(encoder, c.dino_out_dim)
+    loss_fn = DINOLoss(c.dino_out_dim).to(fabric.device)
+    params = [p for p in dino.parameters() if p.requires_grad]
+    optimizer = build_optimizer(params, "adamw", c.lr, c.weight_decay)
+    model, optimizer = fabric.setup(dino, optimizer)
+    raw: Any = model.module if hasattr(model, "module") else model
+    loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
+    total = max(1, len(loader) * c.dino_epochs)
+    state = {"step": 0}
+
+    def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        m = 1 - (1 - c.dino_momentum) * (math.cos(math.pi * state["step"] / total) + 1) / 2
+        if state["step"]:
+            raw.update_teacher(m)
+        state["step"] += 1
+        v, t = paired_frames(batch["vision"], batch["touch"])
+        x = to_unit(fabric.to_device(torch.cat([v, t])))
+        views = [normalize(simclr_augment(x, crop_scale=(0.4, 1.0))) for _ in range(2)]
+        student = [raw.head(raw.pooled(raw.backbone, y)) for y in views]
+        with torch.no_grad():
+            teacher = [raw.teacher_head(raw.pooled(raw.teacher_backbone, y)) for y in views]
+        return loss_fn(student, teacher), {"teacher_momentum": m}
+
+    return fit(
+        fabric,
+        model,
+        optimizer,
+        loader,
+        step,
+        c.dino_epochs,
+        run_dir,
+        stage="dino",
+        warmup_epochs=c.warmup_epochs,
+        grad_clip=3.0,
+        log_every=cfg.run.log_every,
+        progress=cfg.run.progress,
+    )

@@ -74,30 +74,63 @@ def select_task(
     return out, max(top + 1, declared, 2)
 
 
+CONVITAC_KEYS = (
+    "fusion",
+    "conditioning",
+    "conditioning_source",
+    "cec_tokens",
+    "cec_residual",
+    "cec_shared_proj",
+    "token_grid",
+    "embed_dim",
+    "depth",
+)
+WEIGHT_KEYS = ("vision_weights", "touch_weights")
+
+
 def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[str, Any]:
-    """The registered model's keyword arguments: data shape, then non-null ``model.*`` keys."""
+    """The registered model's keyword arguments: data shape, then non-null ``model.*`` keys.
+
+    ConViTac's ablation axes do not exist in the baselines: for a baseline, a ``model.*`` key that
+    differs from its default is an error rather than silently ignored. ``model.kwargs`` goes to
+    the factory last.
+    """
+    from convitac.config import ModelConfig
+    from convitac.models.baselines import base_name
+
     kw: dict[str, Any] = dict(
         num_classes=num_classes,
         img_size=int(sample["vision"].shape[-1]),
         vision_frames=int(sample["vision"].shape[0]),
         touch_frames=int(sample["touch"].shape[0]),
     )
-    m = cfg.model
-    for key in (
-        "fusion",
-        "conditioning",
-        "conditioning_source",
-        "cec_tokens",
-        "cec_residual",
-        "cec_shared_proj",
-        "token_grid",
-        "drop_rate",
-        "embed_dim",
-        "depth",
-    ):
-        if getattr(m, key) is not None:
-            kw[key] = getattr(m, key)
+    m, defaults = cfg.model, ModelConfig()
+    baseline = base_name(m.name)
+    for key in (*CONVITAC_KEYS, "drop_rate"):
+        value = getattr(m, key)
+        if baseline and key in CONVITAC_KEYS:
+            if value != getattr(defaults, key):
+                raise ValueError(
+                    f"model.{key} is a ConViTac option; baseline {m.name!r} has no such axis "
+                    f"(pass its own arguments with --model.kwargs)"
+                )
+            continue
+        if value is not None:
+            kw[key] = value
+    kw.update(m.kwargs)
     return kw
+
+
+def spec_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """Model kwargs without local weight files: an export must rebuild without them."""
+    return {k: v for k, v in kwargs.items() if k not in WEIGHT_KEYS}
+
+
+def write_weights_report(model: Any, run_dir: Path) -> None:
+    """Record where every backbone's initial weights came from (file + SHA-256, or random)."""
+    report = model.weights_report() if hasattr(model, "weights_report") else {}
+    if report:
+        (run_dir / "weights.json").write_text(json.dumps(report, indent=2))
 
 
 def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_size: int) -> Any:
@@ -153,11 +186,21 @@ def train(
             "warning: no validation split (data.val_fraction 0?): best.ckpt is the last epoch, "
             "and nothing was selected on held-out data"
         )
-    encoder = contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
-    model: Any = create_model(cfg.model.name, **kwargs, contrastive_encoder=encoder)
+    from convitac.models.baselines import SSL_BASELINES, base_name
+
+    baseline = base_name(cfg.model.name)
+    if baseline in SSL_BASELINES:
+        raise ValueError(
+            f"{cfg.model.name} is self-supervised: pretrain it with `convitac pretrain "
+            f"--model.name {cfg.model.name}`, then fit its linear probe with `convitac probe RUN`"
+        )
+    encoder = None if baseline else contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
+    extra = {} if baseline else {"contrastive_encoder": encoder}
+    model: Any = create_model(cfg.model.name, **kwargs, **extra)
+    write_weights_report(model, run_dir.path)
     spec = {
         "name": cfg.model.name,
-        "kwargs": kwargs,
+        "kwargs": spec_kwargs(kwargs),
         "contrastive": encoder.config if encoder is not None else None,
         "task": task,
         "num_classes": num_classes,

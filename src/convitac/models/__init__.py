@@ -7,7 +7,7 @@ from typing import Any
 
 from torch import nn
 
-from convitac.models import contrastive, convitac  # noqa: F401  (registration)
+from convitac.models import baselines, contrastive, convitac  # noqa: F401  (registration)
 from convitac.models.contrastive import ContrastiveEncoder, create_contrastive_encoder
 from convitac.models.convitac import ConViTac, create_convitac
 from convitac.registry import MODELS

@@ -15,7 +15,6 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-from pathlib import Path
 from typing import Any
 
 import timm
@@ -67,7 +66,11 @@ class ContrastiveEncoder(nn.Module):
         )
         kwargs: dict[str, Any] = dict(num_classes=0, **timm_kwargs)
         if arch != "resnet":
-            kwargs.update(img_size=img_size, global_pool="avg", fc_norm=False, class_token=False)
+            # DINO's released ViT-S/16 keeps timm's class token and a 1 + 14*14 position table,
+            # so a published DINO file loads strictly; our plain ViTs have no prefix token.
+            kwargs.update(
+                img_size=img_size, global_pool="avg", fc_norm=False, class_token=arch == "dino_vit"
+            )
         backbone: Any = _create_backbone(timm_name, weights, kwargs)
         self.backbone = backbone
         self.embed_dim = int(backbone.num_features)
@@ -109,55 +112,13 @@ class ContrastiveEncoder(nn.Module):
 
 
 def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]) -> nn.Module:
-    if weights is None:
-        return timm.create_model(timm_name, pretrained=False, **kwargs)
-    path = Path(weights)
-    if not path.is_file():
-        raise FileNotFoundError(f"contrastive encoder weights: no such file {path}")
-    try:
-        model = timm.create_model(
-            timm_name, pretrained=True, pretrained_cfg_overlay=dict(file=str(path)), **kwargs
-        )
-    except (RuntimeError, KeyError, ValueError, OSError) as e:
-        raise ValueError(
-            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: {e}"
-        ) from None
-    # timm loads non-strictly once the classifier is dropped (num_classes=0), so a file that
-    # holds none of the backbone's weights would pass silently: check the keys ourselves.
-    missing = sorted(set(_backbone_keys(model)) - set(_file_keys(path)))
-    if missing:
-        raise ValueError(
-            f"contrastive encoder weights {path} do not fit timm model {timm_name!r}: "
-            f"{len(missing)} backbone tensors missing, e.g. {missing[:4]}"
-        )
+    """A randomly initialised timm backbone, then the local file loaded strictly, if given."""
+    model = timm.create_model(timm_name, pretrained=False, **kwargs)
+    if weights is not None:
+        from convitac.models.weights import load_backbone_weights
+
+        model.weights_report = load_backbone_weights(model, weights)  # type: ignore[assignment]
     return model
-
-
-def _backbone_keys(model: nn.Module) -> list[str]:
-    return [k for k in model.state_dict() if not k.startswith(("head.", "fc.", "classifier."))]
-
-
-def _file_keys(path: Path) -> list[str]:
-    """Tensor names in a checkpoint file, with wrapper prefixes stripped (DINO's ``module.``...)."""
-    if path.suffix == ".safetensors":
-        from safetensors import safe_open
-
-        with safe_open(str(path), "pt") as fh:
-            keys = list(fh.keys())
-    else:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-        for k in ("state_dict", "model", "teacher", "student"):
-            if isinstance(state, dict) and isinstance(state.get(k), dict):
-                state = state[k]
-                break
-        keys = list(state)
-    out = []
-    for k in keys:
-        for p in ("module.", "backbone.", "model."):
-            if k.startswith(p):
-                k = k[len(p) :]
-        out.append(k)
-    return out
 
 
 def _encoder(arch: str, timm_name: str, **defaults: Any):  # type: ignore[no-untyped-def]
@@ -176,6 +137,12 @@ ENCODERS.register("resnet50")(_encoder("resnet", "resnet50"))
 # Small layouts for CPUs: the demo's encoder and the test variants.
 ENCODERS.register("vit_micro")(
     _encoder("vit", "vit_tiny_patch16_224", embed_dim=96, depth=4, num_heads=3)
+)
+ENCODERS.register("dino_vit_micro")(
+    _encoder("dino_vit", "vit_small_patch16_224", embed_dim=96, depth=4, num_heads=3)
+)
+ENCODERS.register("resnet_micro")(
+    _encoder("resnet", "resnet18", layers=(1, 1, 1, 1), channels=(16, 32, 64, 96), stem_width=16)
 )
 ENCODERS.register("test_vit")(
     _encoder(

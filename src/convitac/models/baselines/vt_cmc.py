@@ -1,0 +1,79 @@
+"""VT CMC: Touch and Go's visuo-tactile Contrastive Multiview Coding, then a frozen linear probe.
+
+Paper: F. Yang, C. Ma, J. Zhang, J. Zhu, W. Yuan, A. Owens, "Touch and Go: Learning from
+Human-Collected Vision and Touch", NeurIPS 2022 Datasets and Benchmarks (arXiv 2211.12498).
+Public code: ``fredfyyang/Touch-and-Go``, folder ``Visuo-tactile contrastive learning/``
+(``train_CMC_touch.py``, ``NCE/NCEAverage.py``, ``NCE/NCECriterion.py``, ``models/resnet.py``,
+``LinearProbing_touch.py``), built on ``HobbitLong/CMC``.
+
+What is built: two ResNet-18s (one per modality, random init unless a local file is given), each
+followed by ``Linear(512, 128)`` and L2 normalisation; CMC's memory-bank loss
+(:class:`convitac.losses.contrastive.MemoryBankNCE`) with one bank per modality,
+``negatives`` = K = 16384 uniform noise samples, ``temperature`` 0.07, ``bank_momentum`` 0.5 and
+``criterion`` ``nce`` (their default) or ``softmax``.
+
+Choices where the record is silent or where we differ on purpose:
+- Samples are sequences here; pretraining draws one frame pair per sample at the same relative
+  time (as Stage 1 of ConViTac does), and the probe averages the per-frame features.
+- The probe reads ``concat(vision, touch)`` by default: the row MViTac re-ran and ConViTac copied
+  (``probe_features=touch`` is Touch and Go's own protocol).
+- Augmentation: random resized crop (scale 0.2-1) and horizontal flip, batched on the device.
+- K is drawn with replacement and may include the positive's own index (as the alias sampler of
+  the original does).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+from torch import nn
+
+from convitac.losses.contrastive import MemoryBankNCE
+from convitac.models.baselines.common import DualEncoder, register_sizes
+
+
+class VTCMC(DualEncoder):
+    def __init__(
+        self,
+        num_classes: int = 2,
+        arch: str = "resnet18",
+        widths: Sequence[int] | None = None,
+        layers: Sequence[int] | None = None,
+        vision_weights: str | None = None,
+        touch_weights: str | None = None,
+        probe_features: str = "concat",
+        pretraining: bool = False,
+        num_samples: int = 0,
+        embed_dim: int = 128,
+        negatives: int = 16384,
+        temperature: float = 0.07,
+        bank_momentum: float = 0.5,
+        criterion: str = "nce",
+        **data: Any,
+    ) -> None:
+        super().__init__(
+            num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
+        )
+        self.pretraining = pretraining
+        if pretraining:
+            self.proj_v = nn.Linear(self.feat_dim, embed_dim)
+            self.proj_t = nn.Linear(self.feat_dim, embed_dim)
+            self.bank = MemoryBankNCE(
+                num_samples, embed_dim, negatives, temperature, bank_momentum, criterion
+            )
+
+    def ssl_loss(
+        self,
+        vision: torch.Tensor,
+        touch: torch.Tensor,
+        index: torch.Tensor,
+        view: Callable[[torch.Tensor], torch.Tensor],
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        zv = self.proj_v(self.encode_frames(view(vision), "vision"))
+        zt = self.proj_t(self.encode_frames(view(touch), "touch"))
+        return self.bank(zv, zt, index)
+
+
+register_sizes("vt_cmc", VTCMC)

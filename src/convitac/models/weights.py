@@ -1,0 +1,121 @@
+"""Pretrained backbone weights from an explicit local file, loaded strictly.
+
+Published layouts are read as released: timm and torchvision ResNets (``conv1.weight``,
+``layer1.0.bn1.*``, ``fc.*``), timm/ImageNet and DINO ViT-S/16 (``cls_token``, ``pos_embed`` of
+``1 + 14*14`` rows, ``blocks.N.attn.qkv.*``). Wrapper prefixes (``module.``, ``backbone.``) and
+the container dicts DINO and others save (``state_dict``, ``model``, ``teacher``, ``student``) are
+unwrapped; classifier weights (``head.*``, ``fc.*``) are dropped; a ViT position embedding of
+another grid is resampled (timm's bicubic ``resample_abs_pos_embed``). Anything else missing or
+unexpected is an error listing the keys. Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+WRAPPERS = ("state_dict", "model", "teacher", "student")
+PREFIXES = ("module.", "backbone.", "model.", "_orig_mod.")
+CLASSIFIER = ("head.", "fc.", "classifier.", "head_dist.")
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with Path(path).open("rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
+    """Tensors of a ``.safetensors`` or ``weights_only`` torch file, unwrapped and de-prefixed."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"weights: no such file {path}")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        state: Any = load_file(str(path))
+    else:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as e:  # noqa: BLE001  (any unreadable file gets the same message)
+            raise ValueError(
+                f"weights {path}: not a plain-tensor checkpoint ({type(e).__name__})"
+            ) from None
+    for key in WRAPPERS:
+        if isinstance(state, dict) and isinstance(state.get(key), dict):
+            state = state[key]
+            break
+    if not isinstance(state, dict):
+        raise ValueError(f"weights {path}: expected a dict of tensors, got {type(state).__name__}")
+    out: dict[str, torch.Tensor] = {}
+    for k, v in state.items():
+        if not isinstance(v, torch.Tensor):
+            continue
+        changed = True
+        while changed:
+            changed = False
+            for p in PREFIXES:
+                if k.startswith(p):
+                    k, changed = k[len(p) :], True
+        out[k] = v
+    return out
+
+
+def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]:
+    """Load ``path`` into ``module`` strictly (classifier keys aside); returns a report.
+
+    The report names the file, its SHA-256, the classifier keys dropped and whether the position
+    embedding was resampled. Missing, unexpected or wrongly shaped tensors raise ``ValueError``.
+    """
+    state = read_state_dict(path)
+    dropped = sorted(k for k in state if k.startswith(CLASSIFIER))
+    state = {k: v for k, v in state.items() if not k.startswith(CLASSIFIER)}
+    own = module.state_dict()
+    resampled = None
+    if (
+        "pos_embed" in state
+        and "pos_embed" in own
+        and state["pos_embed"].shape != own["pos_embed"].shape
+    ):
+        from timm.layers import resample_abs_pos_embed
+
+        prefix = int(getattr(module, "num_prefix_tokens", 0))
+        grid = getattr(getattr(module, "patch_embed", None), "grid_size", None)
+        if grid is None:
+            raise ValueError(f"weights {path}: pos_embed shape differs and the grid is unknown")
+        old = tuple(state["pos_embed"].shape)
+        state["pos_embed"] = resample_abs_pos_embed(
+            state["pos_embed"], new_size=list(grid), num_prefix_tokens=prefix
+        )
+        resampled = f"{old} -> {tuple(state['pos_embed'].shape)}"
+    own_keys = {k for k in own if not k.startswith(CLASSIFIER)}
+    missing = sorted(own_keys - set(state))
+    unexpected = sorted(set(state) - own_keys)
+    shapes = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own_keys & set(state)
+        if state[k].shape != own[k].shape
+    )
+    if missing or unexpected or shapes:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[:5]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:5]})")
+        if shapes:
+            parts.append(f"{len(shapes)} of another shape (e.g. {shapes[:3]})")
+        raise ValueError(f"weights {path} do not fit {type(module).__name__}: " + "; ".join(parts))
+    module.load_state_dict(state, strict=False)  # classifier keys of `module` keep their init
+    return {
+        "file": str(Path(path).resolve()),
+        "sha256": file_sha256(path),
+        "tensors": len(state),
+        "dropped": dropped,
+        "pos_embed_resampled": resampled,
+    }
