@@ -194,6 +194,35 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def cmd_probe(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.probe import probe
+
+    res = probe(cfg, args.run)
+    print(f"probe directory: {res['run_dir']}")
+    return 0
+
+
+def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
+    import shlex
+    import sys
+
+    from convitac.experiments.tables import TABLE_IDS, run_tables
+
+    tables: list[int | str] = []
+    for t in args.table:
+        tables += list(TABLE_IDS) if t == "all" else [int(t) if t.isdigit() else t]
+    overrides = {k: v for k, v in vars(args).items() if "." in k}
+    command = "convitac " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    res = run_tables(
+        tables, args.data, args.seeds, args.budget, args.out, overrides, cfg.run.progress, command
+    )
+    for tid, f in res["files"].items():
+        if tid != "readme":
+            print(f["md"].read_text())
+    print(f"tables written to {args.out} in {res['wall_s']:.0f} s (see {res['files']['readme']})")
+    return 0
+
+
 def _apply_dataset_flags(args: argparse.Namespace, cfg: Config) -> None:
     if args.dataset:
         cfg.data.dataset = args.dataset
@@ -297,6 +326,37 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
         help="variant the others are paired against (default: the first)",
     )
     p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
+    p = command(
+        "probe",
+        "fit the frozen linear probe of a self-supervised baseline (vt_cmc, ssvtp, mvitac), "
+        "selected on val",
+        cmd_probe,
+        ("data", "synthetic", "probe", "run"),
+        None,
+    )
+    p.add_argument(
+        "run", help="a `convitac pretrain --model.name vt_cmc|ssvtp|mvitac` run directory"
+    )
+    p = command(
+        "tables",
+        "the paper's Tables I-V: rows x columns x seeds, selected on val, paired against the "
+        "table's reference, beside the paper's numbers (resumable)",
+        cmd_tables,
+        (*ALL, "probe"),
+        None,
+    )
+    p.add_argument(
+        "--table", nargs="+", default=["all"], help="1 2 3 4 5, all, or a table YAML path"
+    )
+    p.add_argument(
+        "--data",
+        default="synthetic",
+        help="synthetic | touch_and_go | objectfolder_real | feeling_of_success (real datasets "
+        "read --data.cache or --data.root)",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds")
+    p.add_argument("--budget", default="smoke", help="smoke | demo | paper")
+    p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")
     p = command(
         "explain",
         "Grad-CAM per modality, CEC attention and PCA, scored against the true contact",

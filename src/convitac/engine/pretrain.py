@@ -129,8 +129,9 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
     """Pretrain a self-supervised baseline's encoders with its own loss (``model.ssl_loss``).
 
     Reads the ``contrastive`` section for the schedule (epochs, batch size, lr, weight decay,
-    warm-up) and ``contrastive.augment`` for the views (each baseline's published family: random
-    resized crop 0.2-1 and flip, plus grayscale p=0.2 for SSVTP and MViTac). Writes ``export/``
+    warm-up). The views are each baseline's published family (random resized crop 0.2-1 and flip,
+    plus grayscale p=0.2 for SSVTP and MViTac), part of the method and so on unless the model's
+    own ``augment`` argument is false (``contrastive.augment`` is ConViTac's Stage-1 setting). Writes ``export/``
     (``model.safetensors`` + ``config.json``) for ``convitac probe``. Returns ``{"run_dir",
     "encoder": export dir, "loss"}``.
     """
@@ -155,7 +156,7 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
     loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
     def view(x: torch.Tensor) -> torch.Tensor:
-        if not c.augment:
+        if not raw.augment:
             return normalize(x)
         aug = simclr_augment(
             x, crop_scale=(0.2, 1.0), jitter_prob=0.0, gray_prob=gray, blur_prob=0.0

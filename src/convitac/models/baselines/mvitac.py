@@ -44,6 +44,7 @@ class MViTac(DualEncoder):
         probe_features: str = "concat",
         pretraining: bool = False,
         num_samples: int = 0,
+        augment: bool = True,
         embed_dim: int = 128,
         temperature: float = 0.07,
         momentum: float = 0.99,
@@ -53,6 +54,7 @@ class MViTac(DualEncoder):
         super().__init__(
             num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
         )
+        self.augment = augment  # the published view augmentation during pretraining
         self.pretraining, self.temperature, self.momentum = pretraining, temperature, momentum
         if pretraining:
             c = self.feat_dim

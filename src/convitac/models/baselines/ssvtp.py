@@ -39,6 +39,7 @@ class SSVTP(DualEncoder):
         probe_features: str = "concat",
         pretraining: bool = False,
         num_samples: int = 0,
+        augment: bool = True,
         embed_dim: int = 128,
         temperature: float = 0.07,
         **data: Any,
@@ -46,6 +47,7 @@ class SSVTP(DualEncoder):
         super().__init__(
             num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
         )
+        self.augment = augment  # the published view augmentation during pretraining
         self.pretraining, self.temperature = pretraining, temperature
         if pretraining:
             self.proj_v = nn.Linear(self.feat_dim, embed_dim)

@@ -46,6 +46,7 @@ class VTCMC(DualEncoder):
         probe_features: str = "concat",
         pretraining: bool = False,
         num_samples: int = 0,
+        augment: bool = True,
         embed_dim: int = 128,
         negatives: int = 16384,
         temperature: float = 0.07,
@@ -56,6 +57,7 @@ class VTCMC(DualEncoder):
         super().__init__(
             num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
         )
+        self.augment = augment  # the published view augmentation during pretraining
         self.pretraining = pretraining
         if pretraining:
             self.proj_v = nn.Linear(self.feat_dim, embed_dim)

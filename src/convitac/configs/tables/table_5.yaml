@@ -1,0 +1,26 @@
+title: "Table V: fusion, each with and without CEC"
+reference: Concat
+columns:
+  synthetic:
+    - {task: material, paper: TaG}
+    - {task: grasp, paper: FoS}
+  touch_and_go:
+    - {task: material, paper: TaG}
+  feeling_of_success:
+    - {task: grasp, paper: FoS}
+  objectfolder_real:
+    - {task: material, paper: OFR}
+rows:
+  - {name: Add, model: convitac, overrides: {model.fusion: add, model.conditioning: none}}
+  - {name: Add-Con, model: convitac, encoder: dino, overrides: {model.fusion: add}}
+  - {name: Concat, model: convitac, overrides: {model.fusion: concat, model.conditioning: none}}
+  - {name: Concat-Con, model: convitac, encoder: dino, overrides: {model.fusion: concat}}
+  - {name: SWS, model: convitac, overrides: {model.fusion: sws, model.conditioning: none}}
+  - {name: SWS-Con, model: convitac, encoder: dino, overrides: {model.fusion: sws}}
+paper:
+  Add: {TaG: 77.5, FoS: 77.4, OFR: 48.9}
+  Add-Con: {TaG: 80.8, FoS: 82.5, OFR: 56.3}
+  Concat: {TaG: 79.3, FoS: 77.0, OFR: 50.7}
+  Concat-Con: {TaG: 86.3, FoS: 84.3, OFR: 59.9}
+  SWS: {TaG: 78.2, FoS: 78.4, OFR: 48.3}
+  SWS-Con: {TaG: 82.7, FoS: 81.9, OFR: 53.7}

@@ -1,0 +1,555 @@
+"""``convitac tables``: the paper's Tables I-V as commands, over seeds, selected on val.
+
+Each table is a YAML file in ``convitac/configs/tables/`` listing its rows (a model plus config
+overrides, and for ConViTac the contrastive encoder: ``dino``, ``vit`` or ``cnn``), its columns per
+dataset (a task, and the paper column it corresponds to) and the paper's numbers. A budget
+(``budgets.yaml``: ``smoke``, ``demo``, ``paper``) picks the registered sizes and the schedule.
+A new row is a config change.
+
+How a cell runs (one seed, one row, one column), with the study runner's protocol:
+
+- the data of a seed is built once (the synthetic world's seed, its object split and every
+  initialisation change with the seed); every row of the seed sees the identical splits;
+- ConViTac rows train with :func:`convitac.engine.train.train` after a Stage 1 that is run once
+  per distinct contrastive setting and seed (``encoder: dino`` adds DINO self-distillation before
+  SimCLR); supervised baselines train the same way; self-supervised baselines are pretrained once
+  per seed and probed per column (:mod:`convitac.engine.probe`);
+- ``best.ckpt`` (or the probe's epoch) is chosen on val and test is scored once.
+
+Identical cells of different tables (Table I's ConViTac is Table III's DINO row) are run once:
+results are cached by the hash of the resolved config in ``DIR/cells.jsonl``; a rerun skips what
+is there. Output per table: ``table_N.csv`` (seed x row x column), ``table_N.md``, ``table_N.png``;
+and ``DIR/README.md`` with the command, versions, seeds and wall time.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import platform
+import sys
+import time
+from collections.abc import Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import yaml
+from tqdm import tqdm
+
+from convitac.config import Config, build_config, override
+from convitac.experiments.stats import mean_std, paired
+
+TABLE_IDS = (1, 2, 3, 4, 5)
+DATASETS = ("synthetic", "touch_and_go", "objectfolder_real", "feeling_of_success")
+# The protocol each real dataset's columns use (BASELINES.md): Touch and Go's published lists,
+# ObjectFolder Real's random 70/30 by object, Feeling of Success's MViTac 32/8 objects.
+PROTOCOLS = {
+    "touch_and_go": {"data.protocol": "default"},
+    "objectfolder_real": {"data.protocol": "default"},
+    "feeling_of_success": {"data.protocol": "mvitac"},
+}
+CSV_COLUMNS = [
+    "table",
+    "seed",
+    "row",
+    "column",
+    "dataset",
+    "task",
+    "val_accuracy",
+    "test_accuracy",
+    "test_macro_f1",
+    "test_chance",
+    "best_test_over_epochs",
+    "best_epoch",
+    "wall_s",
+    "cell",
+]
+
+
+def _read_yaml(name: str) -> dict[str, Any]:
+    text = resources.files("convitac.configs").joinpath(f"tables/{name}.yaml").read_text()
+    return yaml.safe_load(text)
+
+
+def load_table(table: int | str | Path) -> dict[str, Any]:
+    """A table definition: a shipped number (1-5) or the path of a YAML file of the same form."""
+    path = Path(str(table))
+    spec = yaml.safe_load(path.read_text()) if path.suffix in (".yaml", ".yml") else None
+    if spec is None:
+        if int(table) not in TABLE_IDS:
+            raise ValueError(
+                f"--table must be one of {TABLE_IDS}, all, or a YAML path; got {table!r}"
+            )
+        spec = _read_yaml(f"table_{int(table)}")
+        spec["id"] = int(table)
+    spec.setdefault("id", path.stem)
+    for key in ("title", "rows", "columns", "reference"):
+        if key not in spec:
+            raise ValueError(f"table {table}: missing {key!r}")
+    names = [r["name"] for r in spec["rows"]]
+    if spec["reference"] not in names:
+        raise ValueError(f"table {table}: reference {spec['reference']!r} is not a row ({names})")
+    return spec
+
+
+def load_budget(name: str) -> dict[str, Any]:
+    budgets = _read_yaml("budgets")
+    if name not in budgets:
+        raise ValueError(f"--budget must be one of {sorted(budgets)}, got {name!r}")
+    return budgets[name]
+
+
+def model_name(row: dict[str, Any], budget: dict[str, Any]) -> str:
+    """The registered model a row runs under a budget (``vt_cmc`` -> ``test_vt_cmc`` for smoke)."""
+    if row["model"] == "convitac":
+        return str(budget["convitac"])
+    size = budget["size"]
+    return {"": row["model"], "micro": f"{row['model']}_micro", "test": f"test_{row['model']}"}[
+        size
+    ]
+
+
+def cell_config(
+    base: Config, row: dict[str, Any], column: dict[str, Any], budget: dict[str, Any], seed: int
+) -> Config:
+    """The resolved config of one cell: base, row, column, seed."""
+    c = copy.deepcopy(base)
+    override(c, "model.name", model_name(row, budget))
+    if row["model"] == "convitac":
+        enc = row.get("encoder")
+        if enc is not None:
+            override(c, "contrastive.encoder", budget["encoders"][enc])
+            override(c, "contrastive.dino_epochs", budget["dino_epochs"] if enc == "dino" else 0)
+            override(c, "model.conditioning", "both")
+    for key, value in (row.get("overrides") or {}).items():
+        override(c, key, value)
+    override(c, "data.task", column["task"])
+    for key in ("synthetic.seed", "data.split_seed", "run.seed"):
+        override(c, key, seed)
+    return c
+
+
+def _key(cfg: Config, *parts: Any) -> str:
+    d = cfg.to_dict()
+    d["run"] = {
+        k: v for k, v in d["run"].items() if k not in ("name", "out_dir", "progress", "resume")
+    }
+    blob = json.dumps([d, *parts], sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def _kind(cfg: Config) -> str:
+    from convitac.models.baselines import SSL_BASELINES, base_name
+
+    b = base_name(cfg.model.name)
+    return "ssl" if b in SSL_BASELINES else "supervised" if b else "convitac"
+
+
+class CellCache:
+    """``cells.jsonl``: one JSON line per finished cell, keyed by its config hash."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.rows: dict[str, dict[str, Any]] = {}
+        if path.is_file():
+            for line in path.read_text().splitlines():
+                if line.strip():
+                    r = json.loads(line)
+                    self.rows[r["cell"]] = r
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.rows
+
+    def add(self, row: dict[str, Any]) -> None:
+        self.rows[row["cell"]] = row
+        with self.path.open("a") as fh:
+            fh.write(json.dumps(row) + "\n")
+
+
+def run_tables(
+    tables: Sequence[int | str],
+    data: str,
+    seeds: Sequence[int],
+    budget_name: str,
+    out: str | Path,
+    overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``."""
+    from convitac.data import create_dataset
+    from convitac.engine.pretrain import pretrain
+    from convitac.engine.probe import probe
+    from convitac.engine.train import train
+
+    if data not in DATASETS:
+        raise ValueError(f"--data must be one of {DATASETS}, got {data!r}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    budget = load_budget(budget_name)
+    specs = [load_table(t) for t in tables]
+    runnable = [s for s in specs if data in s["columns"]]
+    for s in specs:
+        if s not in runnable:
+            print(
+                f"table {s['id']}: no {data} column (columns: {', '.join(s['columns'])}); skipped"
+            )
+    if not runnable:
+        raise ValueError(f"none of the tables {list(tables)} has a column on {data}")
+    preset = "demo" if data == "synthetic" else data
+    over = dict(budget.get("overrides") or {})
+    if data == "synthetic":
+        over.update(budget.get("synthetic") or {})
+    over.update(PROTOCOLS.get(data, {}))
+    over.update(overrides or {})
+    over = {k: v for k, v in over.items() if v is not None or k.startswith("probe.")}
+    base = build_config(preset, over)
+    base.run.out_dir = str(out / "runs")
+    base.run.resume = None
+    base.run.progress = False
+
+    # Every cell, in order: (table spec, row, column, seed, config, cache key).
+    cells = []
+    for s in runnable:
+        for seed in seeds:
+            for row in s["rows"]:
+                for col in s["columns"][data]:
+                    c = cell_config(base, row, col, budget, seed)
+                    cells.append((s, row, col, seed, c, _key(c)))
+    cache = CellCache(out / "cells.jsonl")
+    todo = {k: x for *x, k in cells if k not in cache}
+    t_start = time.perf_counter()
+    bar = tqdm(total=len(todo), desc="tables", unit="cell", disable=not progress)
+    stage1: dict[str, Path] = {}
+    ssl: dict[str, Path] = {}
+    for seed in seeds:
+        mine = [(k, x) for k, x in todo.items() if x[3] == seed]
+        if not mine:
+            continue
+        splits = create_dataset(mine[0][1][4])  # every cell of a seed has the same data config
+        for key, (_spec, row, col, _, c) in mine:
+            if key in cache:
+                continue
+            bar.set_postfix_str(f"seed {seed} {row['name']} {col['task']}")
+            t0 = time.perf_counter()
+            c.run.name = f"seed{seed}/{key}"
+            kind = _kind(c)
+            best_over = None
+            if kind == "ssl":
+                pkey = _ssl_key(c)
+                if pkey not in ssl:
+                    p = copy.deepcopy(c)
+                    p.run.name = f"seed{seed}/ssl-{pkey}"
+                    export = Path(p.run.out_dir) / p.run.name / "export" / "config.json"
+                    ssl[pkey] = (
+                        export.parent.parent if export.is_file() else pretrain(p, splits)["run_dir"]
+                    )
+                res = probe(c, ssl[pkey], splits)
+                best_over = res["best_test_over_epochs"]
+            else:
+                encoder = None
+                if (
+                    kind == "convitac"
+                    and c.model.conditioning != "none"
+                    and c.model.conditioning_source == "stage1"
+                ):
+                    skey = _stage1_key(c)
+                    if skey not in stage1:
+                        p = copy.deepcopy(c)
+                        p.run.name = f"seed{seed}/stage1-{skey}"
+                        f = Path(p.run.out_dir) / p.run.name / "contrastive_encoder.safetensors"
+                        stage1[skey] = f if f.is_file() else pretrain(p, splits)["encoder"]
+                    encoder = stage1[skey]
+                res = train(c, encoder, splits)
+            cache.add(
+                {
+                    "cell": key,
+                    "seed": seed,
+                    "model": c.model.name,
+                    "task": col["task"],
+                    "val_accuracy": res["val"]["accuracy"] if res["val"] else None,
+                    "test_accuracy": res["test"]["accuracy"],
+                    "test_macro_f1": res["test"]["macro_f1"],
+                    "test_chance": res["test"]["chance"],
+                    "best_test_over_epochs": best_over,
+                    "best_epoch": res["best_epoch"],
+                    "wall_s": time.perf_counter() - t0,
+                }
+            )
+            bar.update()
+    bar.close()
+    wall = time.perf_counter() - t_start
+    files: dict[str, Any] = {}
+    summaries = {}
+    for s in runnable:
+        rows = []
+        for spec, row, col, seed, _, key in cells:
+            if spec is not s:
+                continue
+            r = cache.rows[key]
+            rows.append(
+                {
+                    "table": s["id"],
+                    "seed": seed,
+                    "row": row["name"],
+                    "column": col["task"],
+                    "dataset": data,
+                    **{k: r[k] for k in CSV_COLUMNS[5:] if k in r and k != "cell"},
+                    "task": col["task"],
+                    "cell": key,
+                }
+            )
+        summary = summarize_table(s, rows, data)
+        summaries[s["id"]] = summary
+        stem = out / f"table_{s['id']}"
+        _write_csv(stem.with_suffix(".csv"), rows)
+        stem.with_suffix(".md").write_text(format_table(s, summary, data, budget_name, seeds))
+        files[s["id"]] = {
+            "csv": stem.with_suffix(".csv"),
+            "md": stem.with_suffix(".md"),
+            "png": plot_table(s, summary, data, stem.with_suffix(".png")),
+        }
+    readme = out / "README.md"
+    readme.write_text(
+        _readme(runnable, data, seeds, budget_name, budget, over, wall, cache, command)
+    )
+    files["readme"] = readme
+    return {"files": files, "summaries": summaries, "wall_s": wall}
+
+
+def _ssl_key(cfg: Config) -> str:
+    """Pretraining of a self-supervised baseline does not depend on the task or the probe."""
+    c = copy.deepcopy(cfg)
+    c.data.task = "material"
+    c.probe = type(c.probe)()
+    return _key(c, "ssl")
+
+
+def _stage1_key(cfg: Config) -> str:
+    """Stage 1 depends on the data, the contrastive section, the seed and the precision."""
+    d = {
+        "contrastive": cfg.contrastive.__dict__,
+        "data": {k: v for k, v in cfg.data.__dict__.items() if k != "task"},
+        "synthetic": cfg.synthetic.__dict__,
+        "seed": cfg.run.seed,
+        "precision": cfg.run.precision,
+    }
+    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
+    import csv
+
+    tmp = path.with_suffix(".tmp")
+    with tmp.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=CSV_COLUMNS, extrasaction="ignore")
+        w.writeheader()
+        w.writerows(rows)
+    tmp.replace(path)
+
+
+def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str) -> dict[str, Any]:
+    """Per (row, column): mean ± std over seeds and the paired difference to the reference row."""
+    by = {(r["row"], r["column"], int(r["seed"])): r for r in rows}
+    seeds = sorted({int(r["seed"]) for r in rows})
+    ref = spec["reference"]
+    out: dict[str, Any] = {"cells": {}, "chance": {}, "seeds": seeds}
+    for col in spec["columns"][data]:
+        task = col["task"]
+        chance = [float(by[k]["test_chance"]) for k in by if k[1] == task and k[0] == ref]
+        out["chance"][task] = mean_std(chance) if chance else None
+        for row in spec["rows"]:
+            name = row["name"]
+            mine = [by[name, task, s] for s in seeds if (name, task, s) in by]
+            if not mine:
+                continue
+            entry: dict[str, Any] = {
+                "k": len(mine),
+                "test": mean_std([float(r["test_accuracy"]) for r in mine]),
+                "val": mean_std([float(r["val_accuracy"]) for r in mine])
+                if all(r.get("val_accuracy") is not None for r in mine)
+                else None,
+            }
+            over = [r.get("best_test_over_epochs") for r in mine]
+            if all(v is not None for v in over):
+                entry["best_test_over_epochs"] = mean_std([float(v) for v in over])  # type: ignore[arg-type]
+            pair = [s for s in seeds if (name, task, s) in by and (ref, task, s) in by]
+            if name != ref and pair:
+                entry["vs_reference"] = paired(
+                    [float(by[name, task, s]["test_accuracy"]) for s in pair],
+                    [float(by[ref, task, s]["test_accuracy"]) for s in pair],
+                )
+            out["cells"][name, task] = entry
+    return out
+
+
+def _paper(spec: dict[str, Any], row: str, column: dict[str, Any]) -> str:
+    value = (spec.get("paper") or {}).get(row, {}).get(column.get("paper"))
+    return f"{value:.1f}" if value is not None else "-"
+
+
+def format_table(
+    spec: dict[str, Any], summary: dict[str, Any], data: str, budget: str, seeds: Sequence[int]
+) -> str:
+    cols = spec["columns"][data]
+    ref = spec["reference"]
+    k = len(summary["seeds"])
+    lines = [
+        f"# {spec['title']}",
+        "",
+        f"Data: `{data}`; budget `{budget}`; seeds {', '.join(map(str, seeds))} (K={k}). Test accuracy "
+        "% of the checkpoint selected on val, mean ± std over seeds; beside it the paper's number for "
+        "the corresponding column, labelled *paper (their data)*: a different dataset and scale, "
+        "shown for the ordering, not for the value.",
+        "",
+    ]
+    head = "| Method |"
+    rule = "|---|"
+    for c in cols:
+        head += f" {c['task']} (ours) | paper (their data: {c.get('paper', '-')}) |"
+        rule += "---|---|"
+    lines += [head, rule]
+    if spec.get("chance"):
+        cells = ""
+        for c in cols:
+            ch = summary["chance"].get(c["task"])
+            cells += f" {100 * ch[0]:.1f} | {_paper(spec, 'Chance', c)} |" if ch else " - | - |"
+        lines.append("| Chance (ours: test majority class) |" + cells)
+    for row in spec["rows"]:
+        cells = ""
+        for c in cols:
+            e = summary["cells"].get((row["name"], c["task"]))
+            cells += f" {100 * e['test'][0]:.1f} ± {100 * e['test'][1]:.1f} |" if e else " - |"
+            cells += f" {_paper(spec, row['name'], c)} |"
+        lines.append(f"| {row['name']} |" + cells)
+    lines += [
+        "",
+        f"Paired against **{ref}** (row - {ref}, test accuracy points; 95% t interval over seeds; "
+        "wins = seeds where the row is ahead):",
+        "",
+        "| Method |" + "".join(f" {c['task']} |" for c in cols),
+        "|---|" + "---|" * len(cols),
+    ]
+    for row in spec["rows"]:
+        if row["name"] == ref:
+            continue
+        cells = ""
+        for c in cols:
+            e = summary["cells"].get((row["name"], c["task"]))
+            d = e.get("vs_reference") if e else None
+            if d is None:
+                cells += " - |"
+            elif d.k < 2:
+                cells += f" {100 * d.mean:+.1f} (K=1) |"
+            else:
+                cells += f" {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wins}/{d.k} |"
+        lines.append(f"| {row['name']} |" + cells)
+    over = [
+        (row["name"], c["task"], summary["cells"][row["name"], c["task"]]["best_test_over_epochs"])
+        for row in spec["rows"]
+        for c in cols
+        if "best_test_over_epochs" in summary["cells"].get((row["name"], c["task"]), {})
+    ]
+    if over:
+        lines += [
+            "",
+            "Best test accuracy over probe epochs (selected on test: the protocol the published "
+            "baseline numbers used; not comparable with the val-selected numbers above): "
+            + "; ".join(f"{r} {t} {100 * v[0]:.1f}" for r, t, v in over),
+        ]
+    val_rows = [
+        f"{row['name']} {c['task']} {100 * summary['cells'][row['name'], c['task']]['val'][0]:.1f}"
+        for row in spec["rows"]
+        for c in cols
+        if (row["name"], c["task"]) in summary["cells"]
+        and summary["cells"][row["name"], c["task"]]["val"]
+    ]
+    if val_rows:
+        lines += ["", "Val accuracy (what selected the checkpoints), mean: " + "; ".join(val_rows)]
+    for note in spec.get("notes") or []:
+        lines += ["", f"Note: {note}"]
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: Path) -> Path:
+    """Grouped bars (one group per column, one bar per row), error bars = std over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = [c["task"] for c in spec["columns"][data]]
+    rows = [r["name"] for r in spec["rows"]]
+    width = 0.8 / max(1, len(rows))
+    fig, ax = plt.subplots(figsize=(2.0 + 1.1 * len(cols) * max(1, len(rows)) * 0.45, 3.8), dpi=110)
+    for i, name in enumerate(rows):
+        xs, ys, es = [], [], []
+        for j, task in enumerate(cols):
+            e = summary["cells"].get((name, task))
+            if e:
+                xs.append(j + (i - (len(rows) - 1) / 2) * width)
+                ys.append(100 * e["test"][0])
+                es.append(100 * e["test"][1])
+        ax.bar(xs, ys, width, yerr=es, capsize=2, label=name)
+    for j, task in enumerate(cols):
+        ch = summary["chance"].get(task)
+        if ch:
+            ax.hlines(100 * ch[0], j - 0.45, j + 0.45, colors="k", linestyles=":", lw=1)
+    ax.set_xticks(range(len(cols)), cols)
+    ax.set_ylabel("test accuracy % (val-selected)")
+    ax.set_title(
+        f"{spec['title'][:70]}\n{data}, K={len(summary['seeds'])} seeds, dotted: majority class",
+        fontsize=8,
+    )
+    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.grid(axis="y", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def _readme(
+    specs: list[dict[str, Any]],
+    data: str,
+    seeds: Sequence[int],
+    budget_name: str,
+    budget: dict[str, Any],
+    over: dict[str, Any],
+    wall: float,
+    cache: CellCache,
+    command: str | None,
+) -> str:
+    import torch
+
+    from convitac import __version__
+    from convitac.engine.loop import git_sha
+
+    cell_s = sum(float(r["wall_s"]) for r in cache.rows.values())
+    lines = [
+        f"# Tables {', '.join(str(s['id']) for s in specs)} on `{data}` (budget `{budget_name}`)",
+        "",
+        "Command:",
+        "",
+        "```",
+        command
+        or f"convitac tables --table {' '.join(str(s['id']) for s in specs)} --data {data} "
+        f"--seeds {' '.join(map(str, seeds))} --budget {budget_name}",
+        "```",
+        "",
+        f"- seeds: {', '.join(map(str, seeds))}",
+        f"- budget: {budget.get('description', '')}",
+        f"- overrides applied to the `{'demo' if data == 'synthetic' else data}` preset: "
+        + ", ".join(f"`{k}={v}`" for k, v in over.items()),
+        f"- wall time of this invocation: {wall:.0f} s; cells in cache: {len(cache.rows)}, "
+        f"{cell_s:.0f} s of cell time in all (a resumed run reuses finished cells)",
+        f"- convitac {__version__} (git {git_sha()[:12]}), torch {torch.__version__}, "
+        f"python {sys.version.split()[0]}, {platform.platform()}",
+        "",
+        "Files: "
+        + ", ".join(f"`table_{s['id']}.md` / `.csv` / `.png`" for s in specs)
+        + "; `cells.jsonl` (every finished cell); `runs/` (every run directory).",
+    ]
+    return "\n".join(lines) + "\n"
