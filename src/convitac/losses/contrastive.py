@@ -82,7 +82,9 @@ class MemoryBankNCE(nn.Module):
             raise ValueError(f"CMC criterion must be 'nce' or 'softmax', got {criterion!r}")
         if num_samples < 2:
             raise ValueError(f"a memory bank needs at least 2 samples, got {num_samples}")
-        self.num_samples, self.negatives = num_samples, negatives
+        # K noise samples per anchor, at most the bank's other rows (CMC's 16384 assumes a bank
+        # of ~90k frames; drawing more noise than there are samples only repeats rows).
+        self.num_samples, self.negatives = num_samples, min(negatives, num_samples - 1)
         self.temperature, self.momentum, self.criterion = temperature, momentum, criterion
         bound = 1.0 / math.sqrt(dim / 3)  # CMC's uniform initialisation of the banks
         self.register_buffer("bank_v", torch.rand(num_samples, dim).mul_(2 * bound).sub_(bound))

@@ -77,40 +77,42 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
     dropped = sorted(k for k in state if k.startswith(CLASSIFIER))
     state = {k: v for k, v in state.items() if not k.startswith(CLASSIFIER)}
     own = module.state_dict()
-    resampled = None
-    if (
-        "pos_embed" in state
-        and "pos_embed" in own
-        and state["pos_embed"].shape != own["pos_embed"].shape
-    ):
-        from timm.layers import resample_abs_pos_embed
-
-        prefix = int(getattr(module, "num_prefix_tokens", 0))
-        grid = getattr(getattr(module, "patch_embed", None), "grid_size", None)
-        if grid is None:
-            raise ValueError(f"weights {path}: pos_embed shape differs and the grid is unknown")
-        old = tuple(state["pos_embed"].shape)
-        state["pos_embed"] = resample_abs_pos_embed(
-            state["pos_embed"], new_size=list(grid), num_prefix_tokens=prefix
-        )
-        resampled = f"{old} -> {tuple(state['pos_embed'].shape)}"
     own_keys = {k for k in own if not k.startswith(CLASSIFIER)}
     missing = sorted(own_keys - set(state))
     unexpected = sorted(set(state) - own_keys)
-    shapes = sorted(
-        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in own_keys & set(state)
-        if state[k].shape != own[k].shape
-    )
-    if missing or unexpected or shapes:
+    if missing or unexpected:
         parts = []
         if missing:
             parts.append(f"{len(missing)} missing (e.g. {missing[:5]})")
         if unexpected:
             parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:5]})")
-        if shapes:
-            parts.append(f"{len(shapes)} of another shape (e.g. {shapes[:3]})")
         raise ValueError(f"weights {path} do not fit {type(module).__name__}: " + "; ".join(parts))
+    resampled = None
+    if "pos_embed" in own and state["pos_embed"].shape != own["pos_embed"].shape:
+        from timm.layers import resample_abs_pos_embed
+
+        prefix = int(getattr(module, "num_prefix_tokens", 0))
+        grid = list(getattr(getattr(module, "patch_embed", None), "grid_size", ()))
+        old = tuple(state["pos_embed"].shape)
+        side = round((old[1] - prefix) ** 0.5)
+        if not grid or side * side != old[1] - prefix:
+            raise ValueError(
+                f"weights {path}: pos_embed {old} is not {prefix} prefix token(s) plus a square grid"
+            )
+        state["pos_embed"] = resample_abs_pos_embed(
+            state["pos_embed"], new_size=grid, num_prefix_tokens=prefix
+        )
+        resampled = f"{old} -> {tuple(state['pos_embed'].shape)}"
+    shapes = sorted(
+        f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in own_keys
+        if state[k].shape != own[k].shape
+    )
+    if shapes:
+        raise ValueError(
+            f"weights {path} do not fit {type(module).__name__}: {len(shapes)} of another shape "
+            f"(e.g. {shapes[:3]})"
+        )
     module.load_state_dict(state, strict=False)  # classifier keys of `module` keep their init
     return {
         "file": str(Path(path).resolve()),

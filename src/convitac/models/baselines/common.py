@@ -54,7 +54,7 @@ class ResNetTrunk(nn.Module):
         super().__init__()
         kwargs: dict[str, Any] = {"num_classes": 0, "global_pool": ""}
         if widths is not None:
-            kwargs.update(channels=tuple(widths), stem_width=max(8, int(widths[0])))
+            kwargs["channels"] = tuple(widths)  # (the stem stays 64 wide: timm fixes it)
         if layers is not None:
             kwargs["layers"] = tuple(layers)
         self.net: Any = timm.create_model(arch, pretrained=False, **kwargs)

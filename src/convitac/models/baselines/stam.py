@@ -44,7 +44,7 @@ class STAM(Baseline):
         self.num_classes = num_classes
         self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights)
         c = self.touch_trunk.num_features
-        self.spatial = nn.Conv2d(c, 1, kernel_size=1)
+        self.spatial = nn.Conv2d(c, 1, kernel_size=1, bias=False)  # a bias cancels in the softmax
         self.temporal = nn.Sequential(
             nn.Linear(c, max(1, c // 4)), nn.Tanh(), nn.Linear(max(1, c // 4), 1)
         )

@@ -19,7 +19,8 @@ Choices where the record is silent or where we differ on purpose:
   (``probe_features=touch`` is Touch and Go's own protocol).
 - Augmentation: random resized crop (scale 0.2-1) and horizontal flip, batched on the device.
 - K is drawn with replacement and may include the positive's own index (as the alias sampler of
-  the original does).
+  the original does), and is capped at the bank size minus one (16384 noise rows from a bank of
+  a thousand samples would only repeat them).
 """
 
 from __future__ import annotations
