@@ -141,7 +141,10 @@ def test_dino_loss_agrees_with_lightly():
     t = [torch.randn(4, 8, generator=g) for _ in range(2)]
     ours = DINOLoss(8, 0.1, 0.04, 0.9)
     theirs = lightly.DINOLoss(
-        output_dim=8, warmup_teacher_temp=0.04, teacher_temp=0.04, student_temp=0.1,
+        output_dim=8,
+        warmup_teacher_temp=0.04,
+        teacher_temp=0.04,
+        student_temp=0.1,
         center_momentum=0.9,
     )
     assert float(ours(s, t)) == pytest.approx(float(theirs(t, s, epoch=0)), rel=1e-5)

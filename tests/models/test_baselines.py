@@ -15,7 +15,9 @@ KW = dict(num_classes=3, img_size=32, vision_frames=2, touch_frames=2)
 
 def _batch(b=4, n=2, size=32, seed=0):
     g = torch.Generator().manual_seed(seed)
-    return torch.randn(b, n, 3, size, size, generator=g), torch.randn(b, n, 3, size, size, generator=g)
+    return torch.randn(b, n, 3, size, size, generator=g), torch.randn(
+        b, n, 3, size, size, generator=g
+    )
 
 
 def _view(x):
@@ -53,7 +55,12 @@ def test_supervised_gradients_reach_every_parameter(name):
         model.attention.gamma.data.fill_(0.5)
         model.zero_grad()
         F.cross_entropy(model(v, t), torch.tensor([0, 1, 2, 0])).backward()
-    missing = [n for n, p in model.named_parameters() if p.requires_grad and (p.grad is None or not p.grad.abs().sum() > 0)]
+    top = max(float(p.grad.abs().max()) for p in model.parameters() if p.grad is not None)
+    missing = [
+        n
+        for n, p in model.named_parameters()
+        if p.requires_grad and (p.grad is None or float(p.grad.abs().max()) < 1e-6 * top)
+    ]
     # SAGAN's key bias adds q_i.b to every score of row i: the softmax cancels it, by construction.
     assert missing == (["attention.k.bias"] if name == "vtfsa" else [])
 
@@ -71,8 +78,12 @@ def test_ssl_loss_reaches_both_encoders_and_heads(name):
     loss.backward()
     grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
     for prefix in ("vision_trunk.", "touch_trunk."):
-        assert any(g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith(prefix))
-    assert all(g is None for n, g in grads.items() if n.startswith("head."))  # the probe is not trained here
+        assert any(
+            g is not None and g.abs().sum() > 0 for n, g in grads.items() if n.startswith(prefix)
+        )
+    assert all(
+        g is None for n, g in grads.items() if n.startswith("head.")
+    )  # the probe is not trained here
     # Without pretraining the model has no heads, bank or momentum copy: only trunks + probe.
     plain = create_model(f"test_{name}", **KW)
     assert {k.split(".")[0] for k in plain.state_dict()} == {"vision_trunk", "touch_trunk", "head"}
@@ -101,11 +112,17 @@ def test_probe_features_pick_what_the_head_reads():
     v, t = _batch()
     cat = create_model("test_ssvtp", **KW)
     touch = create_model("test_ssvtp", **KW, probe_features="touch")
-    touch.load_state_dict({k: w for k, w in cat.state_dict().items() if not k.startswith("head.")}, strict=False)
+    touch.load_state_dict(
+        {k: w for k, w in cat.state_dict().items() if not k.startswith("head.")}, strict=False
+    )
     assert cat.forward_features(v, t).shape[1] == 2 * touch.forward_features(v, t).shape[1]
-    assert torch.allclose(cat.forward_features(v, t)[:, touch.feat_dim :], touch.forward_features(v, t))
+    assert torch.allclose(
+        cat.forward_features(v, t)[:, touch.feat_dim :], touch.forward_features(v, t)
+    )
     v2 = v + 1.0
-    assert torch.allclose(touch.forward_features(v2, t), touch.forward_features(v, t))  # vision unused
+    assert torch.allclose(
+        touch.forward_features(v2, t), touch.forward_features(v, t)
+    )  # vision unused
     with pytest.raises(ValueError, match="probe_features"):
         create_model("test_ssvtp", **KW, probe_features="both")
 
@@ -179,7 +196,9 @@ def test_torchvision_resnet18_layout_loads_strictly(tmp_path):
     del state["layer4.1.bn2.running_mean"]
     state["extra.weight"] = torch.zeros(1)
     torch.save(state, tmp_path / "bad.pth")
-    with pytest.raises(ValueError, match="1 missing.*layer4.1.bn2.running_mean.*1 unexpected.*extra.weight"):
+    with pytest.raises(
+        ValueError, match="1 missing.*layer4.1.bn2.running_mean.*1 unexpected.*extra.weight"
+    ):
         ResNetTrunk("resnet18", weights=str(tmp_path / "bad.pth"))
     with pytest.raises(FileNotFoundError, match="absent.pth"):
         ResNetTrunk("resnet18", weights=str(tmp_path / "absent.pth"))
@@ -188,7 +207,10 @@ def test_torchvision_resnet18_layout_loads_strictly(tmp_path):
 def test_a_baseline_records_its_weights_file(tmp_path):
     torch.manual_seed(0)
     donor = create_model("test_stam", **KW)
-    torch.save({"state_dict": {f"module.{k}": v for k, v in donor.touch_trunk.net.state_dict().items()}}, tmp_path / "w.pth")
+    torch.save(
+        {"state_dict": {f"module.{k}": v for k, v in donor.touch_trunk.net.state_dict().items()}},
+        tmp_path / "w.pth",
+    )
     model = create_model("test_stam", **KW, touch_weights=str(tmp_path / "w.pth"))
     assert model.weights_report()["touch_trunk"]["file"].endswith("w.pth")
     x = torch.randn(2, 3, 32, 32)
@@ -210,7 +232,9 @@ def test_dino_vit_s16_release_loads_strictly_and_resamples_position_embeddings(t
 
     state = _vit_s16_state()
     torch.save(state, tmp_path / "dino_deitsmall16_pretrain.pth")  # the release: bare keys
-    enc = create_contrastive_encoder("dino_vit_s16", img_size=64, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth"))
+    enc = create_contrastive_encoder(
+        "dino_vit_s16", img_size=64, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth")
+    )
     own = enc.backbone.state_dict()
     assert torch.equal(own["blocks.11.attn.qkv.weight"], state["blocks.11.attn.qkv.weight"])
     assert torch.equal(own["cls_token"], state["cls_token"])
@@ -219,11 +243,15 @@ def test_dino_vit_s16_release_loads_strictly_and_resamples_position_embeddings(t
     # The full training checkpoint nests the teacher under "teacher" with "backbone." prefixes.
     full = {"teacher": {f"backbone.{k}": v for k, v in state.items()}, "epoch": 100}
     torch.save(full, tmp_path / "dino_full.pth")
-    enc2 = create_contrastive_encoder("dino_vit_s16", img_size=224, weights=str(tmp_path / "dino_full.pth"))
+    enc2 = create_contrastive_encoder(
+        "dino_vit_s16", img_size=224, weights=str(tmp_path / "dino_full.pth")
+    )
     assert torch.equal(enc2.backbone.state_dict()["pos_embed"], state["pos_embed"])
     # The plain ViT row has no class token, so the DINO file does not fit it: an error, not a guess.
     with pytest.raises(ValueError, match="1 unexpected.*cls_token"):
-        create_contrastive_encoder("vit_small", img_size=224, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth"))
+        create_contrastive_encoder(
+            "vit_small", img_size=224, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth")
+        )
 
 
 def test_timm_imagenet_vit_layout_drops_the_classifier(tmp_path):
@@ -233,8 +261,13 @@ def test_timm_imagenet_vit_layout_drops_the_classifier(tmp_path):
     from convitac.models import create_contrastive_encoder
 
     net = timm.create_model("vit_small_patch16_224", pretrained=False)  # with its 1000-way head
-    save_file({k: v.contiguous() for k, v in net.state_dict().items()}, str(tmp_path / "model.safetensors"))
-    enc = create_contrastive_encoder("dino_vit_s16", img_size=224, weights=str(tmp_path / "model.safetensors"))
+    save_file(
+        {k: v.contiguous() for k, v in net.state_dict().items()},
+        str(tmp_path / "model.safetensors"),
+    )
+    enc = create_contrastive_encoder(
+        "dino_vit_s16", img_size=224, weights=str(tmp_path / "model.safetensors")
+    )
     assert enc.backbone.weights_report["dropped"] == ["head.bias", "head.weight"]
 
 

@@ -46,7 +46,7 @@ class STAM(Baseline):
         c = self.touch_trunk.num_features
         self.spatial = nn.Conv2d(c, 1, kernel_size=1, bias=False)  # a bias cancels in the softmax
         self.temporal = nn.Sequential(
-            nn.Linear(c, max(1, c // 4)), nn.Tanh(), nn.Linear(max(1, c // 4), 1)
+            nn.Linear(c, max(1, c // 4)), nn.Tanh(), nn.Linear(max(1, c // 4), 1, bias=False)
         )
         self.head = nn.Sequential(nn.Dropout(drop_rate), nn.Linear(c, num_classes))
 
