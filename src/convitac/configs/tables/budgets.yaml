@@ -28,19 +28,19 @@ demo:
   size: micro
   convitac: convitac_micro
   encoders: {dino: dino_vit_micro, vit: vit_micro, cnn: resnet_micro}
-  dino_epochs: 5
+  dino_epochs: 3
   overrides:
     data.image_size: 64
     data.vision_frames: 3
     data.touch_frames: 3
     train.epochs: 8
     train.batch_size: 64
-    contrastive.epochs: 10
+    contrastive.epochs: 8
     contrastive.batch_size: 128
     contrastive.dino_out_dim: 256
     run.precision: 32-true
   synthetic:
-    synthetic.num_samples: 2000
+    synthetic.num_samples: 1500
     synthetic.num_objects: 80
 paper:
   description: the paper's settings (224 px, ViT-S/16 encoders, ResNet-18/50 baselines, 30 epochs, batch 16); for a GPU

@@ -43,6 +43,7 @@ class Calandra(Baseline):
         arch: str = "resnet50",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         hidden: int = 4096,
@@ -53,8 +54,8 @@ class Calandra(Baseline):
         super().__init__()
         self.num_classes, self.touch_difference = num_classes, touch_difference
         self.vision_frames, self.touch_frames = vision_frames, touch_frames
-        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights)
-        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights)
+        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights, stem_width)
+        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)
         c = self.vision_trunk.num_features
         nt = touch_frames - 1 if touch_difference else touch_frames
         if nt < 1:

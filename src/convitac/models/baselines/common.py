@@ -31,8 +31,10 @@ from convitac.registry import MODELS
 SIZES: dict[str, dict[str, Any]] = {
     # name suffix -> trunk layout. "" is the published layout (torchvision/timm ResNet-18/50).
     "": {},
-    "micro": {"widths": (16, 32, 64, 128), "layers": (1, 1, 1, 1)},
-    "test": {"widths": (8, 8, 16, 16), "layers": (1, 1, 1, 1)},
+    # The small sizes swap the 64-wide 7x7 stem for timm's deep 3x3 stem of width 8: at 64 px the
+    # 7x7 stem alone cost about half of a micro ResNet's training step here.
+    "micro": {"widths": (16, 32, 64, 128), "layers": (1, 1, 1, 1), "stem_width": 8},
+    "test": {"widths": (8, 8, 16, 16), "layers": (1, 1, 1, 1), "stem_width": 8},
 }
 
 
@@ -50,9 +52,12 @@ class ResNetTrunk(nn.Module):
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
         weights: str | None = None,
+        stem_width: int | None = None,
     ) -> None:
         super().__init__()
         kwargs: dict[str, Any] = {"num_classes": 0, "global_pool": ""}
+        if stem_width is not None:  # timm's "deep" stem: three 3x3 convolutions
+            kwargs.update(stem_type="deep", stem_width=stem_width)
         if widths is not None:
             kwargs["channels"] = tuple(widths)  # (the stem stays 64 wide: timm fixes it)
         if layers is not None:
@@ -145,6 +150,7 @@ class DualEncoder(Baseline):
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         probe_features: str = "concat",
+        stem_width: int | None = None,
     ) -> None:
         super().__init__()
         if probe_features not in PROBE_FEATURES:
@@ -153,8 +159,8 @@ class DualEncoder(Baseline):
             )
         self.num_classes = num_classes
         self.probe_features = probe_features
-        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights)
-        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights)
+        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights, stem_width)
+        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)
         self.feat_dim = self.vision_trunk.num_features
         dim = 2 * self.feat_dim if probe_features == "concat" else self.feat_dim
         self.head = nn.Linear(dim, num_classes)

@@ -39,6 +39,7 @@ class MViTac(DualEncoder):
         arch: str = "resnet18",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         probe_features: str = "concat",
@@ -52,7 +53,14 @@ class MViTac(DualEncoder):
         **data: Any,
     ) -> None:
         super().__init__(
-            num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
+            num_classes,
+            arch,
+            widths,
+            layers,
+            vision_weights,
+            touch_weights,
+            probe_features,
+            stem_width,
         )
         self.augment = augment  # the published view augmentation during pretraining
         self.pretraining, self.temperature, self.momentum = pretraining, temperature, momentum

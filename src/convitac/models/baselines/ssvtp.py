@@ -34,6 +34,7 @@ class SSVTP(DualEncoder):
         arch: str = "resnet18",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         probe_features: str = "concat",
@@ -45,7 +46,14 @@ class SSVTP(DualEncoder):
         **data: Any,
     ) -> None:
         super().__init__(
-            num_classes, arch, widths, layers, vision_weights, touch_weights, probe_features
+            num_classes,
+            arch,
+            widths,
+            layers,
+            vision_weights,
+            touch_weights,
+            probe_features,
+            stem_width,
         )
         self.augment = augment  # the published view augmentation during pretraining
         self.pretraining, self.temperature = pretraining, temperature

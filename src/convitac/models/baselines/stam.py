@@ -36,13 +36,14 @@ class STAM(Baseline):
         arch: str = "resnet18",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         touch_weights: str | None = None,
         drop_rate: float = 0.0,
         **data: Any,
     ) -> None:
         super().__init__()
         self.num_classes = num_classes
-        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights)
+        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)
         c = self.touch_trunk.num_features
         self.spatial = nn.Conv2d(c, 1, kernel_size=1, bias=False)  # a bias cancels in the softmax
         self.temporal = nn.Sequential(

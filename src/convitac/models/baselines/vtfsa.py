@@ -54,6 +54,7 @@ class VTFSA(Baseline):
         arch: str = "resnet18",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         tactile_input: str = "last",
@@ -64,8 +65,8 @@ class VTFSA(Baseline):
         if tactile_input not in ("last", "difference"):
             raise ValueError(f"tactile_input must be 'last' or 'difference', got {tactile_input!r}")
         self.num_classes, self.tactile_input = num_classes, tactile_input
-        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights)
-        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights)
+        self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights, stem_width)
+        self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)
         c = self.vision_trunk.num_features
         self.attention = SelfAttention2d(2 * c)
         self.head = nn.Sequential(
