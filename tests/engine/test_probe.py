@@ -32,8 +32,12 @@ def test_pretrain_writes_an_export_the_probe_reads(pretrained):
     _, _, _, res = pretrained
     spec = json.loads((res["encoder"] / "config.json").read_text())
     assert spec["stage"] == "pretrain" and spec["kwargs"]["pretraining"] is True
-    assert json.loads((res["run_dir"] / "weights.json").read_text())["vision_trunk"] == {"init": "random"}
-    rows = [json.loads(line) for line in (res["run_dir"] / "metrics.jsonl").read_text().splitlines()]
+    assert json.loads((res["run_dir"] / "weights.json").read_text())["vision_trunk"] == {
+        "init": "random"
+    }
+    rows = [
+        json.loads(line) for line in (res["run_dir"] / "metrics.jsonl").read_text().splitlines()
+    ]
     assert rows and all(r["stage"] == "pretrain" for r in rows)
 
 
@@ -62,7 +66,10 @@ def test_probe_selects_on_val_reports_best_test_separately_and_keeps_encoders_fr
 
 def test_touch_and_go_preset_probes_touch_features_with_sgd(pretrained):
     _, cfg, splits, res = pretrained
-    cfg = _cfg(pretrained[0], **{"model.name": "test_ssvtp", "probe.preset": "touch_and_go", "probe.epochs": 3})
+    cfg = _cfg(
+        pretrained[0],
+        **{"model.name": "test_ssvtp", "probe.preset": "touch_and_go", "probe.epochs": 3},
+    )
     out = probe(cfg, res["run_dir"], splits)
     report = json.loads((out["run_dir"] / "probe.json").read_text())
     assert out["run_dir"].name == "probe-material-touch"
@@ -89,10 +96,19 @@ def test_engine_refuses_a_baseline_in_the_wrong_command(tmp_path):
 
 
 def test_supervised_baseline_trains_with_model_kwargs(tmp_path):
-    cfg = _cfg(tmp_path, **{"model.name": "test_vtfsa", "model.kwargs": "{tactile_input: difference}", "train.epochs": 1})
+    cfg = _cfg(
+        tmp_path,
+        **{
+            "model.name": "test_vtfsa",
+            "model.kwargs": "{tactile_input: difference}",
+            "train.epochs": 1,
+        },
+    )
     res = train(cfg)
     assert res["spec"]["kwargs"]["tactile_input"] == "difference"
-    assert (res["run_dir"] / "eval.json").is_file() and (res["run_dir"] / "export" / "model.safetensors").is_file()
+    assert (res["run_dir"] / "eval.json").is_file() and (
+        res["run_dir"] / "export" / "model.safetensors"
+    ).is_file()
     with pytest.raises(ValueError, match="model.kwargs: expected a mapping"):
         _cfg(tmp_path, **{"model.kwargs": "3"})
 
@@ -103,8 +119,13 @@ def test_dino_stage_runs_before_simclr_and_changes_the_encoder(tmp_path):
     common = {"contrastive.encoder": "test_dino_vit", "contrastive.dino_out_dim": 32}
     plain = pretrain(_cfg(tmp_path, **common, **{"run.name": "plain"}))
     dino = pretrain(_cfg(tmp_path, **common, **{"run.name": "dino", "contrastive.dino_epochs": 1}))
-    stages = {json.loads(line)["stage"] for line in (dino["run_dir"] / "metrics.jsonl").read_text().splitlines()}
+    stages = {
+        json.loads(line)["stage"]
+        for line in (dino["run_dir"] / "metrics.jsonl").read_text().splitlines()
+    }
     assert stages == {"dino", "pretrain"}
     a, b = load_file(str(plain["encoder"])), load_file(str(dino["encoder"]))
     assert "backbone.cls_token" in a  # the DINO layout keeps its class token
-    assert not torch.equal(a["backbone.blocks.0.attn.qkv.weight"], b["backbone.blocks.0.attn.qkv.weight"])
+    assert not torch.equal(
+        a["backbone.blocks.0.attn.qkv.weight"], b["backbone.blocks.0.attn.qkv.weight"]
+    )

@@ -45,7 +45,14 @@ def test_every_shipped_table_and_budget_loads_and_names_real_models():
                     assert b["encoders"][row["encoder"]] in ENCODERS
             for col in [c for cols in spec["columns"].values() for c in cols]:
                 assert col["task"] in ("material", "hardness", "roughness", "grasp")
-    assert {r["name"] for r in load_table(1)["rows"]} >= {"VT CMC", "SSVTP", "MViTac", "STAM", "VTFSA", "ConViTac"}
+    assert {r["name"] for r in load_table(1)["rows"]} >= {
+        "VT CMC",
+        "SSVTP",
+        "MViTac",
+        "STAM",
+        "VTFSA",
+        "ConViTac",
+    }
     assert "Calandra et al." in {r["name"] for r in load_table(2)["rows"]}
     with pytest.raises(ValueError, match="--table must be one of"):
         load_table(7)
@@ -65,11 +72,17 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
     acc = {(r["row"], int(r["seed"])): float(r["test_accuracy"]) for r in rows}
     d = paired([acc["STAM", 0], acc["STAM", 1]], [acc["Concat", 0], acc["Concat", 1]])
     md = files["md"].read_text()
-    assert f"| STAM | {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wins}/2 |" in md
+    assert (
+        f"| STAM | {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wins}/2 |" in md
+    )
     assert "| STAM |" in md and "52.6" in md and "paper (their data: TaG)" in md
     ssl = [r for r in rows if r["row"] == "SSVTP"]
-    assert all(r["best_test_over_epochs"] for r in ssl) and "Best test accuracy over probe epochs" in md
+    assert (
+        all(r["best_test_over_epochs"] for r in ssl)
+        and "Best test accuracy over probe epochs" in md
+    )
     assert "convitac tables" in (out / "README.md").read_text()
+
     # A rerun trains nothing and writes the same table.
     def boom(*a, **k):
         raise AssertionError("a finished cell ran again")
@@ -82,14 +95,21 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
 
 def test_identical_cells_of_two_tables_run_once(tmp_path):
     one = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:2]), "one.yaml")
-    two = _yaml(tmp_path, dict(TABLE, rows=[dict(TABLE["rows"][0], name="Baseline")], reference="Baseline"), "two.yaml")
+    two = _yaml(
+        tmp_path,
+        dict(TABLE, rows=[dict(TABLE["rows"][0], name="Baseline")], reference="Baseline"),
+        "two.yaml",
+    )
     out = tmp_path / "out"
     run_tables([str(one), str(two)], "synthetic", [0], "smoke", out, FAST, progress=False)
     lines = (out / "cells.jsonl").read_text().splitlines()
     assert len(lines) == 2  # Concat (= Baseline) and STAM
     two_rows = list(csv.DictReader((out / "table_two.csv").open()))
     one_rows = list(csv.DictReader((out / "table_one.csv").open()))
-    assert two_rows[0]["test_accuracy"] == [r for r in one_rows if r["row"] == "Concat"][0]["test_accuracy"]
+    assert (
+        two_rows[0]["test_accuracy"]
+        == [r for r in one_rows if r["row"] == "Concat"][0]["test_accuracy"]
+    )
 
 
 def test_a_table_without_a_column_for_the_data_is_skipped_or_an_error(tmp_path):
@@ -106,8 +126,25 @@ def test_a_table_without_a_column_for_the_data_is_skipped_or_an_error(tmp_path):
 def test_cli_tables_and_probe(tmp_path, capsys):
     spec = dict(TABLE, rows=TABLE["rows"][:1], reference="Concat")
     path = _yaml(tmp_path, spec)
-    args = ["tables", "--table", str(path), "--seeds", "0", "--budget", "smoke", "--out", str(tmp_path / "t")]
-    args += ["--synthetic.num_samples", "160", "--synthetic.num_objects", "24", "--run.progress", "false"]
+    args = [
+        "tables",
+        "--table",
+        str(path),
+        "--seeds",
+        "0",
+        "--budget",
+        "smoke",
+        "--out",
+        str(tmp_path / "t"),
+    ]
+    args += [
+        "--synthetic.num_samples",
+        "160",
+        "--synthetic.num_objects",
+        "24",
+        "--run.progress",
+        "false",
+    ]
     assert main(args) == 0
     assert "Tiny: ConViTac without CEC" in capsys.readouterr().out
     assert main(["probe", str(tmp_path / "nothing")]) == 2
@@ -131,7 +168,11 @@ def test_tables_run_on_a_prepared_real_dataset_cache(tmp_path):
     from tests.data.fixtures import make_touch_and_go, real_cfg
 
     root = make_touch_and_go(tmp_path / "tag")
-    cfg = real_cfg("touch_and_go", root, **{"data.image_size": 32, "data.vision_frames": 2, "data.touch_frames": 2})
+    cfg = real_cfg(
+        "touch_and_go",
+        root,
+        **{"data.image_size": 32, "data.vision_frames": 2, "data.touch_frames": 2},
+    )
     cache = prepare("touch_and_go", cfg.data, tmp_path / "cache", progress=False)
     spec = {
         "title": "Tiny on Touch and Go",
@@ -140,8 +181,23 @@ def test_tables_run_on_a_prepared_real_dataset_cache(tmp_path):
         "rows": [TABLE["rows"][0], TABLE["rows"][2]],
         "paper": {"Concat": {"TaG Category": 79.3}},
     }
-    over = {"data.cache": str(cache), "data.val_fraction": 0.0, "probe.epochs": 3, "data.num_workers": 0}
-    res = run_tables([str(_yaml(tmp_path, spec))], "touch_and_go", [0], "smoke", tmp_path / "o", over, progress=False)
+    over = {
+        "data.cache": str(cache),
+        "data.val_fraction": 0.0,
+        "probe.epochs": 3,
+        "data.num_workers": 0,
+    }
+    res = run_tables(
+        [str(_yaml(tmp_path, spec))],
+        "touch_and_go",
+        [0],
+        "smoke",
+        tmp_path / "o",
+        over,
+        progress=False,
+    )
     rows = list(csv.DictReader(res["files"]["tiny"]["csv"].open()))
-    assert {r["row"] for r in rows} == {"Concat", "SSVTP"} and all(r["dataset"] == "touch_and_go" for r in rows)
+    assert {r["row"] for r in rows} == {"Concat", "SSVTP"} and all(
+        r["dataset"] == "touch_and_go" for r in rows
+    )
     assert "data.protocol=default" in (tmp_path / "o" / "README.md").read_text()

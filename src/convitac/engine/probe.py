@@ -123,14 +123,14 @@ def probe(
     )
     sample = splits["train"][0]
     kwargs = dict(pre_spec["kwargs"])
-    for key, got in (
+    for name, got in (
         ("img_size", sample["vision"].shape[-1]),
         ("vision_frames", sample["vision"].shape[0]),
         ("touch_frames", sample["touch"].shape[0]),
     ):
-        if key in kwargs and int(kwargs[key]) != int(got):
+        if name in kwargs and int(kwargs[name]) != int(got):
             raise ValueError(
-                f"{source} was pretrained with {key} {kwargs[key]}, the data gives {int(got)}"
+                f"{source} was pretrained with {name} {kwargs[name]}, the data gives {int(got)}"
             )
     kwargs.update(
         num_classes=num_classes, probe_features=s["features"], pretraining=False, num_samples=0

@@ -78,12 +78,12 @@ def load_table(table: int | str | Path) -> dict[str, Any]:
     path = Path(str(table))
     spec = yaml.safe_load(path.read_text()) if path.suffix in (".yaml", ".yml") else None
     if spec is None:
-        if int(table) not in TABLE_IDS:
+        if not str(table).isdigit() or int(str(table)) not in TABLE_IDS:
             raise ValueError(
                 f"--table must be one of {TABLE_IDS}, all, or a YAML path; got {table!r}"
             )
-        spec = _read_yaml(f"table_{int(table)}")
-        spec["id"] = int(table)
+        spec = _read_yaml(f"table_{int(str(table))}")
+        spec["id"] = int(str(table))
     spec.setdefault("id", path.stem)
     for key in ("title", "rows", "columns", "reference"):
         if key not in spec:

@@ -68,6 +68,11 @@ class MemoryBankNCE(nn.Module):
     ``z . m / tau``. After each step ``bank[i] <- normalise(m * bank[i] + (1 - m) * z)``.
     """
 
+    bank_v: torch.Tensor
+    bank_t: torch.Tensor
+    z_v: torch.Tensor
+    z_t: torch.Tensor
+
     def __init__(
         self,
         num_samples: int,
@@ -138,6 +143,8 @@ class DINOLoss(nn.Module):
     ``center_momentum``.
     """
 
+    center: torch.Tensor
+
     def __init__(
         self,
         out_dim: int,
@@ -155,7 +162,8 @@ class DINOLoss(nn.Module):
             F.softmax((t.float() - self.center) / self.teacher_temp, dim=-1) for t in teacher
         ]
         s_logp = [F.log_softmax(s.float() / self.student_temp, dim=-1) for s in student]
-        total, n = 0.0, 0
+        total: torch.Tensor | float = 0.0
+        n = 0
         for i, tp in enumerate(t_probs):
             for j, sl in enumerate(s_logp):
                 if i == j:

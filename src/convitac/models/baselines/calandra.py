@@ -35,6 +35,8 @@ from convitac.models.baselines.common import (
 
 
 class Calandra(Baseline):
+    head: nn.Sequential
+
     def __init__(
         self,
         num_classes: int = 2,

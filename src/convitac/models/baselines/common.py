@@ -62,8 +62,9 @@ class ResNetTrunk(nn.Module):
             kwargs["channels"] = tuple(widths)  # (the stem stays 64 wide: timm fixes it)
         if layers is not None:
             kwargs["layers"] = tuple(layers)
-        self.net: Any = timm.create_model(arch, pretrained=False, **kwargs)
-        self.num_features = int(self.net.num_features)
+        net: Any = timm.create_model(arch, pretrained=False, **kwargs)
+        self.net = net
+        self.num_features = int(net.num_features)
         self.weights_report: dict[str, Any] = {"init": "random"}
         if weights is not None:
             self.weights_report = load_backbone_weights(self.net, weights)

@@ -72,9 +72,10 @@ class VTFSA(Baseline):
         self.head = nn.Sequential(
             nn.Linear(2 * c, head_hidden), nn.Linear(head_hidden, num_classes)
         )
-        for m in self.head:
-            nn.init.xavier_uniform_(m.weight)  # their head initialisation
-            nn.init.zeros_(m.bias)
+        for layer in (self.head[0], self.head[1]):
+            assert isinstance(layer, nn.Linear)
+            nn.init.xavier_uniform_(layer.weight)  # their head initialisation
+            nn.init.zeros_(layer.bias)
 
     def pair_map(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor:
         """(B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, 2C, hw, hw): cell (i, j) = [v_i, t_j]."""
