@@ -126,6 +126,9 @@ def test_dino_stage_runs_before_simclr_and_changes_the_encoder(tmp_path):
     assert stages == {"dino", "pretrain"}
     a, b = load_file(str(plain["encoder"])), load_file(str(dino["encoder"]))
     assert "backbone.cls_token" in a  # the DINO layout keeps its class token
+    assert json.loads((plain["run_dir"] / "weights.json").read_text()) == {
+        "contrastive": {"init": "random"}
+    }
     assert not torch.equal(
         a["backbone.blocks.0.attn.qkv.weight"], b["backbone.blocks.0.attn.qkv.weight"]
     )

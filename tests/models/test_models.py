@@ -4,7 +4,13 @@ import torch
 import convitac
 from convitac.models import create_model
 
-PRESETS = convitac.list_models()
+# Every ConViTac preset and every baseline's small sizes (the published baseline trunks, up to
+# two ResNet-50s, are built in test_baselines.py's weight tests only, to keep this suite fast).
+PRESETS = [
+    n
+    for n in convitac.list_models()
+    if "convitac" in n or n.startswith("test_") or n.endswith("_micro")
+]
 
 
 def _inputs(b=2, nv=2, nt=2, size=32):
@@ -20,8 +26,10 @@ def test_every_preset_builds_and_runs(name):
         logits = model(v, t)
         feats = model.forward_features(v, t)
     assert logits.shape == (1, 3) and torch.isfinite(logits).all()
-    assert feats.ndim == 2 and model.forward_head(feats, pre_logits=True).shape == feats.shape
-    assert set(model.cam_target_layers()) == {"vision", "touch"}
+    pre = model.forward_head(feats, pre_logits=True)  # the classifier's input (Calandra: its MLP's)
+    assert feats.ndim == 2 and pre.ndim == 2 and pre.shape[0] == 1
+    touch_only = name.removeprefix("test_").startswith("stam")
+    assert set(model.cam_target_layers()) == ({"touch"} if touch_only else {"vision", "touch"})
 
 
 @pytest.mark.parametrize("fusion", ["add", "concat", "sws"])
@@ -118,5 +126,5 @@ def test_contrastive_weights_from_a_local_file(tmp_path):
         )
     bad = tmp_path / "bad.safetensors"
     save_file({"nothing": torch.zeros(1)}, str(bad))
-    with pytest.raises(ValueError, match="do not fit timm model"):
+    with pytest.raises(ValueError, match="do not fit VisionTransformer: .* missing"):
         convitac.create_contrastive_encoder("test_vit", img_size=32, weights=str(bad))

@@ -16,6 +16,7 @@ is then ``convitac probe RUN``.
 from __future__ import annotations
 
 import copy
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,9 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights)
+    if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
+        report = getattr(encoder.backbone, "weights_report", {"init": "random"})
+        (run_dir.path / "weights.json").write_text(json.dumps({"contrastive": report}, indent=2))
     if c.dino_epochs > 0:
         if cfg.run.resume:  # SimCLR's checkpoint holds the whole encoder; DINO's stage is redone
             raise ValueError(

@@ -213,7 +213,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         self,
         fused: torch.Tensor,
         tokens: torch.Tensor,
-        modality_ids: torch.Tensor,
+        modality_ids: torch.Tensor | int,
         return_attention: bool = False,
     ) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
         """Condition the fused features on precomputed ``E^c`` tokens.
@@ -221,12 +221,17 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         Args:
             fused: (B, Lk, D) fused tokens ``f^f``.
             tokens: (B, Lq, Dc) from :meth:`encode` (possibly cached).
-            modality_ids: (Lq,) 0 for vision tokens, 1 for touch tokens.
+            modality_ids: (Lq,) 0 for vision tokens, 1 for touch tokens; or the number of vision
+                tokens as an int (what the model passes: no data-dependent shape, so the graph
+                exports, e.g. to ONNX).
         Returns:
             (B, D) pooled conditioned features [, (B, heads, Lq, Lk) attention weights].
         """
         tokens = tokens.to(fused.dtype)
-        nv = int((modality_ids == 0).sum())  # tokens are in vision-then-touch order
+        if isinstance(modality_ids, int):
+            nv = modality_ids
+        else:
+            nv = int((modality_ids == 0).sum())  # tokens are in vision-then-touch order
         spans = {"vision": tokens[:, :nv], "touch": tokens[:, nv:]}
         proj = {m: self.query_proj["shared" if self.shared_proj else m] for m in self.modalities}
         q = torch.cat([proj[m](spans[m]) for m in self.modalities], 1)  # (B, Lq, D)

@@ -86,8 +86,7 @@ class ConViTac(nn.Module):
         if tokens is None:
             tokens = self.cec.encode(vision, touch)
         nv = self.cec.num_vision_tokens(tokens.shape[1], vision.shape[1], touch.shape[1])
-        ids = self.cec.modality_ids(nv, tokens.shape[1] - nv)
-        return self.cec(fused, tokens, ids, return_attention=return_attention)
+        return self.cec(fused, tokens, nv, return_attention=return_attention)
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
         return self.head(x, pre_logits=pre_logits)
