@@ -19,6 +19,7 @@ from typing import Any
 __version__ = "0.1.0"
 
 __all__ = [
+    "Predictor",
     "__version__",
     "create_contrastive_encoder",
     "create_dataset",
@@ -78,3 +79,12 @@ def load_model(path: str | os.PathLike[str]) -> Any:
     from convitac.engine.checkpoint import load_model as _load
 
     return _load(path)
+
+
+def __getattr__(name: str) -> Any:
+    """``convitac.Predictor`` is imported on first use (it pulls in torch and the models)."""
+    if name == "Predictor":
+        from convitac.predict import Predictor
+
+        return Predictor
+    raise AttributeError(f"module 'convitac' has no attribute {name!r}")

@@ -86,6 +86,11 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     manifest = write_folder(ds, args.out, splits)
     counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
     print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
+    if args.videos:
+        from convitac.data.folder import write_videos
+
+        files = write_videos(ds, args.out, splits.get(args.video_split, splits[next(iter(splits))]))
+        print(f"wrote {', '.join(str(f) for f in files)}")
     return 0
 
 
@@ -202,6 +207,12 @@ def build_parser() -> argparse.ArgumentParser:
         dsub,
     )
     p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--videos",
+        action="store_true",
+        help="also write one split as vision.mp4 + touch.mp4 with per-frame labels (frames.csv)",
+    )
+    p.add_argument("--video-split", default="test", help="the split the videos show")
     p = command(
         "limits",
         "best achievable accuracy per task from vision only, touch only and both (synthetic world)",

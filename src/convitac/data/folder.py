@@ -32,19 +32,24 @@ class DataError(ValueError):
     """Bad input data; the message names the file (and row) at fault."""
 
 
+def image_to_frame(im: Image.Image, size: int | None = None) -> np.ndarray:
+    """The one conversion every input goes through: any PIL mode (grayscale, RGBA, palette) to RGB,
+    bilinear resize to ``size`` x ``size`` when given, then (3, H, W) uint8."""
+    rgb = im.convert("RGB")
+    if size is not None and rgb.size != (size, size):
+        rgb = rgb.resize((size, size), Image.Resampling.BILINEAR)
+    return np.asarray(rgb, dtype=np.uint8).transpose(2, 0, 1).copy()
+
+
 def read_image(path: Path, size: int | None = None, where: str = "") -> np.ndarray:
     """Decode one image as (3, H, W) uint8, resized to ``size`` x ``size`` when given."""
     try:
         with Image.open(path) as im:
-            rgb = im.convert("RGB")
-            if size is not None and rgb.size != (size, size):
-                rgb = rgb.resize((size, size), Image.Resampling.BILINEAR)
-            arr = np.asarray(rgb, dtype=np.uint8)
+            return image_to_frame(im, size)
     except FileNotFoundError:
         raise DataError(f"{where}missing image file {path}") from None
     except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise DataError(f"{where}unreadable image {path}: {e}") from None
-    return arr.transpose(2, 0, 1).copy()  # (3, H, W)
 
 
 def write_folder(ds: ArrayDataset, out: str | Path, splits: dict[str, np.ndarray]) -> Path:
@@ -231,3 +236,64 @@ class FolderDataset:
             labels={t: np.array([s["labels"][t] for s in samples], dtype=np.int64) for t in TASKS},
             meta={k: [s["meta"][k] for s in samples] for k in samples[0]["meta"]},
         )
+
+
+def write_videos(
+    ds: ArrayDataset, out: str | Path, indices: np.ndarray, fps: int = 10
+) -> list[Path]:
+    """The samples ``indices`` as two streams, ``vision.mp4`` and ``touch.mp4``, plus ``frames.csv``.
+
+    Samples follow each other; a sample's ``N`` frames become ``N`` consecutive video frames (the
+    shorter modality repeats its last frame), so a window of the model's frame counts ending on a
+    sample's last frame is that sample. ``frames.csv`` gives per frame: ``frame``, ``time_s``,
+    ``sample`` (row in the dataset), ``last`` (1 on a sample's last frame) and every task label.
+    Encoded losslessly-ish (MPEG-4 part 2 at the highest quality), so decoded frames differ from
+    the PNGs by a few grey levels.
+    """
+    from convitac.data.index import optional_module
+
+    av = optional_module("av", "video", "writing videos")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    v_all, t_all = ds.frames("vision"), ds.frames("touch")
+    n = max(v_all.shape[1], t_all.shape[1])
+    rows, streams = [], {"vision": [], "touch": []}
+    for i in indices:
+        for k in range(n):
+            streams["vision"].append(v_all[i, min(k, v_all.shape[1] - 1)])
+            streams["touch"].append(t_all[i, min(k, t_all.shape[1] - 1)])
+            f = len(rows)
+            rows.append(
+                {
+                    "frame": f,
+                    "time_s": f / fps,
+                    "sample": int(i),
+                    "last": int(k == n - 1),
+                    **{t: int(ds.labels[t][i]) for t in TASKS},
+                }
+            )
+    files = []
+    for mod, frames in streams.items():
+        path = out / f"{mod}.mp4"
+        size = frames[0].shape[-1]
+        with av.open(str(path), "w") as c:
+            s = c.add_stream("mpeg4", rate=fps)
+            s.width = s.height = size
+            s.pix_fmt = "yuv420p"
+            s.options = {"qscale": "1"}
+            for fr in frames:
+                img = av.VideoFrame.from_ndarray(
+                    np.ascontiguousarray(fr.transpose(1, 2, 0)), format="rgb24"
+                )
+                for p in s.encode(img):
+                    c.mux(p)
+            for p in s.encode():
+                c.mux(p)
+        files.append(path)
+    labels = out / "frames.csv"
+    with labels.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    files.append(labels)
+    return files

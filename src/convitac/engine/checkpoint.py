@@ -96,6 +96,66 @@ def export_model(model: nn.Module, spec: dict[str, Any], out_dir: str | Path) ->
     return out
 
 
+def write_model_card(
+    out_dir: str | Path,
+    spec: dict[str, Any],
+    val: dict[str, Any] | None = None,
+    test: dict[str, Any] | None = None,
+    command: str | None = None,
+) -> Path:
+    """``README.md`` beside ``config.json``: the Hugging Face Hub layout's model card.
+
+    It states the model, task, classes, inputs, the val and test metrics of this checkpoint and
+    the command that trained it, so the folder can be uploaded with ``huggingface_hub`` unchanged.
+    """
+    import sys
+
+    out = Path(out_dir)
+    inp = spec.get("input") or {}
+    command = command or "convitac " + " ".join(sys.argv[1:])
+    lines = [
+        "---",
+        "library_name: convitac",
+        "tags: [visual-tactile, convitac]",
+        "---",
+        "",
+        f"# {spec['name']}: {spec.get('task')}",
+        "",
+        f"A `convitac` model ({spec['name']}) for **{spec.get('task')}** with "
+        f"{spec.get('num_classes')} classes: {', '.join(spec.get('class_names') or [])}.",
+        "",
+        "## Inputs",
+        "",
+        f"{inp.get('vision_frames')} camera frames and {inp.get('touch_frames')} tactile frames per "
+        f"sample, RGB, resized to {inp.get('image_size')} x {inp.get('image_size')} (bilinear), "
+        f"scaled to [0, 1] and normalised with mean {inp.get('mean')} and std {inp.get('std')}.",
+        "",
+        "## Use",
+        "",
+        "```python",
+        "import convitac",
+        "predictor = convitac.Predictor.from_pretrained('THIS_FOLDER')",
+        "prediction = predictor(vision_frames, touch_frames)   # uint8 (N, H, W, 3) arrays",
+        "```",
+        "",
+        "or `convitac predict THIS_FOLDER --vision a.png b.png --touch c.png d.png`.",
+        "",
+        "## Metrics (this checkpoint, selected on val)",
+        "",
+        "| split | accuracy | macro-F1 | majority class | n |",
+        "|---|---|---|---|---|",
+    ]
+    for name, m in (("val", val), ("test", test)):
+        if m:
+            lines.append(
+                f"| {name} | {m['accuracy']:.4f} | {m['macro_f1']:.4f} | {m['chance']:.4f} | {m['n']} |"
+            )
+    lines += ["", "## Trained with", "", "```", command, "```", ""]
+    path = out / "README.md"
+    path.write_text("\n".join(lines))
+    return path
+
+
 def build_from_spec(spec: dict[str, Any]) -> nn.Module:
     """Rebuild a model from an export/checkpoint spec (random weights)."""
     from convitac.models import ContrastiveEncoder, create_model

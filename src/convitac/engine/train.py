@@ -19,7 +19,13 @@ from convitac.config import TASKS, Config
 from convitac.data import create_dataset
 from convitac.data.sample import ArrayDataset
 from convitac.data.transforms import light_augment, normalize, to_unit
-from convitac.engine.checkpoint import atomic_save, export_model, load_checkpoint, load_encoder
+from convitac.engine.checkpoint import (
+    atomic_save,
+    export_model,
+    load_checkpoint,
+    load_encoder,
+    write_model_card,
+)
 from convitac.engine.evaluate import cache_tokens, evaluate, format_confusion, score
 from convitac.engine.loop import (
     RunDir,
@@ -46,6 +52,27 @@ def declared_classes(cfg: Config) -> dict[str, int]:
 
     loader = LOADERS.get(cfg.data.dataset)
     return dict(loader.num_classes()) if loader is not None else {}
+
+
+BINARY_NAMES = {
+    "hardness": ["soft", "hard"],
+    "roughness": ["smooth", "rough"],
+    "grasp": ["failure", "success"],
+}
+
+
+def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
+    """Names of a task's classes as the dataset defines them (they travel with the model)."""
+    names: list[str] | None = None
+    if task in BINARY_NAMES and num_classes == 2:
+        names = list(BINARY_NAMES[task])
+    elif task == "material" and cfg.data.dataset in ("touch_and_go", "objectfolder_real"):
+        import importlib
+
+        names = list(importlib.import_module(f"convitac.data.{cfg.data.dataset}").MATERIALS)
+    if names is None or len(names) != num_classes:
+        names = [f"{task}_{i}" for i in range(num_classes)]
+    return names
 
 
 def select_task(
@@ -119,6 +146,22 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
             kw[key] = value
     kw.update(m.kwargs)
     return kw
+
+
+def input_spec(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """What a model's inputs must be, recorded in its export (``convitac predict`` reads it)."""
+    from convitac.data.transforms import MEAN, STD
+
+    return {
+        "image_size": int(kwargs["img_size"]),
+        "vision_frames": int(kwargs["vision_frames"]),
+        "touch_frames": int(kwargs["touch_frames"]),
+        "channels": "RGB",
+        "dtype": "uint8 frames, scaled to [0, 1] then normalised",
+        "mean": list(MEAN),
+        "std": list(STD),
+        "resize": "bilinear, to image_size x image_size (PIL)",
+    }
 
 
 def spec_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -204,6 +247,8 @@ def train(
         "contrastive": encoder.config if encoder is not None else None,
         "task": task,
         "num_classes": num_classes,
+        "class_names": class_names(cfg, task, num_classes),
+        "input": input_spec(kwargs),
         "precision": str(getattr(fabric._precision, "precision", "32-true")),
     }
     params_mib = param_mib(model.parameters())
@@ -314,5 +359,6 @@ def train(
                 f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
                 f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
             )
-            fabric.print(format_confusion(result["test"]["confusion"]))
+            fabric.print(format_confusion(result["test"]["confusion"], spec["class_names"]))
+        write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
     return result
