@@ -221,7 +221,8 @@ def read_video(path: Path, size: int) -> tuple[np.ndarray, np.ndarray]:
     av = optional_module("av", "video", "reading videos")
     if not path.is_file():
         raise DataError(f"no video file at {path}")
-    frames, times = [], []
+    frames: list[np.ndarray] = []
+    times: list[float] = []
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]

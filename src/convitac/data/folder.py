@@ -257,7 +257,8 @@ def write_videos(
     out.mkdir(parents=True, exist_ok=True)
     v_all, t_all = ds.frames("vision"), ds.frames("touch")
     n = max(v_all.shape[1], t_all.shape[1])
-    rows, streams = [], {"vision": [], "touch": []}
+    rows: list[dict[str, Any]] = []
+    streams: dict[str, list[np.ndarray]] = {"vision": [], "touch": []}
     for i in indices:
         for k in range(n):
             streams["vision"].append(v_all[i, min(k, v_all.shape[1] - 1)])

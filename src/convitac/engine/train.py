@@ -359,6 +359,7 @@ def train(
                 f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
                 f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
             )
-            fabric.print(format_confusion(result["test"]["confusion"], spec["class_names"]))
+            names = class_names(cfg, task, num_classes)
+            fabric.print(format_confusion(result["test"]["confusion"], names))
         write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
     return result
