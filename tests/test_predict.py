@@ -253,3 +253,27 @@ def test_cli_export_onnx_of_a_run(trained, capsys):
     assert main(["export", str(res["run_dir"]), "--format", "onnx"]) == 0
     assert "max |logit diff|" in capsys.readouterr().out
     assert (res["run_dir"] / "export" / "model.onnx").is_file()
+
+
+def test_a_video_shorter_than_one_window_is_an_error(trained, tmp_path):
+    from tests.data.fixtures import write_video
+
+    _, res, _ = trained
+    write_video(tmp_path / "one.mp4", [128])
+    from convitac.predict import Predictor, predict_videos
+
+    with pytest.raises(DataError, match="one.mp4 has 1 frame.*needs 2"):
+        predict_videos(
+            Predictor.from_pretrained(res["run_dir"]), tmp_path / "one.mp4", tmp_path / "one.mp4"
+        )
+
+
+def test_a_pretraining_export_is_not_a_predictor(tmp_path):
+    from convitac.engine.pretrain import pretrain
+
+    cfg = build_config(
+        None, {**TINY, "run.out_dir": str(tmp_path), "run.name": "ssl", "model.name": "test_ssvtp"}
+    )
+    res = pretrain(cfg)
+    with pytest.raises(ValueError, match="no classifier: fit its probe"):
+        convitac.Predictor.from_pretrained(res["run_dir"])

@@ -259,6 +259,10 @@ def predict_videos(
     """Sliding windows over two videos (the windowed model): one prediction per window end."""
     vf, tv = read_video(vision_video, predictor.image_size)
     tf, tt = read_video(touch_video, predictor.image_size)
+    need = max(predictor.vision_frames, predictor.touch_frames)
+    for path, n in ((vision_video, len(vf)), (touch_video, len(tf))):
+        if n < need:
+            raise DataError(f"video {path} has {n} frame(s); one window of this model needs {need}")
     match = pair_streams(tv, tt, pair)
     truth: dict[int, int] = {}
     if labels is not None:

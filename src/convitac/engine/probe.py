@@ -198,12 +198,16 @@ def probe(
     head.load_state_dict(best_state)
     root = source.parent if source.name == "export" else source
     out = root / f"probe-{task}-{s['features']}"
+    from convitac.engine.train import class_names, input_spec
+
     spec = {
         "name": pre_spec["name"],
         "kwargs": kwargs,
         "contrastive": None,
         "task": task,
         "num_classes": num_classes,
+        "class_names": class_names(cfg, task, num_classes),
+        "input": input_spec(kwargs),
         "precision": "32-true",
         "stage": "probe",
     }
@@ -213,6 +217,9 @@ def probe(
     for name in ("val", "test"):
         if name in splits:
             result[name] = score(model, splits[name], task, num_classes, device)
+    from convitac.engine.checkpoint import write_model_card
+
+    write_model_card(out / "export", spec, result["val"], result["test"])
     tests = [r["test_accuracy"] for r in history if "test_accuracy" in r]
     report = {
         "pretrained": str(source),
