@@ -7,6 +7,7 @@ key (``--model.fusion sws``), listed with its default under ``--help``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -51,9 +52,24 @@ def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
     overrides = {k: v for k, v in vars(args).items() if "." in k}
     cfg = build_config(getattr(args, "config", None), overrides)
     it = iter(extra)
+    sections = getattr(args, "sections", None)
     for token in it:
         if token.startswith("--") and "." in token:
             key, _, value = token[2:].partition("=")
+            section = key.split(".")[0]
+            if sections is not None and section in {f.name for f in dataclasses.fields(cfg)}:
+                if section not in sections:
+                    name = " ".join(
+                        x for x in (args.command, getattr(args, "data_command", None)) if x
+                    )
+                    raise ValueError(
+                        f"--{key} does not apply to `convitac {name}`"
+                        + (
+                            f" (its options: {', '.join(f'--{s}.*' for s in sections)})"
+                            if sections
+                            else " (it takes no config options)"
+                        )
+                    )
             override(cfg, key, value if value else next(it, ""))  # raises: names valid keys
         else:
             raise ValueError(f"unrecognised argument {token!r}")
@@ -77,7 +93,13 @@ def cmd_list(args: argparse.Namespace, cfg: Config) -> int:
 
 def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.data import world_from_config
-    from convitac.data.folder import write_folder
+    from convitac.data.folder import MANIFEST, write_folder
+
+    if (Path(args.out) / MANIFEST).exists() and not args.overwrite:
+        raise ValueError(
+            f"{Path(args.out) / MANIFEST} exists: refusing to overwrite a dataset (pass --overwrite, "
+            "or choose another --out)"
+        )
 
     world = world_from_config(cfg.data, cfg.synthetic)
     print(world.summary())
@@ -140,6 +162,7 @@ def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="convitac",
+        allow_abbrev=False,  # --train.epoch must not silently mean --train.epochs
         description="Visual-tactile representation learning: ConViTac, baselines and datasets.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
@@ -155,7 +178,9 @@ def build_parser() -> argparse.ArgumentParser:
         preset: str | None = None,
         parent: Any = sub,
     ) -> argparse.ArgumentParser:
-        p = parent.add_parser(name, help=help, description=help, formatter_class=fmt)
+        p = parent.add_parser(
+            name, help=help, description=help, formatter_class=fmt, allow_abbrev=False
+        )
         if sections:
             add_config_args(p, sections, preset)
         if "data" in sections:
@@ -172,7 +197,7 @@ def build_parser() -> argparse.ArgumentParser:
                     default=argparse.SUPPRESS,
                     help=f"same as --run.{flag}",
                 )
-        p.set_defaults(handler=handler)
+        p.set_defaults(handler=handler, sections=tuple(sections))
         return p
 
     p = command(
@@ -195,7 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["models", "datasets", "encoders", "presets"])
 
     data = sub.add_parser(
-        "data", help="make, look at, prepare and verify datasets", formatter_class=fmt
+        "data",
+        help="make, look at, prepare and verify datasets",
+        formatter_class=fmt,
+        allow_abbrev=False,
     )
     dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
     p = command(
@@ -213,6 +241,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="also write one split as vision.mp4 + touch.mp4 with per-frame labels (frames.csv)",
     )
     p.add_argument("--video-split", default="test", help="the split the videos show")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset already at --out")
     p = command(
         "limits",
         "best achievable accuracy per task from vision only, touch only and both (synthetic world)",

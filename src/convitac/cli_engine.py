@@ -72,6 +72,11 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
 
     path = Path(args.checkpoint)
     model, spec = load_model_and_spec(path)
+    asked = getattr(args, "data.task", None)
+    if asked is not None and asked != spec["task"]:
+        raise ValueError(
+            f"--data.task {asked}: {path} was trained for {spec['task']!r} and scores only that task"
+        )
     splits = _data_for(path, args, cfg, spec["task"])
     # The same scoring function and precision as the run's own final evaluation (eval.json).
     # (--precision overrides it.)
@@ -91,7 +96,8 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     print(
         f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
     )
-    print(format_confusion(m["confusion"]))
+    print("confusion matrix (rows: true class, columns: predicted)")
+    print(format_confusion(m["confusion"], spec.get("class_names")))
     if args.out:
         Path(args.out).write_text(json.dumps(m, indent=2))
     return 0

@@ -62,6 +62,11 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         raise ValueError(
             f"{cfg.model.name} is trained end to end: use `convitac train --model.name {cfg.model.name}`"
         )
+    if cfg.contrastive.epochs < 1:
+        raise ValueError(
+            f"contrastive.epochs must be >= 1, got {cfg.contrastive.epochs} (0 would save an "
+            "untrained encoder)"
+        )
     fabric = setup_fabric(cfg.run)
     run_dir = RunDir(cfg, "pretrain", fabric)
     splits = splits if splits is not None else create_dataset(cfg)

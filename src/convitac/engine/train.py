@@ -75,6 +75,25 @@ def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
     return names
 
 
+def warn_missing_classes(
+    splits: dict[str, Any], task: str, names: list[str], say: Any = print
+) -> dict[str, list[str]]:
+    """Warn, per split, about classes with no sample (their accuracy would read 0 silently)."""
+    absent: dict[str, list[str]] = {}
+    for split, ds in splits.items():
+        y = task_labels(ds, task)
+        counts = np.bincount(y[y >= 0], minlength=len(names))
+        missing = [names[i] for i in range(len(names)) if counts[i] == 0]
+        if missing:
+            absent[split] = missing
+            say(
+                f"warning: {split} split ({len(y)} samples) has no {task} sample of "
+                f"{len(missing)} class(es): {', '.join(missing)}; per-class counts "
+                + ", ".join(f"{n} {int(c)}" for n, c in zip(names, counts, strict=False))
+            )
+    return absent
+
+
 def select_task(
     splits: dict[str, Any], task: str, dataset: str, declared: int = 0
 ) -> tuple[dict[str, Any], int]:
@@ -213,6 +232,11 @@ def train(
 
     Returns ``{"run_dir", "test": metrics, "val": metrics or None, "params_mib", "spec"}``.
     """
+    if cfg.train.epochs < 1:
+        raise ValueError(
+            f"train.epochs must be >= 1, got {cfg.train.epochs} (0 would evaluate and export an "
+            "untrained model)"
+        )
     fabric = setup_fabric(cfg.run)
     run_dir = RunDir(cfg, "train", fabric)
     task = cfg.data.task
@@ -223,6 +247,7 @@ def train(
         declared_classes(cfg).get(task, 0),
     )
     train_ds = splits["train"]
+    warn_missing_classes(splits, task, class_names(cfg, task, num_classes), fabric.print)
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
     if "val" not in splits:
         fabric.print(
