@@ -74,7 +74,7 @@ def test_eval_refuses_a_task_the_model_was_not_trained_for(tmp_path, capsys):
     assert "trained for 'material'" in capsys.readouterr().err
     assert main(["eval", str(res["run_dir"] / "best.ckpt")]) == 0
     out = capsys.readouterr().out
-    assert "rows: true class, columns: predicted" in out and "material_0" in out
+    assert "rows: true class, columns: predicted" in out and "ochre-ridged" in out
 
 
 def test_classes_absent_from_a_split_are_named_with_counts():

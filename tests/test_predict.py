@@ -48,7 +48,10 @@ def trained(tmp_path_factory):
 def test_export_carries_classes_inputs_and_a_model_card(trained):
     _, res, _ = trained
     spec = json.loads((res["run_dir"] / "export" / "config.json").read_text())
-    assert spec["task"] == "material" and spec["class_names"] == [f"material_{i}" for i in range(8)]
+    assert spec["task"] == "material" and spec["class_names"][:2] == [
+        "ochre-ridged",
+        "ochre-pitted",
+    ]
     assert spec["input"]["image_size"] == 32 and spec["input"]["vision_frames"] == 2
     assert spec["input"]["mean"] == [0.485, 0.456, 0.406]
     card = (res["run_dir"] / "export" / "README.md").read_text()

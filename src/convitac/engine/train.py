@@ -66,6 +66,10 @@ def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
     names: list[str] | None = None
     if task in BINARY_NAMES and num_classes == 2:
         names = list(BINARY_NAMES[task])
+    elif task == "material" and cfg.data.dataset == "synthetic":
+        from convitac.data import world_from_config
+
+        names = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
     elif task == "material" and cfg.data.dataset in ("touch_and_go", "objectfolder_real"):
         import importlib
 
