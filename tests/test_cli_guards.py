@@ -2,7 +2,6 @@
 epochs 0, a task the model was not trained for, classes absent from a split."""
 
 import numpy as np
-import pytest
 
 from convitac.cli import main
 from convitac.config import build_config

@@ -142,6 +142,7 @@ class RunConfig:
     log_every: int = 20  # steps between metrics.jsonl rows
     ckpt_every: int = 0  # also checkpoint every N steps (0: only at epoch ends)
     resume: str | None = None  # "last" or a checkpoint path
+    overwrite: bool = False  # replace a previous run of the same name (else: an error)
 
 
 @dataclass

@@ -164,7 +164,7 @@ def test_resume_last_needs_a_run_name_and_a_rerun_starts_a_fresh_log(tmp_path):
         "run.log_every": 1000,
     }
     train(_cfg(tmp_path, **over))
-    res = train(_cfg(tmp_path, **over))
+    res = train(_cfg(tmp_path, **over, **{"run.overwrite": "true"}))
     rows = (res["run_dir"] / "metrics.jsonl").read_text().splitlines()
     assert len(rows) == 1  # one epoch row, not two runs' rows mixed
 

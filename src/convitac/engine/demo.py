@@ -91,6 +91,7 @@ def run_demo(
             override(cfg, k, v)
     out_dir.mkdir(parents=True, exist_ok=True)
     cfg.run.out_dir = str(out_dir)
+    cfg.run.overwrite = True  # `convitac demo` reruns replace the previous demo in --out
     world = world_from_config(cfg.data, cfg.synthetic)
     print(world.summary())
     t0 = time.perf_counter()

@@ -94,8 +94,57 @@ def git_sha() -> str:
     return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
+# Keys a resumed run may change: where and how it runs, not what it computes.
+RESUMABLE_CHANGES = ("run.", "data.num_workers")
+
+
+def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
+    """Dotted keys whose values differ between two config dicts (run placement keys aside)."""
+    out = []
+    for section in sorted(set(saved) | set(wanted)):
+        a, b = saved.get(section) or {}, wanted.get(section) or {}
+        for key in sorted(set(a) | set(b)):
+            dotted = f"{section}.{key}"
+            if dotted.startswith(RESUMABLE_CHANGES):
+                continue
+            if a.get(key) != b.get(key):
+                out.append(f"{dotted} (saved {a.get(key)!r}, now {b.get(key)!r})")
+    return out
+
+
+def check_run_dir(cfg: Config, path: Path) -> None:
+    """Refuse to reuse a run directory by accident; a resume must ask for the same run.
+
+    Called before anything is written, so a refused or failing rerun leaves the old run intact.
+    """
+    import yaml
+
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"run directory {path} exists and is a file")
+    saved_file = path / "config.yaml"
+    if not saved_file.is_file():
+        return
+    if cfg.run.resume:
+        saved = yaml.safe_load(saved_file.read_text()) or {}
+        diff = config_differences(saved, cfg.to_dict())
+        if diff:
+            raise ValueError(
+                f"--run.resume: {path} was run with another configuration; differing keys: "
+                + "; ".join(diff)
+            )
+    elif not cfg.run.overwrite:
+        raise ValueError(
+            f"run directory {path} holds a previous run: pass --run.resume last to continue it, "
+            "--run.overwrite true to replace it, or choose another --run.name"
+        )
+
+
 class RunDir:
-    """A self-describing run directory: resolved config, version, git SHA, metrics."""
+    """A self-describing run directory: resolved config, version, git SHA, metrics.
+
+    Create it once everything has been validated (config, data, model): the constructor checks
+    the directory (:func:`check_run_dir`) before it writes ``config.yaml`` and ``run.json``.
+    """
 
     def __init__(self, cfg: Config, command: str, fabric: Fabric | None = None) -> None:
         if cfg.run.resume == "last" and not cfg.run.name:
@@ -105,9 +154,11 @@ class RunDir:
         self.is_main = fabric is None or fabric.is_global_zero
         self.metrics_file = self.path / "metrics.jsonl"
         if self.is_main:
+            check_run_dir(cfg, self.path)
             self.path.mkdir(parents=True, exist_ok=True)
-            if not cfg.run.resume and self.metrics_file.exists():
-                self.metrics_file.unlink()  # a new run in an old directory starts a new log
+            if not cfg.run.resume:  # --run.overwrite: nothing of the old run is mixed in
+                for old in ("metrics.jsonl", "metrics.csv", "last.ckpt", "best.ckpt", "eval.json"):
+                    (self.path / old).unlink(missing_ok=True)
             cfg.save(self.path / "config.yaml")
             meta = {
                 "command": command,

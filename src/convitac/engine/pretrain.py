@@ -67,22 +67,22 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             f"contrastive.epochs must be >= 1, got {cfg.contrastive.epochs} (0 would save an "
             "untrained encoder)"
         )
+    if cfg.contrastive.dino_epochs > 0 and cfg.run.resume:
+        raise ValueError(
+            "resuming a Stage 1 with contrastive.dino_epochs > 0 is not supported: rerun it with "
+            "--run.overwrite true"
+        )
     fabric = setup_fabric(cfg.run)
-    run_dir = RunDir(cfg, "pretrain", fabric)
     splits = splits if splits is not None else create_dataset(cfg)
     train = splits["train"]
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights)
+    run_dir = RunDir(cfg, "pretrain", fabric)  # after data and encoder are validated
     if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
         report = getattr(encoder.backbone, "weights_report", {"init": "random"})
         (run_dir.path / "weights.json").write_text(json.dumps({"contrastive": report}, indent=2))
     if c.dino_epochs > 0:
-        if cfg.run.resume:  # SimCLR's checkpoint holds the whole encoder; DINO's stage is redone
-            raise ValueError(
-                "resuming a Stage 1 with contrastive.dino_epochs > 0 is not supported: rerun it "
-                "without --run.resume"
-            )
         dino_pretrain(cfg, fabric, encoder, train, run_dir)
     loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
     optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
@@ -149,13 +149,13 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
     from convitac.models import create_model
 
     fabric = setup_fabric(cfg.run)
-    run_dir = RunDir(cfg, "pretrain", fabric)
     splits = splits if splits is not None else create_dataset(cfg)
     train = splits["train"]
     c = cfg.contrastive
     kwargs = model_kwargs(cfg, 2, train[0])
     kwargs.update(pretraining=True, num_samples=len(train))
     model: Any = create_model(cfg.model.name, **kwargs)
+    run_dir = RunDir(cfg, "pretrain", fabric)  # after data and model are validated
     write_weights_report(model, run_dir.path)
     gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
     trainable = [p for p in model.parameters() if p.requires_grad]

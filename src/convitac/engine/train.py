@@ -242,7 +242,6 @@ def train(
             "untrained model)"
         )
     fabric = setup_fabric(cfg.run)
-    run_dir = RunDir(cfg, "train", fabric)
     task = cfg.data.task
     splits, num_classes = select_task(
         splits if splits is not None else create_dataset(cfg),
@@ -269,6 +268,8 @@ def train(
     encoder = None if baseline else contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
     extra = {} if baseline else {"contrastive_encoder": encoder}
     model: Any = create_model(cfg.model.name, **kwargs, **extra)
+    # Everything is validated (config, data, model, encoder): only now is the run directory touched.
+    run_dir = RunDir(cfg, "train", fabric)
     write_weights_report(model, run_dir.path)
     spec = {
         "name": cfg.model.name,

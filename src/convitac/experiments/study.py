@@ -177,6 +177,7 @@ def run_study(
         override(base, "run.seed", seed)
         base.run.out_dir = str(out / "runs")
         base.run.resume = None
+        base.run.overwrite = True  # a cell interrupted earlier is rerun from the start
         splits = create_dataset(base)
         encoders: dict[str, tuple[Path, float]] = {}
         for name in cells:

@@ -208,6 +208,7 @@ def run_tables(
     base = build_config(preset, over)
     base.run.out_dir = str(out / "runs")
     base.run.resume = None
+    base.run.overwrite = True  # a cell interrupted earlier is rerun from the start
     base.run.progress = False
 
     # Every cell, in order: (table spec, row, column, seed, config, cache key).
