@@ -133,9 +133,8 @@ def cell_config(
 
 def _key(cfg: Config, *parts: Any) -> str:
     d = cfg.to_dict()
-    d["run"] = {
-        k: v for k, v in d["run"].items() if k not in ("name", "out_dir", "progress", "resume")
-    }
+    placement = ("name", "out_dir", "progress", "resume", "overwrite")  # where, not what
+    d["run"] = {k: v for k, v in d["run"].items() if k not in placement}
     blob = json.dumps([d, *parts], sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
