@@ -24,7 +24,7 @@ smoke:
     synthetic.num_samples: 240
     synthetic.num_objects: 40
 demo:
-  description: numbers worth reading on the synthetic world; about 20 minutes per seed on 2 CPU cores
+  description: numbers worth reading on the synthetic world; about 40 minutes of cell time per seed on 2 CPU cores
   size: micro
   convitac: convitac_micro
   encoders: {dino: dino_vit_micro, vit: vit_micro, cnn: resnet_micro}
