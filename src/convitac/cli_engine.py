@@ -231,8 +231,12 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
         pred.source = {"vision": ";".join(args.vision), "touch": ";".join(args.touch)}
         preds = [pred]
     elif forms[1]:
-        rows, v, t = read_manifest(Path(args.manifest), predictor)
-        preds, seconds = timed(predictor.predict_batch, v, t, args.top_k)
+
+        def manifest() -> tuple[list[Any], list[Any]]:
+            rows, v, t = read_manifest(Path(args.manifest), predictor)
+            return rows, predictor.predict_batch(v, t, args.top_k)
+
+        (rows, preds), seconds = timed(manifest)
         for p, r in zip(preds, rows, strict=True):
             p.source = {"row": r["row"]}
         gold = [r["label"] for r in rows]

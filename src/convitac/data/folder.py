@@ -247,8 +247,9 @@ def write_videos(
     shorter modality repeats its last frame), so a window of the model's frame counts ending on a
     sample's last frame is that sample. ``frames.csv`` gives per frame: ``frame``, ``time_s``,
     ``sample`` (row in the dataset), ``last`` (1 on a sample's last frame) and every task label.
-    Encoded losslessly-ish (MPEG-4 part 2 at the highest quality), so decoded frames differ from
-    the PNGs by a few grey levels.
+    Encoded losslessly (H.264 in RGB at quantiser 0, ``libx264rgb``), so decoded frames equal the
+    PNGs; where the FFmpeg build lacks it, MPEG-4 part 2 at the highest quality with 4:2:0 chroma,
+    which at 64 px blurs colour enough to cost a colour-defined material task much accuracy.
     """
     from convitac.data.index import optional_module
 
@@ -278,10 +279,14 @@ def write_videos(
         path = out / f"{mod}.mp4"
         size = frames[0].shape[-1]
         with av.open(str(path), "w") as c:
-            s = c.add_stream("mpeg4", rate=fps)
+            try:
+                s = c.add_stream("libx264rgb", rate=fps)
+                s.pix_fmt, s.options = "rgb24", {"qp": "0"}
+            except Exception:  # noqa: BLE001  (an FFmpeg build without libx264)
+                print("note: libx264rgb unavailable; writing lossy MPEG-4 (4:2:0 chroma)")
+                s = c.add_stream("mpeg4", rate=fps)
+                s.pix_fmt, s.options = "yuv420p", {"qscale": "1"}
             s.width = s.height = size
-            s.pix_fmt = "yuv420p"
-            s.options = {"qscale": "1"}
             for fr in frames:
                 img = av.VideoFrame.from_ndarray(
                     np.ascontiguousarray(fr.transpose(1, 2, 0)), format="rgb24"
