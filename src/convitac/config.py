@@ -273,7 +273,14 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
             f"config {name_or_path!r} is neither a YAML file nor a shipped preset "
             f"({', '.join(preset_names())})"
         )
-    data = yaml.safe_load(text) or {}
+    try:
+        data = yaml.safe_load(text) or {}
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise ValueError(
+            f"{source}: not valid YAML at{where}: {getattr(e, 'problem', None) or e}"
+        ) from None
     if not isinstance(data, dict):
         raise ValueError(f"{source}: expected a mapping of sections at the top level")
     data.pop("description", None)

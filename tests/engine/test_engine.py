@@ -81,7 +81,7 @@ def test_resume_mid_epoch_continues_exactly(tmp_path):
     }
     full = train(_cfg(tmp_path, **{**over, "run.name": "full"}))
     ref = torch.load(full["run_dir"] / "last.ckpt", weights_only=True)
-    # interrupted run: copy the mid-epoch checkpoint (step 3 of epoch 0) and resume from it
+    # interrupted run: copy the mid-epoch checkpoint (global step 3) and resume from it
     part = _cfg(tmp_path, **{**over, "run.name": "part", "train.epochs": 2})
     import shutil
 
@@ -109,6 +109,30 @@ def test_resume_mid_epoch_continues_exactly(tmp_path):
     assert got["global_step"] == ref["global_step"]
     for k, v in ref["model"].items():
         assert torch.allclose(got["model"][k], v, atol=1e-6), k
+
+    # The resumed epoch's train_loss averages the whole epoch (running sums travel in the checkpoint).
+    def epoch_loss(run, epoch):
+        rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+        return [r["train_loss"] for r in rows if "train_loss" in r and r["epoch"] == epoch][0]
+
+    mid = torch.load(seen[0], weights_only=True)
+    assert mid["step_in_epoch"] > 0  # the resume starts inside an epoch
+    e = mid["epoch"]
+    assert epoch_loss(res["run_dir"], e) == pytest.approx(epoch_loss(full["run_dir"], e), rel=1e-5)
+
+
+def test_resume_removes_orphan_temp_files_and_replayed_log_rows(tmp_path):
+    over = {"model.conditioning": "none", "train.epochs": 1, "run.name": "k"}
+    res = train(_cfg(tmp_path, **over))
+    run = res["run_dir"]
+    step = torch.load(run / "last.ckpt", weights_only=True)["global_step"]
+    (run / ".last.ckpt.tmp4242").write_bytes(b"half a checkpoint")  # a write killed by kill -9
+    with (run / "metrics.jsonl").open("a") as fh:
+        fh.write(json.dumps({"stage": "train", "epoch": 1, "step": step + 5, "loss": 1.0}) + "\n")
+    train(_cfg(tmp_path, **over, **{"run.resume": "last"}))
+    assert not list(run.glob(".*.tmp*"))
+    steps = [json.loads(x).get("step", 0) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert max(steps) == step
 
 
 def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):

@@ -94,7 +94,9 @@ def test_token_grid_pools_a_larger_patch_grid():
     )
     v, t = _inputs(1, 2, 2, 64)
     assert model.vision_encoder(v).shape == (1, 4, 32)  # 8x8 patches pooled to 2x2 tokens
-    with pytest.raises(ValueError, match="token_grid 8 exceeds"):
+    with pytest.raises(
+        ValueError, match="token_grid 8 exceeds"
+    ):  # names the option and a fitting size
         create_model("test_convitac", num_classes=2, img_size=32, token_grid=8)
 
 

@@ -8,6 +8,7 @@ contrastive encoder's layout), loaded by :func:`load_model`.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import pickle
@@ -28,9 +29,23 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:
+        tmp.unlink(missing_ok=True)  # never leave a partial file behind
+        if _no_space(e):
+            raise OSError(errno.ENOSPC, f"no space left on the device writing {path}") from None
+        raise
     return path
+
+
+def _no_space(e: BaseException) -> bool:
+    """torch reports a full disk as an OSError (ENOSPC) or a RuntimeError from its writer."""
+    if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+        return True
+    text = str(e).lower()
+    return "no space left" in text or "unexpected pos" in text or "file write failed" in text
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -38,12 +53,20 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
+    if path.stat().st_size == 0:
+        raise ValueError(f"checkpoint {path} is empty (0 bytes): an interrupted copy or write")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
-    except pickle.UnpicklingError as e:  # a disallowed global or not a torch file at all
-        raise ValueError(f"checkpoint {path} is not a plain-tensor checkpoint: {e}") from None
+    except pickle.UnpicklingError:  # a disallowed global, or not a torch file at all
+        raise ValueError(
+            f"checkpoint {path} holds Python objects beyond plain tensors and numbers, so it is not "
+            "loaded: convitac reads checkpoints with weights_only=True, which never runs code "
+            "from the file"
+        ) from None
     except (RuntimeError, EOFError, OSError) as e:
-        raise ValueError(f"cannot read checkpoint {path}: {e}") from None
+        raise ValueError(
+            f"cannot read checkpoint {path}: {type(e).__name__}: {e}".rstrip(": ")
+        ) from None
 
 
 def rng_state() -> dict[str, Any]:

@@ -68,6 +68,11 @@ def setup_fabric(run: RunConfig) -> Fabric:
     accelerator = run.accelerator
     if accelerator == "auto":
         accelerator = "cuda" if torch.cuda.is_available() else "cpu"
+    if accelerator == "cuda" and not torch.cuda.is_available():
+        raise ValueError(
+            "--accelerator cuda: no CUDA device is visible to torch on this machine (use "
+            "--accelerator cpu or auto)"
+        )
     fabric = Fabric(
         accelerator=accelerator,
         devices=_devices(run.devices),
@@ -167,7 +172,7 @@ class RunDir:
                 "torch": torch.__version__,
                 "started": datetime.now().isoformat(timespec="seconds"),
                 "world_size": fabric.world_size if fabric else 1,
-                "precision": str(fabric._precision.__class__.__name__) if fabric else "",
+                "precision": str(getattr(fabric._precision, "precision", "")) if fabric else "",
             }
             (self.path / "run.json").write_text(json.dumps(meta, indent=2))
 
@@ -281,6 +286,10 @@ def fit(
         optimizer, warmup_cosine(total, int(warmup_epochs * steps_per_epoch), schedule)
     )
     start_epoch, start_step, global_step = 0, 0, 0
+    sums = {"loss": 0.0, "seen": 0}  # the epoch's running sums, checkpointed with the step
+    if fabric.is_global_zero:  # temp files of a write that was killed (kill -9) are orphans
+        for orphan in run_dir.path.glob(".*.tmp*"):
+            orphan.unlink(missing_ok=True)
     if resume:
         path = run_dir.path / "last.ckpt" if resume == "last" else Path(resume)
         ckpt = load_checkpoint(path)
@@ -293,6 +302,13 @@ def fit(
             ckpt["global_step"],
         )
         set_rng_state(ckpt["rng"])
+        if start_step and "epoch_sums" in ckpt:
+            sums.update(ckpt["epoch_sums"])
+        if fabric.is_global_zero and run_dir.metrics_file.exists():
+            # Rows logged after this checkpoint are replayed by the resumed run: drop them.
+            lines = run_dir.metrics_file.read_text().splitlines()
+            kept = [x for x in lines if x and json.loads(x).get("step", 0) <= global_step]
+            run_dir.metrics_file.write_text("".join(x + "\n" for x in kept))
         fabric.print(f"resumed {path} at epoch {start_epoch}, step {start_step}")
 
     def save(name: str, epoch: int, step_in_epoch: int) -> None:
@@ -306,6 +322,7 @@ def fit(
                 "global_step": global_step,
                 "stage": stage,
                 "rng": rng_state(),
+                "epoch_sums": dict(sums),
                 **(extra_state() if extra_state else {}),
             }
             atomic_save(state, run_dir.path / name)
@@ -327,7 +344,9 @@ def fit(
             if sys.stderr.isatty()
             else 30.0,  # logs get a line every 30 s, not per step
         )
-        seen, loss_sum, t0 = 0, 0.0, time.perf_counter()
+        if epoch != start_epoch or not start_step:
+            sums.update(loss=0.0, seen=0)
+        seen, t0 = 0, time.perf_counter()  # this process's samples, for the rate
         for batch in bar:
             loss, metrics = step_fn(batch)
             optimizer.zero_grad(set_to_none=True)
@@ -347,7 +366,8 @@ def fit(
                 raise FloatingPointError(
                     f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate"
                 )
-            loss_sum += loss_value * n
+            sums["loss"] += loss_value * n
+            sums["seen"] += n
             rate = seen * fabric.world_size / (time.perf_counter() - t0)
             bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}", refresh=False)
             if global_step % log_every == 0:
@@ -369,7 +389,7 @@ def fit(
             "stage": stage,
             "epoch": epoch,
             "step": global_step,
-            "train_loss": loss_sum / max(seen, 1),
+            "train_loss": sums["loss"] / max(sums["seen"], 1),
             "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
         if on_epoch_end is not None:

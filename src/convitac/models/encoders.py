@@ -58,7 +58,11 @@ class FrameEncoder(nn.Module):
             raise ValueError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
         self.grid = img_size // patch_size
         if token_grid > self.grid:
-            raise ValueError(f"token_grid {token_grid} exceeds the native patch grid {self.grid}")
+            raise ValueError(
+                f"--model.token_grid {token_grid} exceeds the {self.grid}x{self.grid} patch grid of "
+                f"{img_size} px frames with {patch_size} px patches: use --model.token_grid "
+                f"{self.grid} or less, or --data.image_size {token_grid * patch_size} or more"
+            )
         self.token_grid = token_grid
         self.embed_dim = embed_dim
         self.vit: Any = VisionTransformer(
