@@ -179,8 +179,6 @@ def read_manifest(
 ) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
     """A folder-format manifest (``vision``, ``touch`` columns of ``;``-separated paths, labels
     optional) -> rows, vision (M, Nv, 3, S, S), touch (M, Nt, 3, S, S)."""
-    from convitac.data.folder import DataError
-
     if not path.is_file():
         raise DataError(f"no manifest at {path}")
     rows, vis, tac = [], [], []

@@ -48,6 +48,29 @@ def paired_frames(vision: torch.Tensor, touch: torch.Tensor) -> tuple[torch.Tens
     return vision[rows, jv], touch[rows, jt]
 
 
+def _fit_stage1(
+    cfg: Config, fabric: Any, model: Any, optimizer: Any, loader: Any, step: Any, run_dir: RunDir
+) -> dict[str, Any]:
+    """The ``contrastive`` section's schedule through the shared loop (E^c and the baselines)."""
+    c = cfg.contrastive
+    return fit(
+        fabric,
+        model,
+        optimizer,
+        loader,
+        step,
+        c.epochs,
+        run_dir,
+        stage="pretrain",
+        warmup_epochs=c.warmup_epochs,
+        grad_clip=cfg.train.grad_clip,
+        log_every=cfg.run.log_every,
+        ckpt_every=cfg.run.ckpt_every,
+        progress=cfg.run.progress,
+        resume=cfg.run.resume,
+    )
+
+
 def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run Stage 1; returns ``{"run_dir", "encoder", "loss"}`` (encoder path on disk).
 
@@ -107,22 +130,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         # learning on the synthetic world (see the README's notes on Stage 1).
         return loss_fn(encoder(views(v)), encoder(views(t))), {}
 
-    summary = fit(
-        fabric,
-        encoder,
-        optimizer,
-        loader,
-        step,
-        c.epochs,
-        run_dir,
-        stage="pretrain",
-        warmup_epochs=c.warmup_epochs,
-        grad_clip=cfg.train.grad_clip,
-        log_every=cfg.run.log_every,
-        ckpt_every=cfg.run.ckpt_every,
-        progress=cfg.run.progress,
-        resume=cfg.run.resume,
-    )
+    summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir)
     path = run_dir.path / ENCODER_FILE
     if fabric.is_global_zero:
         save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
@@ -178,22 +186,7 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
         index = fabric.to_device(torch.as_tensor(batch["index"]))
         return raw.ssl_loss(v, t, index, view)
 
-    summary = fit(
-        fabric,
-        model,
-        optimizer,
-        loader,
-        step,
-        c.epochs,
-        run_dir,
-        stage="pretrain",
-        warmup_epochs=c.warmup_epochs,
-        grad_clip=cfg.train.grad_clip,
-        log_every=cfg.run.log_every,
-        ckpt_every=cfg.run.ckpt_every,
-        progress=cfg.run.progress,
-        resume=cfg.run.resume,
-    )
+    summary = _fit_stage1(cfg, fabric, model, optimizer, loader, step, run_dir)
     out = run_dir.path / "export"
     if fabric.is_global_zero:
         spec = {

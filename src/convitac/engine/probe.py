@@ -104,9 +104,10 @@ def probe(
     accuracy, the val-selected epoch, val and test metrics of the selected probe, and
     ``best_test_over_epochs``), ``eval.json`` and ``export/`` (encoders + probe, a normal model).
     """
-    from convitac.models import create_model
+    from convitac.models import create_model, param_mib
 
     source = _pretrained_export(Path(pretrained))
+    pre_model: Any
     pre_model, pre_spec = load_model_and_spec(source)
     if pre_spec.get("stage") != "pretrain":
         raise ValueError(
@@ -137,12 +138,8 @@ def probe(
     )
     torch.manual_seed(cfg.run.seed)
     model: Any = create_model(pre_spec["name"], **kwargs)
-    encoders = {
-        k: v
-        for k, v in pre_model.state_dict().items()
-        if k.startswith(("vision_trunk.", "touch_trunk."))
-    }
-    wanted = {k for k in model.state_dict() if k.startswith(("vision_trunk.", "touch_trunk."))}
+    encoders = pre_model.encoder_state()
+    wanted = set(model.encoder_state())
     if wanted - set(encoders):
         raise ValueError(
             f"{source} lacks encoder tensors, e.g. {sorted(wanted - set(encoders))[:4]}"
@@ -251,6 +248,6 @@ def probe(
         )
         print(format_confusion(result["test"]["confusion"]))
     result["best_test_over_epochs"] = report["best_test_over_epochs"]["accuracy"]
-    result["params_mib"] = sum(p.numel() * p.element_size() for p in model.parameters()) / 2**20
-    result["trainable_mib"] = sum(p.numel() * p.element_size() for p in head.parameters()) / 2**20
+    result["params_mib"] = param_mib(model.parameters())
+    result["trainable_mib"] = param_mib(head.parameters())
     return result

@@ -250,7 +250,8 @@ def train(
         declared_classes(cfg).get(task, 0),
     )
     train_ds = splits["train"]
-    warn_missing_classes(splits, task, class_names(cfg, task, num_classes), fabric.print)
+    names = class_names(cfg, task, num_classes)  # built once: the synthetic world names them
+    warn_missing_classes(splits, task, names, fabric.print)
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
     if "val" not in splits:
         fabric.print(
@@ -277,7 +278,7 @@ def train(
         "contrastive": encoder.config if encoder is not None else None,
         "task": task,
         "num_classes": num_classes,
-        "class_names": class_names(cfg, task, num_classes),
+        "class_names": names,
         "input": input_spec(kwargs),
         "precision": str(getattr(fabric._precision, "precision", "32-true")),
     }
@@ -389,7 +390,6 @@ def train(
                 f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
                 f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
             )
-            names = class_names(cfg, task, num_classes)
             fabric.print(format_confusion(result["test"]["confusion"], names))
         write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
     return result

@@ -77,8 +77,36 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     return name, over
 
 
-def _needs_stage1(cfg: Config) -> bool:
-    return cfg.model.conditioning != "none" and cfg.model.conditioning_source == "stage1"
+def needs_stage1(cfg: Config) -> bool:
+    from convitac.models.baselines import base_name
+
+    return (
+        base_name(cfg.model.name) is None
+        and cfg.model.conditioning != "none"
+        and cfg.model.conditioning_source == "stage1"
+    )
+
+
+def stage1_encoder(
+    cfg: Config, splits: dict[str, Any], seed: int, done: dict[str, tuple[Path, float]]
+) -> tuple[Path, float]:
+    """The Stage-1 encoder for ``cfg``'s contrastive setting and seed, and the seconds it took.
+
+    Run once per setting (``done`` remembers them within a call) into ``seed{N}/stage1-KEY``; a
+    finished one on disk (a resumed study or table) is reused. Shared by the study and tables.
+    """
+    from convitac.engine.pretrain import pretrain
+
+    key = _stage1_key(cfg)
+    if key not in done:
+        p = copy.deepcopy(cfg)
+        p.run.name = f"seed{seed}/stage1-{key}"
+        file = Path(p.run.out_dir) / p.run.name / "contrastive_encoder.safetensors"
+        t0 = time.perf_counter()
+        if not file.is_file():
+            file = pretrain(p, splits)["encoder"]
+        done[key] = (file, time.perf_counter() - t0)
+    return done[key]
 
 
 def _stage1_key(cfg: Config) -> str:
@@ -125,7 +153,6 @@ def run_study(
 ) -> dict[str, Any]:
     """Run (or finish) the study; returns ``{"rows", "summary", "files"}``."""
     from convitac.data import create_dataset
-    from convitac.engine.pretrain import pretrain
     from convitac.engine.train import train
 
     out = Path(out)
@@ -186,17 +213,8 @@ def run_study(
                 override(c, key, value)
             encoder: Path | None = None
             stage1_s = 0.0
-            if _needs_stage1(c):
-                key = _stage1_key(c)
-                if key not in encoders:
-                    p = copy.deepcopy(c)
-                    p.run.name = f"seed{seed}/stage1-{key}"
-                    file = Path(p.run.out_dir) / p.run.name / "contrastive_encoder.safetensors"
-                    t0 = time.perf_counter()
-                    if not file.is_file():  # a resumed study reuses a finished Stage 1
-                        file = pretrain(p, splits)["encoder"]
-                    encoders[key] = (file, time.perf_counter() - t0)
-                encoder, stage1_s = encoders[key]
+            if needs_stage1(c):
+                encoder, stage1_s = stage1_encoder(c, splits, seed, encoders)
             c.run.name = f"seed{seed}/{name}"
             bar.set_postfix_str(f"seed {seed} {name}")
             t0 = time.perf_counter()

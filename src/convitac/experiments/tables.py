@@ -40,6 +40,7 @@ from tqdm import tqdm
 
 from convitac.config import Config, build_config, override
 from convitac.experiments.stats import mean_std, paired
+from convitac.experiments.study import needs_stage1, stage1_encoder
 
 TABLE_IDS = (1, 2, 3, 4, 5)
 DATASETS = ("synthetic", "touch_and_go", "objectfolder_real", "feeling_of_success")
@@ -222,7 +223,7 @@ def run_tables(
     todo = {k: x for *x, k in cells if k not in cache}
     t_start = time.perf_counter()
     bar = tqdm(total=len(todo), desc="tables", unit="cell", disable=not progress)
-    stage1: dict[str, Path] = {}
+    stage1: dict[str, tuple[Path, float]] = {}  # one Stage 1 per contrastive setting and seed
     ssl: dict[str, Path] = {}
     for seed in seeds:
         mine = [(k, x) for k, x in todo.items() if x[3] == seed]
@@ -249,19 +250,7 @@ def run_tables(
                 res = probe(c, ssl[pkey], splits)
                 best_over = res["best_test_over_epochs"]
             else:
-                encoder = None
-                if (
-                    kind == "convitac"
-                    and c.model.conditioning != "none"
-                    and c.model.conditioning_source == "stage1"
-                ):
-                    skey = _stage1_key(c)
-                    if skey not in stage1:
-                        p = copy.deepcopy(c)
-                        p.run.name = f"seed{seed}/stage1-{skey}"
-                        f = Path(p.run.out_dir) / p.run.name / "contrastive_encoder.safetensors"
-                        stage1[skey] = f if f.is_file() else pretrain(p, splits)["encoder"]
-                    encoder = stage1[skey]
+                encoder = stage1_encoder(c, splits, seed, stage1)[0] if needs_stage1(c) else None
                 res = train(c, encoder, splits)
             cache.add(
                 {
@@ -325,18 +314,6 @@ def _ssl_key(cfg: Config) -> str:
     c.data.task = "material"
     c.probe = type(c.probe)()
     return _key(c, "ssl")
-
-
-def _stage1_key(cfg: Config) -> str:
-    """Stage 1 depends on the data, the contrastive section, the seed and the precision."""
-    d = {
-        "contrastive": cfg.contrastive.__dict__,
-        "data": {k: v for k, v in cfg.data.__dict__.items() if k != "task"},
-        "synthetic": cfg.synthetic.__dict__,
-        "seed": cfg.run.seed,
-        "precision": cfg.run.precision,
-    }
-    return hashlib.sha1(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:

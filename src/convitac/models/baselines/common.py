@@ -17,6 +17,7 @@ import os
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import abc
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -93,16 +94,20 @@ def mlp(dim_in: int, hidden: int, dim_out: int, dropout: float = 0.0) -> nn.Sequ
     )
 
 
-class Baseline(nn.Module):
-    """The contract every baseline follows (a subclass sets ``self.head``)."""
+class Baseline(nn.Module, abc.ABC):
+    """The contract every baseline follows (a subclass sets ``self.head``).
+
+    ``forward_features`` is abstract: a subclass that lacks it cannot be instantiated.
+    """
 
     SSL = False
     head: nn.Module
     cec = None  # the engine asks every model for its CEC; baselines have none
     num_classes: int
 
+    @abc.abstractmethod
     def forward_features(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor:
-        raise NotImplementedError
+        """(B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, D): the classifier's input."""
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
         return x if pre_logits else self.head(x)
@@ -128,6 +133,7 @@ def check_frames(x: torch.Tensor, name: str) -> None:
 
 
 PROBE_FEATURES = ("concat", "touch", "vision")
+TRUNKS = ("vision_trunk.", "touch_trunk.")  # state-dict prefixes of the two encoders
 
 
 class DualEncoder(Baseline):
@@ -138,22 +144,35 @@ class DualEncoder(Baseline):
     mean keeps every frame of our samples). ``probe_features`` picks the head's input: ``concat``
     (MViTac's protocol, vision then touch), ``touch`` (Touch and Go's) or ``vision``. The head is
     ``Linear(dim, num_classes)`` initialised N(0, 0.01), as Touch and Go's probe.
+
+    Arguments every self-supervised baseline shares: the trunk layout (``arch``, ``widths``,
+    ``layers``, ``stem_width``), local ``vision_weights`` / ``touch_weights``, ``probe_features``,
+    and for pretraining ``pretraining`` (build the pretraining heads), ``num_samples`` (the training
+    set's size), ``augment`` (the published view augmentation) and ``embed_dim``. Data-shape
+    arguments the engine passes every model (``img_size``, frame counts) are accepted and unused.
     """
 
     SSL = True
 
     def __init__(
         self,
-        num_classes: int,
+        num_classes: int = 2,
         arch: str = "resnet18",
         widths: Sequence[int] | None = None,
         layers: Sequence[int] | None = None,
+        stem_width: int | None = None,
         vision_weights: str | None = None,
         touch_weights: str | None = None,
         probe_features: str = "concat",
-        stem_width: int | None = None,
+        pretraining: bool = False,
+        num_samples: int = 0,
+        augment: bool = True,
+        embed_dim: int = 128,
+        **data: Any,
     ) -> None:
         super().__init__()
+        self.pretraining, self.num_samples = pretraining, num_samples
+        self.augment, self.embed_dim = augment, embed_dim
         if probe_features not in PROBE_FEATURES:
             raise ValueError(
                 f"probe_features must be one of {PROBE_FEATURES}, got {probe_features!r}"
@@ -192,12 +211,25 @@ class DualEncoder(Baseline):
 
     def encoder_state(self) -> dict[str, torch.Tensor]:
         """The trunks' weights: what a pretraining run hands to the linear probe."""
-        return {
-            k: v
-            for k, v in self.state_dict().items()
-            if k.startswith(("vision_trunk.", "touch_trunk."))
-        }
+        return {k: v for k, v in self.state_dict().items() if k.startswith(TRUNKS)}
 
+    def add_projections(self) -> None:
+        """``proj_v``, ``proj_t``: ``Linear(C, embed_dim)`` per modality (CMC's and SSVTP's heads)."""
+        self.proj_v = nn.Linear(self.feat_dim, self.embed_dim)
+        self.proj_t = nn.Linear(self.feat_dim, self.embed_dim)
+
+    def project(
+        self,
+        vision: torch.Tensor,
+        touch: torch.Tensor,
+        view: Callable[[torch.Tensor], torch.Tensor],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """One augmented view of each paired frame, encoded and projected: (B, E), (B, E)."""
+        zv = self.proj_v(self.encode_frames(view(vision), "vision"))
+        zt = self.proj_t(self.encode_frames(view(touch), "touch"))
+        return zv, zt
+
+    @abc.abstractmethod
     def ssl_loss(
         self,
         vision: torch.Tensor,
@@ -206,7 +238,6 @@ class DualEncoder(Baseline):
         view: Callable[[torch.Tensor], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Pretraining loss on paired frames (B, 3, H, W) in [0, 1]; ``view`` augments+normalises."""
-        raise NotImplementedError
 
 
 def register_sizes(

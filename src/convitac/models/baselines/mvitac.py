@@ -22,7 +22,7 @@ is left out, frames are already square). The probe reads ``concat(vision, touch)
 from __future__ import annotations
 
 import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -35,43 +35,17 @@ from convitac.models.baselines.common import DualEncoder, mlp, register_sizes
 class MViTac(DualEncoder):
     def __init__(
         self,
-        num_classes: int = 2,
-        arch: str = "resnet18",
-        widths: Sequence[int] | None = None,
-        layers: Sequence[int] | None = None,
-        stem_width: int | None = None,
-        vision_weights: str | None = None,
-        touch_weights: str | None = None,
-        probe_features: str = "concat",
-        pretraining: bool = False,
-        num_samples: int = 0,
-        augment: bool = True,
-        embed_dim: int = 128,
         temperature: float = 0.07,
         momentum: float = 0.99,
         head_dropout: float = 0.5,
-        **data: Any,
+        **common: Any,
     ) -> None:
-        super().__init__(
-            num_classes,
-            arch,
-            widths,
-            layers,
-            vision_weights,
-            touch_weights,
-            probe_features,
-            stem_width,
-        )
-        self.augment = augment  # the published view augmentation during pretraining
-        self.pretraining, self.temperature, self.momentum = pretraining, temperature, momentum
-        if pretraining:
-            c = self.feat_dim
-            self.heads = nn.ModuleDict(
-                {
-                    n: mlp(c, 4 * c, embed_dim, head_dropout)
-                    for n in ("intra_v", "intra_t", "inter_v", "inter_t")
-                }
-            )
+        super().__init__(**common)
+        self.temperature, self.momentum = temperature, momentum
+        if self.pretraining:
+            c, e = self.feat_dim, self.embed_dim
+            names = ("intra_v", "intra_t", "inter_v", "inter_t")
+            self.heads = nn.ModuleDict({n: mlp(c, 4 * c, e, head_dropout) for n in names})
             online = nn.ModuleDict(
                 {"vision": self.vision_trunk, "touch": self.touch_trunk, "heads": self.heads}
             )

@@ -17,49 +17,21 @@ augmentation as our MViTac (random resized crop 0.2-1, flip, grayscale p=0.2); t
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import torch
-from torch import nn
 
 from convitac.losses.contrastive import symmetric_info_nce
 from convitac.models.baselines.common import DualEncoder, register_sizes
 
 
 class SSVTP(DualEncoder):
-    def __init__(
-        self,
-        num_classes: int = 2,
-        arch: str = "resnet18",
-        widths: Sequence[int] | None = None,
-        layers: Sequence[int] | None = None,
-        stem_width: int | None = None,
-        vision_weights: str | None = None,
-        touch_weights: str | None = None,
-        probe_features: str = "concat",
-        pretraining: bool = False,
-        num_samples: int = 0,
-        augment: bool = True,
-        embed_dim: int = 128,
-        temperature: float = 0.07,
-        **data: Any,
-    ) -> None:
-        super().__init__(
-            num_classes,
-            arch,
-            widths,
-            layers,
-            vision_weights,
-            touch_weights,
-            probe_features,
-            stem_width,
-        )
-        self.augment = augment  # the published view augmentation during pretraining
-        self.pretraining, self.temperature = pretraining, temperature
-        if pretraining:
-            self.proj_v = nn.Linear(self.feat_dim, embed_dim)
-            self.proj_t = nn.Linear(self.feat_dim, embed_dim)
+    def __init__(self, temperature: float = 0.07, **common: Any) -> None:
+        super().__init__(**common)
+        self.temperature = temperature
+        if self.pretraining:
+            self.add_projections()
 
     def ssl_loss(
         self,
@@ -68,9 +40,7 @@ class SSVTP(DualEncoder):
         index: torch.Tensor,
         view: Callable[[torch.Tensor], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        zv = self.proj_v(self.encode_frames(view(vision), "vision"))
-        zt = self.proj_t(self.encode_frames(view(touch), "touch"))
-        return symmetric_info_nce(zv, zt, self.temperature), {}
+        return symmetric_info_nce(*self.project(vision, touch, view), self.temperature), {}
 
 
 register_sizes("ssvtp", SSVTP)

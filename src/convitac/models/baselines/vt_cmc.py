@@ -25,11 +25,10 @@ Choices where the record is silent or where we differ on purpose:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any
 
 import torch
-from torch import nn
 
 from convitac.losses.contrastive import MemoryBankNCE
 from convitac.models.baselines.common import DualEncoder, register_sizes
@@ -38,41 +37,17 @@ from convitac.models.baselines.common import DualEncoder, register_sizes
 class VTCMC(DualEncoder):
     def __init__(
         self,
-        num_classes: int = 2,
-        arch: str = "resnet18",
-        widths: Sequence[int] | None = None,
-        layers: Sequence[int] | None = None,
-        stem_width: int | None = None,
-        vision_weights: str | None = None,
-        touch_weights: str | None = None,
-        probe_features: str = "concat",
-        pretraining: bool = False,
-        num_samples: int = 0,
-        augment: bool = True,
-        embed_dim: int = 128,
         negatives: int = 16384,
         temperature: float = 0.07,
         bank_momentum: float = 0.5,
         criterion: str = "nce",
-        **data: Any,
+        **common: Any,
     ) -> None:
-        super().__init__(
-            num_classes,
-            arch,
-            widths,
-            layers,
-            vision_weights,
-            touch_weights,
-            probe_features,
-            stem_width,
-        )
-        self.augment = augment  # the published view augmentation during pretraining
-        self.pretraining = pretraining
-        if pretraining:
-            self.proj_v = nn.Linear(self.feat_dim, embed_dim)
-            self.proj_t = nn.Linear(self.feat_dim, embed_dim)
+        super().__init__(**common)
+        if self.pretraining:
+            self.add_projections()
             self.bank = MemoryBankNCE(
-                num_samples, embed_dim, negatives, temperature, bank_momentum, criterion
+                self.num_samples, self.embed_dim, negatives, temperature, bank_momentum, criterion
             )
 
     def ssl_loss(
@@ -82,9 +57,7 @@ class VTCMC(DualEncoder):
         index: torch.Tensor,
         view: Callable[[torch.Tensor], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
-        zv = self.proj_v(self.encode_frames(view(vision), "vision"))
-        zt = self.proj_t(self.encode_frames(view(touch), "touch"))
-        return self.bank(zv, zt, index)
+        return self.bank(*self.project(vision, touch, view), index)
 
 
 register_sizes("vt_cmc", VTCMC)
