@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from convitac.errors import UserError
 from convitac.models import create_model, param_mib
 
 # The paper's numbers: parameters (MiB) and FPS without / with CEC, on an RTX 3080Ti.
@@ -57,7 +58,7 @@ def bench(
     """Measure every (conditioning, precision); returns one row each."""
     for p in precisions:
         if p not in PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {p!r}")
+            raise UserError(f"precision must be one of {sorted(PRECISIONS)}, got {p!r}")
     dev = torch.device(device)
     torch.manual_seed(0)
     models = {
@@ -159,5 +160,5 @@ def write_bench(rows: Sequence[dict[str, Any]], path: str | Path) -> Path:
             w.writeheader()
             w.writerows(rows)
     else:
-        raise ValueError(f"--out must end in .csv or .json, got {path}")
+        raise UserError(f"--out must end in .csv or .json, got {path}")
     return path

@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import errno
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from convitac.config import Config, build_config, iter_fields, override, preset_names
+from convitac.config import DEMO_QUICK, Config, build_config, iter_fields, override, preset_names
+from convitac.errors import UserError
 
 Handler = Callable[[argparse.Namespace, Config], int]
 
@@ -23,16 +26,24 @@ def _type_name(tp: Any) -> str:
 
 
 def add_config_args(
-    parser: argparse.ArgumentParser, sections: Sequence[str], preset: str | None
+    parser: argparse.ArgumentParser,
+    sections: Sequence[str],
+    preset: str | None,
+    shown: tuple[str, Config] | None = None,
 ) -> None:
-    """Add ``--config`` and one ``--section.key VALUE`` option per config field of ``sections``."""
+    """Add ``--config`` and one ``--section.key VALUE`` option per config field of ``sections``.
+
+    ``shown`` is ``(name, config)`` of a ``--config`` given with ``--help``: the help then lists
+    that config's values instead of the base defaults.
+    """
     parser.add_argument(
         "--config",
         default=preset,
-        help=f"preset name ({', '.join(preset_names())}) or YAML path (default: {preset})",
+        help=f"preset name ({', '.join(preset_names())}) or YAML path",
     )
     groups: dict[str, argparse._ArgumentGroup] = {}
-    for key, tp, default, note in iter_fields(Config()):
+    source = f", from --config {shown[0]}" if shown else ""
+    for key, tp, default, note in iter_fields(shown[1] if shown else Config()):
         section = key.split(".")[0]
         if section not in sections:
             continue
@@ -43,8 +54,24 @@ def add_config_args(
             dest=key,
             default=argparse.SUPPRESS,
             metavar=_type_name(tp).upper().replace(" | NONE", "?"),
-            help=f"{note} (default: {default})".replace("%", "%%").strip(),
+            help=f"{note} (default: {default}{source})".replace("%", "%%").strip(),
         )
+
+
+def _help_config(argv: Sequence[str]) -> tuple[str, Config] | None:
+    """With ``--help``, the config that ``--config NAME`` names (to show its values)."""
+    if not ({"-h", "--help"} & set(argv)):
+        return None
+    for i, a in enumerate(argv):
+        name = a.partition("=")[2] if a.startswith("--config=") else None
+        if a == "--config" and i + 1 < len(argv):
+            name = argv[i + 1]
+        if name:
+            try:
+                return name, build_config(name, {})
+            except UserError:
+                return None  # the command itself then reports the bad --config
+    return None
 
 
 def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
@@ -62,7 +89,7 @@ def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
                     name = " ".join(
                         x for x in (args.command, getattr(args, "data_command", None)) if x
                     )
-                    raise ValueError(
+                    raise UserError(
                         f"--{key} does not apply to `convitac {name}`"
                         + (
                             f" (its options: {', '.join(f'--{s}.*' for s in sections)})"
@@ -72,7 +99,7 @@ def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
                     )
             override(cfg, key, value if value else next(it, ""))  # raises: names valid keys
         else:
-            raise ValueError(f"unrecognised argument {token!r}")
+            raise UserError(f"unrecognised argument {token!r}")
     return cfg
 
 
@@ -96,7 +123,7 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.data.folder import MANIFEST, write_folder
 
     if (Path(args.out) / MANIFEST).exists() and not args.overwrite:
-        raise ValueError(
+        raise UserError(
             f"{Path(args.out) / MANIFEST} exists: refusing to overwrite a dataset (pass --overwrite, "
             "or choose another --out)"
         )
@@ -105,7 +132,7 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     print(world.summary())
     ds = world.generate(cfg.synthetic.num_samples)
     splits = world.split_indices(ds)
-    manifest = write_folder(ds, args.out, splits)
+    manifest = write_folder(ds, args.out, splits, {"material": list(world.materials.names)})
     counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
     print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
     if args.videos:
@@ -155,11 +182,23 @@ def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
 def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.engine.demo import run_demo
 
-    return run_demo(cfg, out_dir=Path(args.out), quick=args.quick, tasks=tuple(args.tasks))
+    given = getattr(args, "run.out_dir", None)
+    if given and args.out and Path(given) != Path(args.out):
+        raise UserError(
+            f"--out {args.out} and --run.out_dir {given} disagree: the demo writes everything "
+            "under one directory (give one of them)"
+        )
+    if getattr(args, "run.name", None):
+        raise UserError(
+            "--run.name does not apply to `convitac demo`: it names its runs itself (pretrain, "
+            "train-TASK-cec, train-TASK-no_cec) inside --out"
+        )
+    out = Path(args.out or given or "runs/demo")
+    return run_demo(cfg, out_dir=out, quick=args.quick, tasks=tuple(args.tasks))
 
 
 # ----------------------------------------------------------------------------------------------
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(shown: tuple[str, Config] | None = None) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="convitac",
         allow_abbrev=False,  # --train.epoch must not silently mean --train.epochs
@@ -182,7 +221,10 @@ def build_parser() -> argparse.ArgumentParser:
             name, help=help, description=help, formatter_class=fmt, allow_abbrev=False
         )
         if sections:
-            add_config_args(p, sections, preset)
+            if shown is None and preset is not None:  # the command's own preset, e.g. demo
+                add_config_args(p, sections, preset, (preset, build_config(preset, {})))
+            else:
+                add_config_args(p, sections, preset, shown)
         if "data" in sections:
             p.add_argument(
                 "--skip-missing",
@@ -207,8 +249,17 @@ def build_parser() -> argparse.ArgumentParser:
         ("data", "synthetic", "model", "contrastive", "train", "run"),
         "demo",
     )
-    p.add_argument("--out", default="runs/demo", help="demo output directory")
-    p.add_argument("--quick", action="store_true", help="a much smaller run, for a smoke test")
+    p.add_argument(
+        "--out",
+        default=None,
+        help="demo output directory (same as --run.out_dir; default runs/demo)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke test in seconds, not a result: "
+        + ", ".join(f"{k} {v}" for k, v in DEMO_QUICK.items()),
+    )
     p.add_argument(
         "--tasks",
         nargs="+",
@@ -278,7 +329,13 @@ def _add_engine_commands(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    """Run one command. A :class:`~convitac.errors.UserError` is one line on stderr and exit code
+    2; a full disk or a permission problem is one line and exit code 1; anything else is a bug and
+    keeps its traceback. ``--debug`` (anywhere on the line) shows the traceback in every case."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    parser = build_parser(_help_config(argv))
     args, extra = parser.parse_known_args(argv)
     if args.version:
         from convitac import __version__
@@ -293,9 +350,24 @@ def main(argv: Sequence[str] | None = None) -> int:
         if getattr(args, "skip_missing", False):
             cfg.data.skip_missing = True
         return int(args.handler(args, cfg) or 0)
-    except (ValueError, FileNotFoundError) as e:
+    except UserError as e:
+        if debug:
+            traceback.print_exc()
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:
+        if e.errno not in ENVIRONMENT_ERRNOS:
+            raise
+        if debug:
+            traceback.print_exc()
+        text = e.strerror or str(e)
+        where = f" ({e.filename})" if e.filename and str(e.filename) not in text else ""
+        print(f"error: {text}{where}", file=sys.stderr)
+        return 1
+
+
+# Errors of the machine rather than of convitac: a message, not a traceback.
+ENVIRONMENT_ERRNOS = {errno.ENOSPC, errno.EACCES, errno.EROFS, errno.EDQUOT, errno.EPERM}
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from convitac.config import Config, config_from_dict
+from convitac.errors import MissingFileError, UserError
 
 ALL = ("data", "synthetic", "model", "contrastive", "train", "run")
 
@@ -41,13 +42,26 @@ def _run_config(checkpoint: Path) -> dict[str, Any]:
     return {}
 
 
-def _data_for(path: Path, args: argparse.Namespace, cfg: Config, task: str) -> dict[str, Any]:
-    """The splits a saved model was trained on (its run's config), with any data flags given."""
+def _data_for(
+    path: Path, args: argparse.Namespace, cfg: Config, task: str, spec: dict[str, Any] | None = None
+) -> dict[str, Any]:
+    """The splits a saved model was trained on (its run's config), with any data flags given.
+
+    A model with no run config beside it (a copied export) needs the data named: ``--config`` or
+    ``--data.*`` options; its inputs must match the model's image size and frame counts.
+    """
     from convitac.config import override
     from convitac.data import create_dataset
     from convitac.engine.train import select_task
 
     saved = _run_config(path)
+    flags = [k for k in vars(args) if k.startswith(("data.", "synthetic.")) and k != "data.task"]
+    if not saved and not args.config and not flags:
+        raise UserError(
+            f"{path} has no run config.yaml beside it (a copied export?), so the data it was "
+            "trained on is unknown: name the data to score with --config PRESET_OR_YAML or "
+            "--data.dataset NAME --data.root DIR (and --data.image_size etc.)"
+        )
     if saved and not args.config:  # evaluate on the data the model was trained for
         base = config_from_dict({k: v for k, v in saved.items() if k in ("data", "synthetic")})
         for section in ("data", "synthetic"):
@@ -58,26 +72,47 @@ def _data_for(path: Path, args: argparse.Namespace, cfg: Config, task: str) -> d
     cfg.data.task = task
     splits, _ = select_task(create_dataset(cfg), task, cfg.data.dataset)
     if args.split not in splits:
-        raise ValueError(
+        raise UserError(
             f"no {args.split!r} split in dataset {cfg.data.dataset!r} (have {sorted(splits)})"
         )
+    if spec is not None:
+        check_inputs(spec, splits[args.split][0], f"{cfg.data.dataset}/{args.split}")
     return splits
+
+
+def check_inputs(spec: dict[str, Any], sample: dict[str, Any], source: str) -> None:
+    """The data's frame size and counts must be the model's (else a message, not a traceback)."""
+    kw = spec.get("kwargs", {})
+    inp = spec.get("input") or {}
+    want = (
+        inp.get("vision_frames", kw.get("vision_frames")),
+        inp.get("touch_frames", kw.get("touch_frames")),
+        inp.get("image_size", kw.get("img_size")),
+    )
+    got = (sample["vision"].shape[0], sample["touch"].shape[0], sample["vision"].shape[-1])
+    if None in want or tuple(want) == got:
+        return
+    raise UserError(
+        f"{source} gives {got[0]}+{got[1]} frames of {got[2]} px, but the model takes "
+        f"{want[0]}+{want[1]} frames of {want[2]} px: set --data.vision_frames {want[0]} "
+        f"--data.touch_frames {want[1]} --data.image_size {want[2]}"
+    )
 
 
 def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     import torch
 
     from convitac.engine.checkpoint import load_model_and_spec
-    from convitac.engine.evaluate import format_confusion, precision_dtype, score
+    from convitac.engine.evaluate import eval_report, format_confusion, precision_dtype, score
 
     path = Path(args.checkpoint)
     model, spec = load_model_and_spec(path)
     asked = getattr(args, "data.task", None)
     if asked is not None and asked != spec["task"]:
-        raise ValueError(
+        raise UserError(
             f"--data.task {asked}: {path} was trained for {spec['task']!r} and scores only that task"
         )
-    splits = _data_for(path, args, cfg, spec["task"])
+    splits = _data_for(path, args, cfg, spec["task"], spec)
     # The same scoring function and precision as the run's own final evaluation (eval.json).
     # (--precision overrides it.)
     precision = getattr(args, "run.precision", None) or spec.get("precision")
@@ -99,7 +134,16 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     print("confusion matrix (rows: true class, columns: predicted)")
     print(format_confusion(m["confusion"], spec.get("class_names")))
     if args.out:
-        Path(args.out).write_text(json.dumps(m, indent=2))
+        report = eval_report(
+            spec["task"],
+            args.split,
+            path,
+            spec.get("class_names"),
+            m,
+            dataset=cfg.data.dataset,
+            precision=precision or "32-true",
+        )
+        Path(args.out).write_text(json.dumps(report, indent=2))
     return 0
 
 
@@ -118,9 +162,9 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
     loaded = [load_model_and_spec(_model_path(p)) for p in paths]
     tasks = {spec["task"] for _, spec in loaded}
     if len(tasks) > 1:
-        raise ValueError(f"--compare needs models of one task, got {sorted(tasks)}")
+        raise UserError(f"--compare needs models of one task, got {sorted(tasks)}")
     task = tasks.pop()
-    splits = _data_for(_model_path(paths[0]), args, cfg, task)
+    splits = _data_for(_model_path(paths[0]), args, cfg, task, loaded[0][1])
     entries: list[tuple[str, Any]] = []
     for (model, spec), p in zip(loaded, paths, strict=True):
         label = label_of(spec)
@@ -219,14 +263,14 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
         bool(args.vision_video or args.touch_video),
     ]
     if sum(forms) != 1:
-        raise ValueError(
+        raise UserError(
             "give exactly one input: --vision/--touch frames, --manifest CSV, or "
             "--vision-video/--touch-video"
         )
     gold: list[int | None] = []
     if forms[0]:
         if not (args.vision and args.touch):
-            raise ValueError("--vision and --touch go together (one sample's frames)")
+            raise UserError("--vision and --touch go together (one sample's frames)")
         pred, seconds = timed(predictor, args.vision, args.touch, args.top_k)
         pred.source = {"vision": ";".join(args.vision), "touch": ";".join(args.touch)}
         preds = [pred]
@@ -242,7 +286,7 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
         gold = [r["label"] for r in rows]
     else:
         if not (args.vision_video and args.touch_video):
-            raise ValueError("--vision-video and --touch-video go together")
+            raise UserError("--vision-video and --touch-video go together")
         labels = Path(args.labels) if args.labels else None
         (preds, gold), seconds = timed(
             predict_videos,
@@ -322,15 +366,25 @@ def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
-def _apply_dataset_flags(args: argparse.Namespace, cfg: Config) -> None:
+def _apply_dataset_flags(
+    args: argparse.Namespace, cfg: Config, allowed: tuple[str, ...] = ()
+) -> None:
     if args.dataset:
         cfg.data.dataset = args.dataset
     if args.root:
         cfg.data.root = args.root
     from convitac.data.real import LOADERS
 
-    if cfg.data.dataset not in LOADERS:
-        raise ValueError(f"--dataset must be one of {sorted(LOADERS)}, got {cfg.data.dataset!r}")
+    names = sorted(LOADERS) + list(allowed)
+    if cfg.data.dataset not in names:
+        raise UserError(f"--dataset must be one of {names}, got {cfg.data.dataset!r}")
+    if not cfg.data.root:
+        raise UserError(f"--root is needed: the {cfg.data.dataset} directory")
+    root = Path(cfg.data.root)
+    if not root.exists():
+        raise MissingFileError(f"--root {root} does not exist")
+    if root.is_file() and not (cfg.data.dataset == "folder" and root.suffix == ".csv"):
+        raise UserError(f"--root {root} is a file; expected the {cfg.data.dataset} directory")
 
 
 def cmd_data_prepare(args: argparse.Namespace, cfg: Config) -> int:
@@ -346,12 +400,61 @@ def cmd_data_verify(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.data.index import format_problems
     from convitac.data.real import verify
 
-    _apply_dataset_flags(args, cfg)
+    _apply_dataset_flags(args, cfg, allowed=("folder",))
+    if cfg.data.dataset == "folder":
+        return _verify_folder(cfg)
     entries, problems = verify(cfg.data.dataset, cfg.data)
     if problems:
         print(format_problems(problems, cfg.data.dataset, cfg.data.root or ""))
         return 1
     print(f"{cfg.data.dataset} at {cfg.data.root}: OK, {len(entries)} samples, no problems")
+    return 0
+
+
+def _verify_folder(cfg: Config) -> int:
+    """Every manifest rule (columns, labels within declared classes, split names, no object in two
+    splits, no duplicate rows, equal frame counts), then every image decoded once."""
+    import numpy as np
+
+    from convitac.data.folder import DataError, FolderDataset
+    from convitac.engine.train import warn_missing_classes
+
+    try:
+        ds = FolderDataset(str(cfg.data.root), allow_duplicates=cfg.data.allow_duplicates)
+    except DataError as e:
+        print(f"problem: {e}")
+        return 1
+    problems = []
+    sizes: dict[str, set[tuple[int, ...]]] = {"vision": set(), "touch": set()}
+    for i in range(len(ds)):
+        try:
+            s = ds[i]
+        except DataError as e:
+            problems.append(str(e))
+            continue
+        sizes["vision"].add(tuple(s["vision"].shape[-2:]))
+        sizes["touch"].add(tuple(s["touch"].shape[-2:]))
+    for p in problems[:20]:
+        print(f"problem: {p}")
+    if len(problems) > 20:
+        print(f"... and {len(problems) - 20} more")
+    splits = {n: [ds.rows[i] for i in idx] for n, idx in ds.splits().items()}
+    print(
+        f"folder at {ds.manifest}: {len(ds)} samples ("
+        + ", ".join(f"{n} {len(r)}" for n, r in splits.items())
+        + f"), {ds.vision_frames}+{ds.touch_frames} frames, frame sizes "
+        + ", ".join(f"{m} {sorted(v)}" for m, v in sizes.items())
+    )
+    for task, names in ds.classes.items():
+        labelled = {n: np.array([r["labels"][task] for r in rows]) for n, rows in splits.items()}
+        if not any((y >= 0).any() for y in labelled.values()):
+            continue
+        print(f"{task}: {len(names)} classes ({', '.join(names)})")
+        warn_missing_classes(labelled, task, names)
+    if problems:
+        print(f"{len(problems)} problem(s)")
+        return 1
+    print("OK, no problems")
     return 0
 
 
@@ -392,7 +495,10 @@ def register(sub: Any, command: Callable[..., argparse.ArgumentParser], dsub: An
     ):
         p = command(name, help_text, handler, ("data", "run"), None, dsub)
         p.add_argument(
-            "--dataset", default=None, help="touch_and_go | objectfolder_real | feeling_of_success"
+            "--dataset",
+            default=None,
+            help="touch_and_go | objectfolder_real | feeling_of_success"
+            + (" | folder (your own manifest.csv)" if name == "verify" else ""),
         )
         p.add_argument("--root", default=None, help="the dataset directory as downloaded")
         if name == "prepare":

@@ -17,7 +17,21 @@ from typing import Any, Union
 
 import yaml
 
+from convitac.errors import MissingFileError, UserError
+
 TASKS = ("material", "hardness", "roughness", "grasp")
+# What `convitac demo --quick` sets: a smoke test in seconds, not a result.
+DEMO_QUICK = {
+    "synthetic.num_samples": 256,
+    "synthetic.num_objects": 24,
+    "data.image_size": 32,
+    "data.vision_frames": 2,
+    "data.touch_frames": 2,
+    "model.name": "test_convitac",
+    "contrastive.encoder": "test_vit",
+    "contrastive.epochs": 1,
+    "train.epochs": 1,
+}
 
 
 @dataclass
@@ -39,6 +53,7 @@ class DataConfig:
     split_file: str | None = None  # explicit split list (dataset specific)
     properties_csv: str | None = None  # per-object hardness/roughness labels (ObjectFolder Real)
     skip_missing: bool = False  # skip and count bad samples instead of failing
+    allow_duplicates: bool = False  # folder: drop rows listing the same frames (warn)
     num_workers: int = 0
 
 
@@ -183,15 +198,15 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
     if value is None or (optional and isinstance(value, str) and value.lower() in ("none", "null")):
         if optional:
             return None
-        raise ValueError(f"{key}: expected {getattr(inner, '__name__', inner)}, got null")
+        raise UserError(f"{key}: expected {getattr(inner, '__name__', inner)}, got null")
     if inner is bool:
         if isinstance(value, bool):
             return value
-        raise ValueError(f"{key}: expected true or false, got {value!r}")
+        raise UserError(f"{key}: expected true or false, got {value!r}")
     if inner is int:
         if isinstance(value, int) and not isinstance(value, bool):
             return value
-        raise ValueError(f"{key}: expected an integer, got {value!r}")
+        raise UserError(f"{key}: expected an integer, got {value!r}")
     if inner is float:
         if isinstance(value, (int, float)) and not isinstance(value, bool):
             return float(value)
@@ -200,14 +215,14 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
                 return float(value)
             except ValueError:
                 pass
-        raise ValueError(f"{key}: expected a number, got {value!r}")
+        raise UserError(f"{key}: expected a number, got {value!r}")
     if typing.get_origin(inner) is dict or inner is dict:
         if isinstance(value, dict):
             return {str(k): v for k, v in value.items()}
-        raise ValueError(f"{key}: expected a mapping such as '{{name: value}}', got {value!r}")
+        raise UserError(f"{key}: expected a mapping such as '{{name: value}}', got {value!r}")
     if inner is str:
         if isinstance(value, (dict, list)):
-            raise ValueError(f"{key}: expected a string, got {value!r}")
+            raise UserError(f"{key}: expected a string, got {value!r}")
         return str(value)
     raise TypeError(f"{key}: unsupported config type {tp!r}")  # internal: a new field type
 
@@ -216,7 +231,7 @@ def _update_section(section: Any, values: dict[str, Any], prefix: str) -> None:
     hints = _field_types(type(section))
     for key, value in values.items():
         if key not in hints:
-            raise ValueError(
+            raise UserError(
                 f"unknown config key '{prefix}{key}'; valid keys in {prefix.rstrip('.') or 'config'}: "
                 f"{', '.join(sorted(hints))}"
             )
@@ -227,14 +242,14 @@ def update(cfg: Config, values: dict[str, Any], source: str = "config") -> Confi
     """Apply a nested dict (e.g. a parsed YAML preset) to ``cfg`` in place."""
     sections = {f.name for f in dataclasses.fields(cfg)}
     if not isinstance(values, dict):
-        raise ValueError(f"{source}: expected a mapping of sections, got {type(values).__name__}")
+        raise UserError(f"{source}: expected a mapping of sections, got {type(values).__name__}")
     for name, sub in values.items():
         if name not in sections:
-            raise ValueError(
+            raise UserError(
                 f"{source}: unknown config section {name!r}; valid sections: {', '.join(sorted(sections))}"
             )
         if not isinstance(sub, dict):
-            raise ValueError(f"{source}: section {name!r} must be a mapping, got {sub!r}")
+            raise UserError(f"{source}: section {name!r} must be a mapping, got {sub!r}")
         _update_section(getattr(cfg, name), sub, f"{name}.")
     return cfg
 
@@ -244,7 +259,7 @@ def override(cfg: Config, dotted: str, value: Any) -> Config:
     parts = dotted.split(".")
     sections = {f.name for f in dataclasses.fields(cfg)}
     if len(parts) != 2 or parts[0] not in sections:
-        raise ValueError(
+        raise UserError(
             f"unknown config key {dotted!r}; keys are <section>.<key> with section one of "
             f"{', '.join(sorted(sections))}"
         )
@@ -269,7 +284,7 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
         text = resources.files("convitac.configs").joinpath(f"{name_or_path}.yaml").read_text()
         source = f"preset {name_or_path}"
     else:
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"config {name_or_path!r} is neither a YAML file nor a shipped preset "
             f"({', '.join(preset_names())})"
         )
@@ -278,11 +293,11 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise ValueError(
+        raise UserError(
             f"{source}: not valid YAML at{where}: {getattr(e, 'problem', None) or e}"
         ) from None
     if not isinstance(data, dict):
-        raise ValueError(f"{source}: expected a mapping of sections at the top level")
+        raise UserError(f"{source}: expected a mapping of sections at the top level")
     data.pop("description", None)
     return data
 

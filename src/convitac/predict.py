@@ -28,6 +28,7 @@ from PIL import Image
 
 from convitac.data.folder import DataError, image_to_frame, read_image
 from convitac.data.transforms import prepare
+from convitac.errors import UserError
 
 
 @dataclass
@@ -73,11 +74,11 @@ def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
         if arr.ndim == 3:  # one frame
             arr = arr[None]
         if arr.ndim != 4:
-            raise ValueError(
+            raise UserError(
                 f"{what}: expected frames (N, H, W, 3) or (N, 3, H, W), got shape {arr.shape}"
             )
         if arr.dtype != np.uint8:
-            raise ValueError(f"{what}: expected uint8 frames (0-255), got {arr.dtype}")
+            raise UserError(f"{what}: expected uint8 frames (0-255), got {arr.dtype}")
         if arr.shape[1] in (1, 3, 4) and arr.shape[-1] not in (1, 3, 4):
             arr = arr.transpose(0, 2, 3, 1)  # channels first -> last
         out = []
@@ -85,7 +86,7 @@ def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
             im = Image.fromarray(f[..., 0] if f.shape[-1] == 1 else f)
             out.append(image_to_frame(im, size))
     if len(out) != count:
-        raise ValueError(f"{what}: the model takes {count} frames per sample, got {len(out)}")
+        raise UserError(f"{what}: the model takes {count} frames per sample, got {len(out)}")
     return np.stack(out)
 
 
@@ -111,7 +112,7 @@ class Predictor:
 
         model, spec = load_model_and_spec(_model_dir(Path(path)))
         if spec.get("stage") == "pretrain":
-            raise ValueError(
+            raise UserError(
                 f"{path} is a self-supervised pretraining export with no classifier: fit its probe "
                 "with `convitac probe RUN` and predict with RUN/probe-*/export"
             )
@@ -150,7 +151,7 @@ class StreamPredictor:
 
     def __init__(self, predictor: Predictor, stride: int = 1, top_k: int = 3) -> None:
         if stride < 1:
-            raise ValueError(f"stride must be >= 1, got {stride}")
+            raise UserError(f"stride must be >= 1, got {stride}")
         self.p, self.stride, self.top_k = predictor, stride, top_k
         self.vision: collections.deque[np.ndarray] = collections.deque(
             maxlen=predictor.vision_frames
@@ -242,7 +243,7 @@ def pair_streams(tv: np.ndarray, tt: np.ndarray, how: str) -> np.ndarray:
         j = np.searchsorted(tt, tv).clip(1, len(tt) - 1)
         nearer = np.where(np.abs(tt[j - 1] - tv) <= np.abs(tt[j] - tv), j - 1, j)
         return nearer
-    raise ValueError(f"--pair must be 'index' or 'time', got {how!r}")
+    raise UserError(f"--pair must be 'index' or 'time', got {how!r}")
 
 
 def predict_videos(
@@ -286,7 +287,7 @@ def write_predictions(preds: Sequence[Prediction], out: Path) -> Path:
         out.write_text("".join(json.dumps(r) + "\n" for r in rows))
         return out
     if out.suffix != ".csv":
-        raise ValueError(f"--out must end in .csv or .jsonl, got {out}")
+        raise UserError(f"--out must end in .csv or .jsonl, got {out}")
     flat = []
     for r in rows:
         f = {k: v for k, v in r.items() if k != "top"}

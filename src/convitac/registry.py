@@ -10,6 +10,8 @@ import fnmatch
 from collections.abc import Callable
 from typing import Any, TypeVar
 
+from convitac.errors import UserError
+
 F = TypeVar("F", bound=Callable[..., Any])
 
 
@@ -36,7 +38,7 @@ class Registry:
         try:
             return self._factories[name]
         except KeyError:
-            raise ValueError(
+            raise UserError(
                 f"unknown {self.kind} {name!r}; available: {', '.join(sorted(self._factories))}"
             ) from None
 

@@ -9,6 +9,7 @@ from convitac.data.folder import DataError, FolderDataset
 from convitac.data.loader import BatchLoader
 from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
 from convitac.data.synthetic import SyntheticWorld
+from convitac.errors import UserError
 from convitac.registry import DATASETS
 
 __all__ = [
@@ -54,8 +55,13 @@ def _synthetic(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
 @DATASETS.register("folder")
 def _folder(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
     if not data.root:
-        raise ValueError("dataset 'folder' needs data.root (the folder holding manifest.csv)")
-    full = FolderDataset(data.root, image_size=data.image_size, skip_missing=data.skip_missing)
+        raise UserError("dataset 'folder' needs data.root (the folder holding manifest.csv)")
+    full = FolderDataset(
+        data.root,
+        image_size=data.image_size,
+        skip_missing=data.skip_missing,
+        allow_duplicates=data.allow_duplicates,
+    )
     if full.skipped:
         print(f"skipped {len(full.skipped)} rows with missing files (data.skip_missing=true)")
     from convitac.data.splits import carve_val

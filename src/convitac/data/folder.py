@@ -6,13 +6,25 @@ One manifest row per sample::
     train,mug_03,run12,vision/000000_0.png;vision/000000_1.png,touch/000000_0.png;...,4,1,0,-1
 
 ``vision`` and ``touch`` are ``;``-separated frame paths relative to the manifest's folder (any
-format PIL reads). ``group`` is the physical object: splits never share one. Label columns are
-optional; an empty cell or ``-1`` means unknown.
+format PIL reads). ``split`` is ``train``, ``val`` or ``test``. ``group`` is the physical object:
+splits never share one (an error otherwise), and no two rows list the same frames. Label columns
+are optional; an empty cell or ``-1`` means unknown.
+
+Classes are declared, never inferred from the largest label. ``classes.json`` beside the manifest
+gives each task's class names in label order (or just a count)::
+
+    {"material": ["wood", "metal", "fabric"], "hardness": ["soft", "hard"]}
+
+A ``<task>_name`` column (``material_name``) may name each row's class instead; then every label
+``0..K-1`` must be named, and one label always carries one name. ``hardness``, ``roughness`` and
+``grasp`` are binary unless declared otherwise. A label outside its task's classes is an error
+naming the row, column and value.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,13 +34,16 @@ import torch
 from PIL import Image, UnidentifiedImageError
 
 from convitac.config import TASKS
-from convitac.data.sample import UNKNOWN, ArrayDataset, Sample, make_sample
+from convitac.data.sample import BINARY_NAMES, UNKNOWN, ArrayDataset, Sample, make_sample
+from convitac.errors import UserError
 
 MANIFEST = "manifest.csv"
+CLASSES = "classes.json"
 REQUIRED = ("split", "group", "vision", "touch")
+SPLITS = ("train", "val", "test")
 
 
-class DataError(ValueError):
+class DataError(UserError):
     """Bad input data; the message names the file (and row) at fault."""
 
 
@@ -52,8 +67,17 @@ def read_image(path: Path, size: int | None = None, where: str = "") -> np.ndarr
         raise DataError(f"{where}unreadable image {path}: {e}") from None
 
 
-def write_folder(ds: ArrayDataset, out: str | Path, splits: dict[str, np.ndarray]) -> Path:
-    """Write ``ds`` as PNG frames plus ``manifest.csv``; returns the manifest path."""
+def write_folder(
+    ds: ArrayDataset,
+    out: str | Path,
+    splits: dict[str, np.ndarray],
+    classes: dict[str, list[str]] | None = None,
+) -> Path:
+    """Write ``ds`` as PNG frames plus ``manifest.csv`` and ``classes.json``; returns the manifest.
+
+    ``classes`` names each task's classes (default: ``material_0..`` up to the largest label, the
+    binary tasks' usual names).
+    """
     out = Path(out)
     (out / "vision").mkdir(parents=True, exist_ok=True)
     (out / "touch").mkdir(parents=True, exist_ok=True)
@@ -84,6 +108,12 @@ def write_folder(ds: ArrayDataset, out: str | Path, splits: dict[str, np.ndarray
                 **{t: int(ds.labels[t][i]) for t in TASKS},
             }
         )
+    declared = dict(classes or {})
+    for t in TASKS:
+        top = int(np.max(ds.labels[t])) if len(ds.labels[t]) else -1
+        if t not in declared and top >= 0:
+            declared[t] = list(BINARY_NAMES.get(t, [])) or [f"{t}_{i}" for i in range(top + 1)]
+    (out / CLASSES).write_text(json.dumps(declared, indent=1) + "\n")
     manifest = out / MANIFEST
     tmp = manifest.with_suffix(".tmp")
     with tmp.open("w", newline="") as fh:
@@ -126,6 +156,7 @@ class FolderDataset:
         split: str | None = None,
         image_size: int | None = None,
         skip_missing: bool = False,
+        allow_duplicates: bool = False,
     ) -> None:
         path = Path(root)
         self.manifest = path if path.suffix == ".csv" else path / MANIFEST
@@ -133,11 +164,13 @@ class FolderDataset:
             raise DataError(f"no manifest: expected {self.manifest}")
         self.root = self.manifest.parent
         self.image_size = image_size
-        self.rows: list[dict[str, Any]] = []
         self.skipped: list[str] = []
+        self.duplicates = 0
+        rows: list[dict[str, Any]] = []
         with self.manifest.open(newline="") as fh:
             reader = csv.DictReader(fh)
-            missing_cols = [c for c in REQUIRED if c not in (reader.fieldnames or [])]
+            fields = list(reader.fieldnames or [])
+            missing_cols = [c for c in REQUIRED if c not in fields]
             if missing_cols:
                 raise DataError(
                     f"{self.manifest}: missing column(s) {missing_cols}; a manifest needs {list(REQUIRED)}"
@@ -145,24 +178,158 @@ class FolderDataset:
             for line, raw in enumerate(reader, start=2):
                 where = f"{self.manifest} row {line}: "
                 if None in raw:
+                    raise DataError(f"{where}more cells than the {len(fields)} columns")
+                rows.append(self._parse_row(raw, where))
+        self.classes = self._declare_classes(rows, fields)
+        for row in rows:
+            for t, label in row["labels"].items():
+                if label != UNKNOWN and t in self.classes and label >= len(self.classes[t]):
                     raise DataError(
-                        f"{where}more cells than the {len(reader.fieldnames or [])} columns"
+                        f"{row['where']}column {t!r}: label {label} is outside the "
+                        f"{len(self.classes[t])} declared {t} classes (0..{len(self.classes[t]) - 1}"
+                        f"{self._declared_where(t)})"
                     )
-                if split is not None and raw["split"] != split:
-                    continue
-                row = self._parse_row(raw, where)
-                absent = [p for p in row["vision"] + row["touch"] if not p.is_file()]
-                if absent:
-                    if not skip_missing:
-                        raise DataError(
-                            f"{where}missing image file {absent[0]}"
-                            + (f" (+{len(absent) - 1} more)" if len(absent) > 1 else "")
-                        )
-                    self.skipped.append(f"{where}missing {absent[0]}")
-                    continue
-                self.rows.append(row)
+        rows = self._check_splits(rows, allow_duplicates)
+        self.rows: list[dict[str, Any]] = []
+        for row in rows:
+            if split is not None and row["split"] != split:
+                continue
+            absent = [p for p in row["vision"] + row["touch"] if not p.is_file()]
+            if absent:
+                if not skip_missing:
+                    raise DataError(
+                        f"{row['where']}missing image file {absent[0]}"
+                        + (f" (+{len(absent) - 1} more)" if len(absent) > 1 else "")
+                    )
+                self.skipped.append(f"{row['where']}missing {absent[0]}")
+                continue
+            self.rows.append(row)
         self.vision_frames = self._frame_count("vision")
         self.touch_frames = self._frame_count("touch")
+
+    def _declared_where(self, task: str) -> str:
+        return f", {self.root / CLASSES}" if task in self._from_json else ""
+
+    def _declare_classes(
+        self, rows: list[dict[str, Any]], fields: list[str]
+    ) -> dict[str, list[str]]:
+        """Each task's class names: ``classes.json``, else ``<task>_name`` columns, else binary."""
+        declared: dict[str, list[str]] = {}
+        self._from_json: set[str] = set()
+        file = self.root / CLASSES
+        if file.is_file():
+            try:
+                spec = json.loads(file.read_text())
+            except json.JSONDecodeError as e:
+                raise DataError(f"{file}: not valid JSON ({e})") from None
+            if not isinstance(spec, dict) or set(spec) - set(TASKS):
+                raise DataError(
+                    f"{file}: expected an object whose keys are tasks {list(TASKS)}, got "
+                    + (
+                        f"keys {sorted(set(spec) - set(TASKS))}"
+                        if isinstance(spec, dict)
+                        else type(spec).__name__
+                    )
+                )
+            for t, v in spec.items():
+                if isinstance(v, int) and not isinstance(v, bool) and v >= 2:
+                    declared[t] = [f"{t}_{i}" for i in range(v)]
+                elif isinstance(v, list) and len(v) >= 2 and all(isinstance(n, str) for n in v):
+                    if len(set(v)) != len(v):
+                        raise DataError(f"{file}: {t!r} names a class twice: {v}")
+                    declared[t] = list(v)
+                else:
+                    raise DataError(
+                        f"{file}: {t!r} must be a list of at least 2 class names or a count >= 2, "
+                        f"got {v!r}"
+                    )
+                self._from_json.add(t)
+        for t in TASKS:
+            col = f"{t}_name"
+            if col not in fields:
+                continue
+            named: dict[int, str] = {}
+            for row in rows:
+                label, name = row["labels"][t], (row["raw"].get(col) or "").strip()
+                if label == UNKNOWN or not name:
+                    continue
+                if named.setdefault(label, name) != name:
+                    raise DataError(
+                        f"{row['where']}column {col!r}: label {label} is named {name!r} here and "
+                        f"{named[label]!r} on an earlier row"
+                    )
+                if t in declared and label < len(declared[t]) and declared[t][label] != name:
+                    raise DataError(
+                        f"{row['where']}column {col!r}: {name!r} disagrees with {file}, which "
+                        f"names label {label} {declared[t][label]!r}"
+                    )
+            if t not in declared and named:
+                k = len(named)
+                unnamed = sorted(set(range(k)) - set(named))
+                if unnamed:
+                    raise DataError(
+                        f"{self.manifest}: column {col!r} names {k} classes, so labels are "
+                        f"0..{k - 1}, but label(s) {unnamed} have no name (got labels "
+                        f"{sorted(named)})"
+                    )
+                declared[t] = [named[i] for i in range(k)]
+        for t in TASKS:
+            if t in declared:
+                continue
+            labelled = [r for r in rows if r["labels"][t] != UNKNOWN]
+            if t in BINARY_NAMES:
+                declared[t] = list(BINARY_NAMES[t])
+            elif labelled:
+                top = max(r["labels"][t] for r in labelled)
+                raise DataError(
+                    f"{self.manifest}: column {t!r} has labels (up to {top}) but its classes are "
+                    f'not declared: write {file} as {{"{t}": ["name of 0", "name of 1", '
+                    f"...]}} (or a count), or add a {t}_name column"
+                )
+        return declared
+
+    def _check_splits(
+        self, rows: list[dict[str, Any]], allow_duplicates: bool
+    ) -> list[dict[str, Any]]:
+        """Known split names, no group in two splits, no two rows with the same frames."""
+        for row in rows:
+            if row["split"] not in SPLITS:
+                raise DataError(
+                    f"{row['where']}column 'split': unknown split {row['split']!r} "
+                    f"(expected one of {list(SPLITS)})"
+                )
+        owner: dict[str, dict[str, Any]] = {}
+        for row in rows:
+            first = owner.setdefault(row["group"], row)
+            if first["split"] != row["split"]:
+                raise DataError(
+                    f"{row['where']}group {row['group']!r} is in split {row['split']!r} but "
+                    f"{first['where'].rstrip(': ')} put it in {first['split']!r}: splits must not "
+                    "share an object"
+                )
+        seen: dict[tuple[str, ...], dict[str, Any]] = {}
+        kept = []
+        for row in rows:
+            key = (
+                tuple(str(p) for p in row["vision"]) + ("|",) + tuple(str(p) for p in row["touch"])
+            )
+            if key in seen:
+                if not allow_duplicates:
+                    raise DataError(
+                        f"{row['where']}lists the same frames as "
+                        f"{seen[key]['where'].rstrip(': ')}: a duplicate row (pass "
+                        "--data.allow_duplicates true to drop duplicates with a warning)"
+                    )
+                self.duplicates += 1
+                continue
+            seen[key] = row
+            kept.append(row)
+        if self.duplicates:
+            print(
+                f"warning: {self.manifest}: dropped {self.duplicates} duplicate row(s) "
+                "(data.allow_duplicates true)"
+            )
+        return kept
 
     def _parse_row(self, raw: dict[str, str], where: str) -> dict[str, Any]:
         frames = {}
@@ -181,6 +348,7 @@ class FolderDataset:
             "sequence_id": raw.get("sequence_id") or str(where),
             **frames,
             "labels": labels,
+            "raw": raw,
         }
 
     def _frame_count(self, mod: str) -> int:

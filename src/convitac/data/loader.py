@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from convitac.data.sample import Sample, collate
+from convitac.errors import UserError
 
 
 class Dataset(Protocol):
@@ -48,9 +49,9 @@ class BatchLoader:
         num_workers: int = 0,
     ) -> None:
         if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+            raise UserError(f"batch_size must be >= 1, got {batch_size}")
         if len(dataset) == 0:
-            raise ValueError("cannot load batches from an empty dataset")
+            raise UserError("cannot load batches from an empty dataset")
         self.dataset = dataset
         self.batch_size = batch_size
         self.shuffle = shuffle

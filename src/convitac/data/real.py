@@ -24,6 +24,7 @@ from convitac.data.index import (
     optional_module,
 )
 from convitac.data.splits import carve_val, split_by_group, split_by_lists
+from convitac.errors import UserError
 from convitac.registry import DATASETS
 
 LOADERS: dict[str, ModuleType] = {
@@ -35,7 +36,7 @@ LOADERS: dict[str, ModuleType] = {
 
 def _loader(name: str) -> ModuleType:
     if name not in LOADERS:
-        raise ValueError(f"dataset must be one of {sorted(LOADERS)} here, got {name!r}")
+        raise UserError(f"dataset must be one of {sorted(LOADERS)} here, got {name!r}")
     return LOADERS[name]
 
 
@@ -90,7 +91,7 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
     """Build the splits of a real dataset from its cache (``data.cache``) or its tree."""
     loader = _loader(name)
     if data.protocol not in loader.PROTOCOLS:
-        raise ValueError(f"{name} protocols are {sorted(loader.PROTOCOLS)}, got {data.protocol!r}")
+        raise UserError(f"{name} protocols are {sorted(loader.PROTOCOLS)}, got {data.protocol!r}")
     if data.cache:
         ds: Any
         ds, published = load_cache(data.cache, name, cache_expectations(name, data))
@@ -113,7 +114,7 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
         idx = {n: [i for i, s in enumerate(published) if s == n] for n in names}
     elif kind == "objects":
         if not data.split_file:
-            raise ValueError(
+            raise UserError(
                 f"{name} protocol {data.protocol!r} needs data.split_file (JSON object lists)"
             )
         idx = split_by_lists(groups, feeling_of_success.read_object_lists(Path(data.split_file)))

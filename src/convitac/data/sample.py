@@ -23,6 +23,12 @@ import torch
 from convitac.config import TASKS
 
 UNKNOWN = -1
+# The binary tasks' classes, in label order.
+BINARY_NAMES = {
+    "hardness": ["soft", "hard"],
+    "roughness": ["smooth", "rough"],
+    "grasp": ["failure", "success"],
+}
 META_KEYS = ("dataset", "object_id", "sequence_id", "frame")
 
 

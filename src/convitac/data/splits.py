@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from convitac.errors import UserError
+
 
 def split_by_group(
     groups: Sequence[Any], test_fraction: float, val_fraction: float = 0.0, seed: int = 0
@@ -23,20 +25,20 @@ def split_by_group(
         ``{"train": idx, "val": idx, "test": idx}`` of sample indices (empty arrays allowed).
     """
     if not 0 <= test_fraction < 1 or not 0 <= val_fraction < 1 or test_fraction + val_fraction >= 1:
-        raise ValueError(
+        raise UserError(
             f"test_fraction and val_fraction must be in [0, 1) with a sum below 1, "
             f"got {test_fraction} and {val_fraction}"
         )
     keys = np.asarray([str(g) for g in groups])
     unique = np.array(sorted(set(keys.tolist())))
     if len(unique) < 2 and test_fraction > 0:
-        raise ValueError(f"an object-level split needs at least 2 groups, got {len(unique)}")
+        raise UserError(f"an object-level split needs at least 2 groups, got {len(unique)}")
     rng = np.random.default_rng(seed)
     order = unique[rng.permutation(len(unique))]
     n_test = max(1, round(test_fraction * len(unique))) if test_fraction > 0 else 0
     n_val = max(1, round(val_fraction * len(unique))) if val_fraction > 0 else 0
     if n_test + n_val >= len(unique):
-        raise ValueError(f"{len(unique)} groups are too few for test={n_test} and val={n_val}")
+        raise UserError(f"{len(unique)} groups are too few for test={n_test} and val={n_val}")
     test, val = set(order[:n_test]), set(order[n_test : n_test + n_val])
     which = np.array(["test" if k in test else "val" if k in val else "train" for k in keys])
     return {name: np.flatnonzero(which == name) for name in ("train", "val", "test")}
@@ -53,7 +55,7 @@ def split_by_lists(
     for split, members in lists.items():
         for m in members:
             if str(m) in owner and owner[str(m)] != split:
-                raise ValueError(f"group {m!r} is listed in both {owner[str(m)]!r} and {split!r}")
+                raise UserError(f"group {m!r} is listed in both {owner[str(m)]!r} and {split!r}")
             owner[str(m)] = split
     keys = [str(g) for g in groups]
     return {
@@ -77,13 +79,13 @@ def carve_val(
     if val_fraction <= 0 or len(out.get("val", [])):
         return out
     if "train" not in out or not len(out["train"]):
-        raise ValueError(f"{source}: no training samples to carve a validation split from")
+        raise UserError(f"{source}: no training samples to carve a validation split from")
     train = out["train"]
     train_groups = [groups[i] for i in train]
     try:
         inner = split_by_group(train_groups, val_fraction, 0.0, seed)
     except ValueError as e:
-        raise ValueError(
+        raise UserError(
             f"{source}: cannot carve data.val_fraction={val_fraction} of the training objects "
             f"into a validation split ({e}); set data.val_fraction 0 to train without one"
         ) from None

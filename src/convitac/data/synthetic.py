@@ -45,6 +45,7 @@ import numpy as np
 import torch
 
 from convitac.data.sample import ArrayDataset
+from convitac.errors import UserError
 
 CHUNK = 256  # samples per rendering chunk; part of the determinism contract
 
@@ -124,21 +125,21 @@ class SyntheticWorld:
         split_seed: int = 0,
     ) -> None:
         if num_materials not in VALID_MATERIALS:
-            raise ValueError(
+            raise UserError(
                 f"num_materials must be one of {VALID_MATERIALS} (blocks of four), got {num_materials}"
             )
         if num_objects < num_materials:
-            raise ValueError(
+            raise UserError(
                 f"num_objects ({num_objects}) must be >= num_materials ({num_materials})"
             )
         if not 0 <= distractors <= 3:
-            raise ValueError(f"distractors must be in [0, 3], got {distractors}")
+            raise UserError(f"distractors must be in [0, 3], got {distractors}")
         if image_size < 16:
-            raise ValueError(f"image_size must be >= 16, got {image_size}")
+            raise UserError(f"image_size must be >= 16, got {image_size}")
         if vision_frames < 1 or touch_frames < 1:
-            raise ValueError("vision_frames and touch_frames must be >= 1")
+            raise UserError("vision_frames and touch_frames must be >= 1")
         if not 0 <= confuser_prob <= 1:
-            raise ValueError(f"confuser_prob must be in [0, 1], got {confuser_prob}")
+            raise UserError(f"confuser_prob must be in [0, 1], got {confuser_prob}")
         self.num_materials = num_materials
         self.num_objects = num_objects
         self.image_size = image_size
@@ -215,7 +216,7 @@ class SyntheticWorld:
     def _split_objects(self, test_fraction: float, val_fraction: float, seed: int) -> torch.Tensor:
         """(num_objects,) split index (0 train, 1 val, 2 test), stratified by material."""
         if not 0 <= test_fraction < 1 or not 0 <= val_fraction < 1:
-            raise ValueError(
+            raise UserError(
                 f"test_fraction and val_fraction must be in [0, 1), got {test_fraction}, {val_fraction}"
             )
         g = torch.Generator().manual_seed(seed * 104729 + 17)
@@ -226,7 +227,7 @@ class SyntheticWorld:
             n_test = max(1, round(test_fraction * len(objs))) if test_fraction > 0 else 0
             n_val = max(1, round(val_fraction * len(objs))) if val_fraction > 0 else 0
             if n_test + n_val >= len(objs):
-                raise ValueError(
+                raise UserError(
                     f"material {mat} has {len(objs)} objects, too few for {n_test} test and "
                     f"{n_val} val objects plus one for training: raise num_objects "
                     f"(now {self.num_objects}) or lower the fractions"
@@ -351,7 +352,7 @@ class SyntheticWorld:
     def generate(self, num_samples: int, start: int = 0) -> ArrayDataset:
         """Render samples ``start .. start + num_samples - 1`` as an :class:`ArrayDataset`."""
         if num_samples < 1:
-            raise ValueError(f"num_samples must be >= 1, got {num_samples}")
+            raise UserError(f"num_samples must be >= 1, got {num_samples}")
         s = self.image_size
         vision = np.empty((num_samples, self.vision_frames, 3, s, s), np.uint8)
         touch = np.empty((num_samples, self.touch_frames, 3, s, s), np.uint8)

@@ -21,7 +21,21 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import nn
 
+from convitac.errors import MissingFileError, UserError
+
 PREFIXES = ("module.", "_forward_module.", "_orig_mod.")
+
+
+def publish(tmp: str | Path, path: str | Path) -> None:
+    """Rename a finished temporary file over ``path`` with the mode any new file gets here.
+
+    (Some writers, safetensors among them, create their file as 0600; every file of a run then
+    has the same permissions.)
+    """
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
 
 
 def atomic_save(obj: Any, path: str | Path) -> Path:
@@ -31,7 +45,7 @@ def atomic_save(obj: Any, path: str | Path) -> Path:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         torch.save(obj, tmp)
-        os.replace(tmp, path)
+        publish(tmp, path)
     except (OSError, RuntimeError) as e:
         tmp.unlink(missing_ok=True)  # never leave a partial file behind
         if _no_space(e):
@@ -52,19 +66,19 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a checkpoint with ``weights_only=True`` (safe for untrusted files)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no checkpoint at {path}")
+        raise MissingFileError(f"no checkpoint at {path}")
     if path.stat().st_size == 0:
-        raise ValueError(f"checkpoint {path} is empty (0 bytes): an interrupted copy or write")
+        raise UserError(f"checkpoint {path} is empty (0 bytes): an interrupted copy or write")
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError:  # a disallowed global, or not a torch file at all
-        raise ValueError(
+        raise UserError(
             f"checkpoint {path} holds Python objects beyond plain tensors and numbers, so it is not "
             "loaded: convitac reads checkpoints with weights_only=True, which never runs code "
             "from the file"
         ) from None
     except (RuntimeError, EOFError, OSError) as e:
-        raise ValueError(
+        raise UserError(
             f"cannot read checkpoint {path}: {type(e).__name__}: {e}".rstrip(": ")
         ) from None
 
@@ -102,7 +116,7 @@ def filter_state_dict(
     if missing or unexpected:
         msg = f"state dict mismatch: missing {missing[:8]}{'...' if len(missing) > 8 else ''}, unexpected {unexpected[:8]}{'...' if len(unexpected) > 8 else ''}"
         if strict:
-            raise ValueError(msg)
+            raise UserError(msg)
         print(msg)
     return {k: v for k, v in clean.items() if k in expected}
 
@@ -114,7 +128,7 @@ def export_model(model: nn.Module, spec: dict[str, Any], out_dir: str | Path) ->
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tmp = out / ".model.safetensors.tmp"
     save_file(state, str(tmp))
-    os.replace(tmp, out / "model.safetensors")
+    publish(tmp, out / "model.safetensors")
     (out / "config.json").write_text(json.dumps(spec, indent=2))
     return out
 
@@ -202,14 +216,14 @@ def load_model_and_spec(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[s
         cfg_file, weights = path / "config.json", path / "model.safetensors"
         for f in (cfg_file, weights):
             if not f.is_file():
-                raise FileNotFoundError(f"export directory {path} lacks {f.name}")
+                raise MissingFileError(f"export directory {path} lacks {f.name}")
         spec = json.loads(cfg_file.read_text())
         model = build_from_spec(spec)
         state = load_file(str(weights))
     else:
         ckpt = load_checkpoint(path)
         if "spec" not in ckpt:
-            raise ValueError(
+            raise UserError(
                 f"checkpoint {path} holds no model spec (is it a contrastive-encoder checkpoint?)"
             )
         spec = ckpt["spec"]
@@ -225,7 +239,7 @@ def save_encoder(encoder: nn.Module, out: str | Path) -> Path:
     state = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
     tmp = out.with_name(f".{out.name}.tmp")
     save_file(state, str(tmp))
-    os.replace(tmp, out)
+    publish(tmp, out)
     out.with_suffix(".json").write_text(json.dumps(encoder.config, indent=2))  # type: ignore[arg-type]
     return out
 
@@ -240,7 +254,7 @@ def load_encoder(path: str | Path) -> Any:
     layout = path.with_suffix(".json")
     for f in (path, layout):
         if not f.is_file():
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"contrastive encoder: no such file {f} (written by `convitac pretrain`)"
             )
     cfg = json.loads(layout.read_text())
@@ -248,6 +262,6 @@ def load_encoder(path: str | Path) -> Any:
     try:
         state = load_file(str(path))
     except (SafetensorError, OSError) as e:
-        raise ValueError(f"cannot read contrastive encoder {path}: {e}") from None
+        raise UserError(f"cannot read contrastive encoder {path}: {e}") from None
     encoder.load_state_dict(filter_state_dict(state, encoder))
     return encoder

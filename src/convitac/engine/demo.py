@@ -15,10 +15,12 @@ import time
 from pathlib import Path
 from typing import Any
 
+from convitac.config import DEMO_QUICK as QUICK
 from convitac.config import TASKS, Config, override
 from convitac.data import create_dataset, world_from_config
 from convitac.engine.pretrain import pretrain
 from convitac.engine.train import train
+from convitac.errors import UserError
 from convitac.viz.contact_sheet import contact_sheet
 
 COLUMNS = [
@@ -36,18 +38,6 @@ COLUMNS = [
     "samples_s_no_cec",
     "samples_s_cec",
 ]
-
-QUICK = {
-    "synthetic.num_samples": 256,
-    "synthetic.num_objects": 24,
-    "data.image_size": 32,
-    "data.vision_frames": 2,
-    "data.touch_frames": 2,
-    "model.name": "test_convitac",
-    "contrastive.encoder": "test_vit",
-    "contrastive.epochs": 1,
-    "train.epochs": 1,
-}
 
 
 def format_table(rows: list[dict[str, Any]]) -> str:
@@ -84,7 +74,7 @@ def run_demo(
     t_start = time.perf_counter()
     unknown = [t for t in tasks if t not in TASKS]
     if unknown:
-        raise ValueError(f"unknown task(s) {unknown}; tasks are {TASKS}")
+        raise UserError(f"unknown task(s) {unknown}; tasks are {TASKS}")
     cfg = copy.deepcopy(cfg)
     if quick:
         for k, v in QUICK.items():

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -137,3 +139,34 @@ def precision_dtype(precision: str | None) -> torch.dtype | None:
     """Autocast dtype of a Fabric precision string (``bf16-mixed`` -> bfloat16)."""
     p = str(precision or "")
     return torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None
+
+
+def eval_report(
+    task: str,
+    split: str,
+    checkpoint: str | Path,
+    class_names: list[str] | None,
+    metrics: dict[str, Any],
+    **extra: Any,
+) -> dict[str, Any]:
+    """``eval.json``'s content: what was scored (task, split, checkpoint, classes) and the metrics."""
+    return {
+        "task": task,
+        "split": split,
+        "checkpoint": str(checkpoint),
+        "class_names": list(class_names) if class_names else None,
+        **extra,
+        **metrics,
+    }
+
+
+def write_eval(out_dir: str | Path, report: dict[str, Any], title: str = "") -> Path:
+    """``eval.json`` and ``confusion.png`` (true rows, predicted columns, class names) in a run."""
+    from convitac.viz.run_plots import plot_confusion
+
+    out_dir = Path(out_dir)
+    path = out_dir / "eval.json"
+    path.write_text(json.dumps(report, indent=2))
+    names = report.get("class_names") or [str(i) for i in range(len(report["confusion"]))]
+    plot_confusion(report["confusion"], names, out_dir / "confusion.png", title)
+    return path

@@ -28,6 +28,7 @@ from convitac.config import Config, RunConfig
 from convitac.data.loader import BatchLoader
 from convitac.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
 from convitac.engine.evaluate import precision_dtype
+from convitac.errors import UserError
 
 
 def cpu_has_bf16() -> bool:
@@ -69,7 +70,7 @@ def setup_fabric(run: RunConfig) -> Fabric:
     if accelerator == "auto":
         accelerator = "cuda" if torch.cuda.is_available() else "cpu"
     if accelerator == "cuda" and not torch.cuda.is_available():
-        raise ValueError(
+        raise UserError(
             "--accelerator cuda: no CUDA device is visible to torch on this machine (use "
             "--accelerator cpu or auto)"
         )
@@ -125,7 +126,7 @@ def check_run_dir(cfg: Config, path: Path) -> None:
     import yaml
 
     if path.exists() and not path.is_dir():
-        raise ValueError(f"run directory {path} exists and is a file")
+        raise UserError(f"run directory {path} exists and is a file")
     saved_file = path / "config.yaml"
     if not saved_file.is_file():
         return
@@ -133,12 +134,12 @@ def check_run_dir(cfg: Config, path: Path) -> None:
         saved = yaml.safe_load(saved_file.read_text()) or {}
         diff = config_differences(saved, cfg.to_dict())
         if diff:
-            raise ValueError(
+            raise UserError(
                 f"--run.resume: {path} was run with another configuration; differing keys: "
                 + "; ".join(diff)
             )
     elif not cfg.run.overwrite:
-        raise ValueError(
+        raise UserError(
             f"run directory {path} holds a previous run: pass --run.resume last to continue it, "
             "--run.overwrite true to replace it, or choose another --run.name"
         )
@@ -153,7 +154,7 @@ class RunDir:
 
     def __init__(self, cfg: Config, command: str, fabric: Fabric | None = None) -> None:
         if cfg.run.resume == "last" and not cfg.run.name:
-            raise ValueError("--run.resume last needs --run.name: the run directory to continue")
+            raise UserError("--run.resume last needs --run.name: the run directory to continue")
         name = cfg.run.name or f"{command}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
         self.path = Path(cfg.run.out_dir) / name
         self.is_main = fabric is None or fabric.is_global_zero
@@ -231,7 +232,7 @@ def build_optimizer(
         return torch.optim.Adam(groups, lr=lr, fused=True)
     if name == "sgd":
         return torch.optim.SGD(groups, lr=lr, momentum=momentum)
-    raise ValueError(f"optimizer must be one of ['adam', 'adamw', 'sgd'], got {name!r}")
+    raise UserError(f"optimizer must be one of ['adam', 'adamw', 'sgd'], got {name!r}")
 
 
 def training_loader(
@@ -251,6 +252,24 @@ def training_loader(
 
 
 StepFn = Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, float]]]
+
+
+def _clock(seconds: float) -> str:
+    m, sec = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m}:{sec:02d}"
+
+
+def epoch_line(summary: dict[str, Any], epochs: int, elapsed: float, eta: float) -> str:
+    """The persistent one-line record of an epoch: loss, accuracies, samples/s, time and ETA."""
+    parts = [f"{summary['stage']} epoch {summary['epoch'] + 1}/{epochs}"]
+    parts.append(f"loss {summary['train_loss']:.4f}")
+    for k, v in summary.items():
+        if k.endswith(("acc", "accuracy", "f1")):
+            parts.append(f"{k} {v:.3f}")
+    parts.append(f"{summary['samples_per_s']:.0f} samples/s")
+    parts.append(f"elapsed {_clock(elapsed)}, eta {_clock(eta)}")
+    return " | ".join(parts)
 
 
 def fit(
@@ -329,25 +348,29 @@ def fit(
         fabric.barrier()
 
     summary: dict[str, Any] = {}
+    # One bar over the whole run (overall ETA) on a terminal, and on every output one persistent
+    # line per epoch, so the history stays on screen and in logs (also with progress off).
+    rank0 = fabric.is_global_zero
+    bar = tqdm(
+        total=total,
+        initial=global_step,
+        desc=stage,
+        disable=not (progress and rank0 and sys.stderr.isatty()),
+        unit="batch",
+        leave=False,
+        mininterval=0.5,
+        dynamic_ncols=True,
+    )
+    run_t0, run_step0 = time.perf_counter(), global_step
     for epoch in range(start_epoch, epochs):
         model.train()
         loader.set_epoch(epoch, start_step if epoch == start_epoch else 0)
         step_in_epoch = loader.start_step
-        bar = tqdm(
-            loader,
-            total=steps_per_epoch - step_in_epoch,
-            desc=f"{stage} {epoch + 1}/{epochs}",
-            disable=not (progress and fabric.is_global_zero),
-            unit="batch",
-            leave=False,
-            mininterval=0.5
-            if sys.stderr.isatty()
-            else 30.0,  # logs get a line every 30 s, not per step
-        )
         if epoch != start_epoch or not start_step:
             sums.update(loss=0.0, seen=0)
         seen, t0 = 0, time.perf_counter()  # this process's samples, for the rate
-        for batch in bar:
+        metric_sums: dict[str, float] = {}
+        for batch in loader:
             loss, metrics = step_fn(batch)
             optimizer.zero_grad(set_to_none=True)
             fabric.backward(loss)
@@ -368,8 +391,16 @@ def fit(
                 )
             sums["loss"] += loss_value * n
             sums["seen"] += n
+            for k, v in metrics.items():
+                metric_sums[k] = metric_sums.get(k, 0.0) + float(v) * n
             rate = seen * fabric.world_size / (time.perf_counter() - t0)
-            bar.set_postfix(loss=f"{loss_value:.3f}", samples_s=f"{rate:.0f}", refresh=False)
+            bar.set_postfix(
+                epoch=f"{epoch + 1}/{epochs}",
+                loss=f"{loss_value:.3f}",
+                samples_s=f"{rate:.0f}",
+                refresh=False,
+            )
+            bar.update(1)
             if global_step % log_every == 0:
                 run_dir.log(
                     {
@@ -384,17 +415,27 @@ def fit(
                 )
             if ckpt_every and global_step % ckpt_every == 0:
                 save("last.ckpt", epoch, step_in_epoch)
-        bar.close()
         summary = {
             "stage": stage,
             "epoch": epoch,
             "step": global_step,
             "train_loss": sums["loss"] / max(sums["seen"], 1),
+            **{k: v / max(seen, 1) for k, v in metric_sums.items()},
             "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
         run_dir.log(summary)
         save("last.ckpt", epoch + 1, 0)
+        if rank0:
+            elapsed = time.perf_counter() - run_t0
+            done = max(global_step - run_step0, 1)
+            line = epoch_line(summary, epochs, elapsed, elapsed / done * (total - global_step))
+            tqdm.write(line, file=sys.stdout)  # above any open bar (a study's, a table's)
+    bar.close()
     run_dir.write_csv()
+    if rank0 and run_dir.metrics_file.exists():
+        from convitac.viz.run_plots import plot_curves
+
+        plot_curves(run_dir.metrics_file, run_dir.path / "curves.png")
     return summary

@@ -29,6 +29,7 @@ from convitac.data import create_dataset
 from convitac.data.transforms import normalize, simclr_augment, to_unit
 from convitac.engine.checkpoint import save_encoder
 from convitac.engine.loop import RunDir, build_optimizer, fit, setup_fabric, training_loader
+from convitac.errors import UserError
 from convitac.losses.contrastive import DINOLoss
 from convitac.losses.ntxent import NTXentLoss
 from convitac.models import create_contrastive_encoder
@@ -82,16 +83,16 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     if base_name(cfg.model.name) in SSL_BASELINES:
         return pretrain_baseline(cfg, splits)
     if base_name(cfg.model.name):
-        raise ValueError(
+        raise UserError(
             f"{cfg.model.name} is trained end to end: use `convitac train --model.name {cfg.model.name}`"
         )
     if cfg.contrastive.epochs < 1:
-        raise ValueError(
+        raise UserError(
             f"contrastive.epochs must be >= 1, got {cfg.contrastive.epochs} (0 would save an "
             "untrained encoder)"
         )
     if cfg.contrastive.dino_epochs > 0 and cfg.run.resume:
-        raise ValueError(
+        raise UserError(
             "resuming a Stage 1 with contrastive.dino_epochs > 0 is not supported: rerun it with "
             "--run.overwrite true"
         )
@@ -100,7 +101,8 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     train = splits["train"]
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
-    encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights)
+    grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}  # E^c's 16 tokens
+    encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights, **grid)
     run_dir = RunDir(cfg, "pretrain", fabric)  # after data and encoder are validated
     if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
         report = getattr(encoder.backbone, "weights_report", {"init": "random"})

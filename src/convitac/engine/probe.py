@@ -36,6 +36,7 @@ from convitac.data.transforms import prepare
 from convitac.engine.checkpoint import export_model, load_model_and_spec
 from convitac.engine.evaluate import format_confusion, score
 from convitac.engine.train import declared_classes, select_task, task_labels
+from convitac.errors import MissingFileError, UserError
 
 PRESETS: dict[str, dict[str, Any]] = {
     "mvitac": dict(
@@ -63,7 +64,7 @@ PRESETS: dict[str, dict[str, Any]] = {
 
 def probe_settings(cfg: Config) -> dict[str, Any]:
     if cfg.probe.preset not in PRESETS:
-        raise ValueError(f"probe.preset must be one of {sorted(PRESETS)}, got {cfg.probe.preset!r}")
+        raise UserError(f"probe.preset must be one of {sorted(PRESETS)}, got {cfg.probe.preset!r}")
     s = dict(PRESETS[cfg.probe.preset], batch_size=cfg.probe.batch_size)
     for key in ("features", "epochs", "lr"):
         if getattr(cfg.probe, key) is not None:
@@ -89,7 +90,7 @@ def _pretrained_export(path: Path) -> Path:
     for cand in (path / "export", path):
         if (cand / "config.json").is_file():
             return cand
-    raise FileNotFoundError(
+    raise MissingFileError(
         f"{path} holds no pretrained export (expected {path / 'export' / 'config.json'}, written by "
         "`convitac pretrain --model.name vt_cmc|ssvtp|mvitac`)"
     )
@@ -110,7 +111,7 @@ def probe(
     pre_model: Any
     pre_model, pre_spec = load_model_and_spec(source)
     if pre_spec.get("stage") != "pretrain":
-        raise ValueError(
+        raise UserError(
             f"{source} is not a self-supervised pretraining export (spec stage "
             f"{pre_spec.get('stage')!r})"
         )
@@ -130,7 +131,7 @@ def probe(
         ("touch_frames", sample["touch"].shape[0]),
     ):
         if name in kwargs and int(kwargs[name]) != int(got):
-            raise ValueError(
+            raise UserError(
                 f"{source} was pretrained with {name} {kwargs[name]}, the data gives {int(got)}"
             )
     kwargs.update(
@@ -141,7 +142,7 @@ def probe(
     encoders = pre_model.encoder_state()
     wanted = set(model.encoder_state())
     if wanted - set(encoders):
-        raise ValueError(
+        raise UserError(
             f"{source} lacks encoder tensors, e.g. {sorted(wanted - set(encoders))[:4]}"
         )
     model.load_state_dict(encoders, strict=False)  # the head stays the probe's fresh init
@@ -236,9 +237,12 @@ def probe(
     }
     (out / "probe.json").write_text(json.dumps(report, indent=2))
     if result["test"] is not None:
-        (out / "eval.json").write_text(
-            json.dumps(dict(result["test"], split="test", best_epoch=selected), indent=2)
+        from convitac.engine.evaluate import eval_report, write_eval
+
+        report_test = eval_report(
+            task, "test", out / "export", spec["class_names"], result["test"], best_epoch=selected
         )
+        write_eval(out, report_test, f"probe {pre_spec['name']}, {task}, test")
         print(
             f"probe {pre_spec['name']} {task} ({s['features']} features, {cfg.probe.preset} protocol, "
             f"epoch {selected + 1} selected on val): test accuracy {result['test']['accuracy']:.3f}, "
@@ -246,7 +250,7 @@ def probe(
             f"best test over epochs {report['best_test_over_epochs']['accuracy']:.3f} (selected on "
             "test: the published protocol, not a headline)"
         )
-        print(format_confusion(result["test"]["confusion"]))
+        print(format_confusion(result["test"]["confusion"], spec["class_names"]))
     result["best_test_over_epochs"] = report["best_test_over_epochs"]["accuracy"]
     result["params_mib"] = param_mib(model.parameters())
     result["trainable_mib"] = param_mib(head.parameters())

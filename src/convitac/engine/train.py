@@ -17,7 +17,7 @@ import torch.nn.functional as F
 
 from convitac.config import TASKS, Config
 from convitac.data import create_dataset
-from convitac.data.sample import ArrayDataset
+from convitac.data.sample import BINARY_NAMES, ArrayDataset
 from convitac.data.transforms import light_augment, normalize, to_unit
 from convitac.engine.checkpoint import (
     atomic_save,
@@ -26,7 +26,14 @@ from convitac.engine.checkpoint import (
     load_encoder,
     write_model_card,
 )
-from convitac.engine.evaluate import cache_tokens, evaluate, format_confusion, score
+from convitac.engine.evaluate import (
+    cache_tokens,
+    eval_report,
+    evaluate,
+    format_confusion,
+    score,
+    write_eval,
+)
 from convitac.engine.loop import (
     RunDir,
     autocast_dtype,
@@ -35,6 +42,7 @@ from convitac.engine.loop import (
     setup_fabric,
     training_loader,
 )
+from convitac.errors import UserError
 from convitac.models import create_contrastive_encoder, create_model, param_mib
 
 
@@ -46,34 +54,46 @@ def task_labels(ds: Any, task: str) -> np.ndarray:
 
 def declared_classes(cfg: Config) -> dict[str, int]:
     """Class counts a dataset defines, whatever subset of classes a split happens to contain."""
+    return {t: len(names) for t, names in declared_names(cfg).items()}
+
+
+def declared_names(cfg: Config) -> dict[str, list[str]]:
+    """Each task's class names, in label order, as the dataset defines them."""
     if cfg.data.dataset == "synthetic":
-        return {"material": cfg.synthetic.num_materials, "hardness": 2, "roughness": 2, "grasp": 2}
+        from convitac.data import world_from_config
+
+        materials = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
+        return {"material": materials, **BINARY_NAMES}
+    if cfg.data.dataset == "folder":
+        from convitac.data.folder import FolderDataset
+
+        if not cfg.data.root:
+            return {}
+        return FolderDataset(cfg.data.root, split="__none__", allow_duplicates=True).classes
     from convitac.data.real import LOADERS
 
     loader = LOADERS.get(cfg.data.dataset)
-    return dict(loader.num_classes()) if loader is not None else {}
+    if loader is None:
+        return {}
+    counts = dict(loader.num_classes())
+    names: dict[str, list[str]] = {}
+    for t, n in counts.items():
+        if t in BINARY_NAMES and n == 2:
+            names[t] = list(BINARY_NAMES[t])
+        elif t == "material" and cfg.data.dataset in ("touch_and_go", "objectfolder_real"):
+            import importlib
 
-
-BINARY_NAMES = {
-    "hardness": ["soft", "hard"],
-    "roughness": ["smooth", "rough"],
-    "grasp": ["failure", "success"],
-}
+            names[t] = list(importlib.import_module(f"convitac.data.{cfg.data.dataset}").MATERIALS)
+        else:
+            names[t] = [f"{t}_{i}" for i in range(n)]
+        if len(names[t]) != n:
+            names[t] = [f"{t}_{i}" for i in range(n)]
+    return names
 
 
 def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
     """Names of a task's classes as the dataset defines them (they travel with the model)."""
-    names: list[str] | None = None
-    if task in BINARY_NAMES and num_classes == 2:
-        names = list(BINARY_NAMES[task])
-    elif task == "material" and cfg.data.dataset == "synthetic":
-        from convitac.data import world_from_config
-
-        names = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
-    elif task == "material" and cfg.data.dataset in ("touch_and_go", "objectfolder_real"):
-        import importlib
-
-        names = list(importlib.import_module(f"convitac.data.{cfg.data.dataset}").MATERIALS)
+    names = declared_names(cfg).get(task)
     if names is None or len(names) != num_classes:
         names = [f"{task}_{i}" for i in range(num_classes)]
     return names
@@ -82,10 +102,13 @@ def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
 def warn_missing_classes(
     splits: dict[str, Any], task: str, names: list[str], say: Any = print
 ) -> dict[str, list[str]]:
-    """Warn, per split, about classes with no sample (their accuracy would read 0 silently)."""
+    """Warn, per split, about classes with no sample (their accuracy would read 0 silently).
+
+    ``splits`` maps a split's name to its dataset or to its label array.
+    """
     absent: dict[str, list[str]] = {}
     for split, ds in splits.items():
-        y = task_labels(ds, task)
+        y = ds if isinstance(ds, np.ndarray) else task_labels(ds, task)
         counts = np.bincount(y[y >= 0], minlength=len(names))
         missing = [names[i] for i in range(len(names)) if counts[i] == 0]
         if missing:
@@ -103,24 +126,31 @@ def select_task(
 ) -> tuple[dict[str, Any], int]:
     """Keep samples that have a label for ``task``; returns the splits and the class count.
 
-    The count is the dataset's ``declared`` one, or more when labels go beyond it.
+    The count is the dataset's ``declared`` one (a label beyond it is an error); with none
+    declared, the largest label + 1.
     """
     if task not in TASKS:
-        raise ValueError(f"data.task must be one of {TASKS}, got {task!r}")
+        raise UserError(f"data.task must be one of {TASKS}, got {task!r}")
     if "train" not in splits:
-        raise ValueError(f"dataset {dataset!r} has no 'train' split (splits: {sorted(splits)})")
+        raise UserError(f"dataset {dataset!r} has no 'train' split (splits: {sorted(splits)})")
     out, top = {}, -1
     for name, ds in splits.items():
         y = task_labels(ds, task)
         keep = np.flatnonzero(y >= 0)
         if len(keep) == 0:
             if name == "train":
-                raise ValueError(
+                raise UserError(
                     f"dataset {dataset!r} has no {task!r} labels; choose another data.task"
                 )
             continue
         out[name] = ds if len(keep) == len(y) else ds.subset(keep)
-        top = max(top, int(y[keep].max()))
+        label = int(y[keep].max())
+        if declared and label >= declared:
+            raise UserError(
+                f"dataset {dataset!r}, {name} split: {task} label {label} is outside the "
+                f"{declared} classes the dataset declares (0..{declared - 1})"
+            )
+        top = max(top, label)
     return out, max(top + 1, declared, 2)
 
 
@@ -160,7 +190,7 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
         value = getattr(m, key)
         if baseline and key in CONVITAC_KEYS:
             if value != getattr(defaults, key):
-                raise ValueError(
+                raise UserError(
                     f"model.{key} is a ConViTac option; baseline {m.name!r} has no such axis "
                     f"(pass its own arguments with --model.kwargs)"
                 )
@@ -212,9 +242,10 @@ def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_siz
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.run.seed + 1_000_003)
         if source == "random_frozen":
-            return create_contrastive_encoder(cfg.contrastive.encoder, img_size=img_size)
+            grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}
+            return create_contrastive_encoder(cfg.contrastive.encoder, img_size=img_size, **grid)
         if contrastive is None:
-            raise ValueError(
+            raise UserError(
                 f"conditioning {cfg.model.conditioning!r} needs a Stage-1 contrastive encoder: pass "
                 "--contrastive-encoder PATH (written by `convitac pretrain`), train without CEC "
                 "with --model.conditioning none, or run a control with "
@@ -222,7 +253,7 @@ def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_siz
             )
         encoder = load_encoder(contrastive)
     if encoder.config["img_size"] != img_size:
-        raise ValueError(
+        raise UserError(
             f"contrastive encoder {contrastive} was trained on {encoder.config['img_size']}px frames, "
             f"but data.image_size gives {img_size}px"
         )
@@ -237,7 +268,7 @@ def train(
     Returns ``{"run_dir", "test": metrics, "val": metrics or None, "params_mib", "spec"}``.
     """
     if cfg.train.epochs < 1:
-        raise ValueError(
+        raise UserError(
             f"train.epochs must be >= 1, got {cfg.train.epochs} (0 would evaluate and export an "
             "untrained model)"
         )
@@ -262,7 +293,7 @@ def train(
 
     baseline = base_name(cfg.model.name)
     if baseline in SSL_BASELINES:
-        raise ValueError(
+        raise UserError(
             f"{cfg.model.name} is self-supervised: pretrain it with `convitac pretrain "
             f"--model.name {cfg.model.name}`, then fit its linear probe with `convitac probe RUN`"
         )
@@ -383,8 +414,17 @@ def train(
             if name in splits:
                 result[name] = score(raw, splits[name], task, num_classes, device, amp)
         if result["test"] is not None:
-            report = dict(result["test"], best_epoch=result["best_epoch"], split="test")
-            (run_dir.path / "eval.json").write_text(json.dumps(report, indent=2))
+            val = {k: v for k, v in (result["val"] or {}).items() if k != "confusion"} or None
+            report = eval_report(
+                task,
+                "test",
+                best_path,
+                names,
+                result["test"],
+                best_epoch=result["best_epoch"],
+                val=val,
+            )
+            write_eval(run_dir.path, report, f"{spec['name']}, {task}, test (best.ckpt)")
             fabric.print(
                 f"test {task} (best.ckpt, epoch {result['best_epoch'] + 1}): accuracy "
                 f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "

@@ -26,6 +26,7 @@ from typing import Any
 from tqdm import tqdm
 
 from convitac.config import Config, override
+from convitac.errors import UserError
 from convitac.experiments.stats import mean_std, paired
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
@@ -63,7 +64,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     name = name.strip()
     if not spec:
         if name not in VARIANTS:
-            raise ValueError(
+            raise UserError(
                 f"unknown variant {name!r}; built-in variants: {', '.join(VARIANTS)} "
                 "(or define one as name:section.key=value,...)"
             )
@@ -72,7 +73,7 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
     for item in spec.split(","):
         key, eq, value = item.partition("=")
         if not eq or "." not in key:
-            raise ValueError(f"variant {name!r}: expected section.key=value, got {item!r}")
+            raise UserError(f"variant {name!r}: expected section.key=value, got {item!r}")
         over[key.strip()] = value.strip()
     return name, over
 
@@ -159,15 +160,15 @@ def run_study(
     out.mkdir(parents=True, exist_ok=True)
     parsed = dict(parse_variant(v) for v in variants)
     if len(parsed) != len(variants):
-        raise ValueError(f"variant names must be unique, got {list(variants)}")
+        raise UserError(f"variant names must be unique, got {list(variants)}")
     names = list(parsed)
     reference = reference or names[0]
     if reference not in parsed:
-        raise ValueError(f"reference {reference!r} is not one of the variants {names}")
+        raise UserError(f"reference {reference!r} is not one of the variants {names}")
     for name, over in parsed.items():
         bad = [k for k in over if k.split(".")[0] in ("data", "synthetic")]
         if bad:
-            raise ValueError(
+            raise UserError(
                 f"variant {name!r} changes the data ({', '.join(bad)}): every variant of a seed "
                 "must see identical data; change data and synthetic keys for the whole study"
             )

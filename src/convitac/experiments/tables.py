@@ -39,6 +39,7 @@ import yaml
 from tqdm import tqdm
 
 from convitac.config import Config, build_config, override
+from convitac.errors import UserError
 from convitac.experiments.stats import mean_std, paired
 from convitac.experiments.study import needs_stage1, stage1_encoder
 
@@ -80,7 +81,7 @@ def load_table(table: int | str | Path) -> dict[str, Any]:
     spec = yaml.safe_load(path.read_text()) if path.suffix in (".yaml", ".yml") else None
     if spec is None:
         if not str(table).isdigit() or int(str(table)) not in TABLE_IDS:
-            raise ValueError(
+            raise UserError(
                 f"--table must be one of {TABLE_IDS}, all, or a YAML path; got {table!r}"
             )
         spec = _read_yaml(f"table_{int(str(table))}")
@@ -88,17 +89,17 @@ def load_table(table: int | str | Path) -> dict[str, Any]:
     spec.setdefault("id", path.stem)
     for key in ("title", "rows", "columns", "reference"):
         if key not in spec:
-            raise ValueError(f"table {table}: missing {key!r}")
+            raise UserError(f"table {table}: missing {key!r}")
     names = [r["name"] for r in spec["rows"]]
     if spec["reference"] not in names:
-        raise ValueError(f"table {table}: reference {spec['reference']!r} is not a row ({names})")
+        raise UserError(f"table {table}: reference {spec['reference']!r} is not a row ({names})")
     return spec
 
 
 def load_budget(name: str) -> dict[str, Any]:
     budgets = _read_yaml("budgets")
     if name not in budgets:
-        raise ValueError(f"--budget must be one of {sorted(budgets)}, got {name!r}")
+        raise UserError(f"--budget must be one of {sorted(budgets)}, got {name!r}")
     return budgets[name]
 
 
@@ -185,7 +186,7 @@ def run_tables(
     from convitac.engine.train import train
 
     if data not in DATASETS:
-        raise ValueError(f"--data must be one of {DATASETS}, got {data!r}")
+        raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     budget = load_budget(budget_name)
@@ -197,7 +198,7 @@ def run_tables(
                 f"table {s['id']}: no {data} column (columns: {', '.join(s['columns'])}); skipped"
             )
     if not runnable:
-        raise ValueError(f"none of the tables {list(tables)} has a column on {data}")
+        raise UserError(f"none of the tables {list(tables)} has a column on {data}")
     preset = "demo" if data == "synthetic" else data
     over = dict(budget.get("overrides") or {})
     if data == "synthetic":

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from einops import rearrange
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.contrastive import ContrastiveEncoder
 
 CONDITIONING = ("none", "vision", "touch", "both")
@@ -119,11 +120,11 @@ class ContrastiveEmbeddingConditioning(nn.Module):
     ) -> None:
         super().__init__()
         if conditioning not in CONDITIONING[1:]:
-            raise ValueError(
+            raise UserError(
                 f"conditioning must be one of {CONDITIONING[1:]} here, got {conditioning!r}"
             )
         if cec_tokens not in CEC_TOKENS:
-            raise ValueError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
+            raise UserError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
         if encoder is None and learned_tokens is None:
             raise ValueError("CEC needs a contrastive encoder, or learned_tokens for the control")
         self.encoder = encoder.requires_grad_(False).eval() if encoder is not None else None

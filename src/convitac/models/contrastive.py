@@ -22,6 +22,7 @@ import torch
 from einops import rearrange
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.encoders import pool_tokens
 from convitac.registry import ENCODERS
 
@@ -53,7 +54,7 @@ class ContrastiveEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if arch not in ARCHS:
-            raise ValueError(f"contrastive arch must be one of {ARCHS}, got {arch!r}")
+            raise UserError(f"contrastive arch must be one of {ARCHS}, got {arch!r}")
         self.arch = arch
         self.token_grid = token_grid
         self.config: dict[str, Any] = dict(
@@ -80,7 +81,7 @@ class ContrastiveEncoder(nn.Module):
         else:
             self.grid = img_size // int(backbone.patch_embed.patch_size[0])
         if token_grid > self.grid and arch != "resnet":
-            raise ValueError(
+            raise UserError(
                 f"token_grid {token_grid} exceeds the backbone's patch grid {self.grid}"
             )
         hidden = max(proj_dim, self.embed_dim)

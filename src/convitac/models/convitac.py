@@ -27,6 +27,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.cec import (
     CONDITIONING,
     CONDITIONING_SOURCES,
@@ -136,9 +137,9 @@ def create_convitac(
     would give (frames x ``token_grid**2``; one per frame for ``cec_tokens="pooled"``).
     """
     if conditioning not in CONDITIONING:
-        raise ValueError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
+        raise UserError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
     if conditioning_source not in CONDITIONING_SOURCES:
-        raise ValueError(
+        raise UserError(
             f"conditioning_source must be one of {CONDITIONING_SOURCES}, got {conditioning_source!r}"
         )
     # One seed per part, drawn in a fixed order: a part's initial weights do not depend on which

@@ -13,6 +13,8 @@ from einops import rearrange
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
+from convitac.errors import UserError
+
 
 def pool_tokens(tokens: torch.Tensor, grid: int, token_grid: int) -> torch.Tensor:
     """Average-pool a square token map to ``token_grid x token_grid`` tokens.
@@ -55,10 +57,10 @@ class FrameEncoder(nn.Module):
     ) -> None:
         super().__init__()
         if img_size % patch_size:
-            raise ValueError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
+            raise UserError(f"img_size {img_size} is not a multiple of patch_size {patch_size}")
         self.grid = img_size // patch_size
         if token_grid > self.grid:
-            raise ValueError(
+            raise UserError(
                 f"--model.token_grid {token_grid} exceeds the {self.grid}x{self.grid} patch grid of "
                 f"{img_size} px frames with {patch_size} px patches: use --model.token_grid "
                 f"{self.grid} or less, or --data.image_size {token_grid * patch_size} or more"

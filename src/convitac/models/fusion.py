@@ -28,6 +28,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from convitac.errors import UserError
+
 
 class Fusion(nn.Module):
     """Base: ``forward(v, t) -> (B, L, D)`` fused tokens; ``pool(fused) -> (B, pooled_dim)``."""
@@ -108,5 +110,5 @@ FUSIONS: dict[str, type[Fusion]] = {
 
 def create_fusion(name: str, dim: int) -> Fusion:
     if name not in FUSIONS:
-        raise ValueError(f"fusion must be one of {sorted(FUSIONS)}, got {name!r}")
+        raise UserError(f"fusion must be one of {sorted(FUSIONS)}, got {name!r}")
     return FUSIONS[name](dim)

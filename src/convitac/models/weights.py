@@ -18,6 +18,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from convitac.errors import MissingFileError, UserError
+
 WRAPPERS = ("state_dict", "model", "teacher", "student")
 PREFIXES = ("module.", "backbone.", "model.", "_orig_mod.")
 CLASSIFIER = ("head.", "fc.", "classifier.", "head_dist.")
@@ -35,7 +37,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Tensors of a ``.safetensors`` or ``weights_only`` torch file, unwrapped and de-prefixed."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"weights: no such file {path}")
+        raise MissingFileError(f"weights: no such file {path}")
     if path.suffix == ".safetensors":
         from safetensors.torch import load_file
 
@@ -44,7 +46,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
         try:
             state = torch.load(path, map_location="cpu", weights_only=True)
         except Exception as e:  # noqa: BLE001  (any unreadable file gets the same message)
-            raise ValueError(
+            raise UserError(
                 f"weights {path}: not a plain-tensor checkpoint ({type(e).__name__})"
             ) from None
     for key in WRAPPERS:
@@ -52,7 +54,7 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             state = state[key]
             break
     if not isinstance(state, dict):
-        raise ValueError(f"weights {path}: expected a dict of tensors, got {type(state).__name__}")
+        raise UserError(f"weights {path}: expected a dict of tensors, got {type(state).__name__}")
     out: dict[str, torch.Tensor] = {}
     for k, v in state.items():
         if not isinstance(v, torch.Tensor):
@@ -86,7 +88,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
             parts.append(f"{len(missing)} missing (e.g. {missing[:5]})")
         if unexpected:
             parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:5]})")
-        raise ValueError(f"weights {path} do not fit {type(module).__name__}: " + "; ".join(parts))
+        raise UserError(f"weights {path} do not fit {type(module).__name__}: " + "; ".join(parts))
     resampled = None
     if "pos_embed" in own and state["pos_embed"].shape != own["pos_embed"].shape:
         from timm.layers import resample_abs_pos_embed
@@ -96,7 +98,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
         old = tuple(state["pos_embed"].shape)
         side = round((old[1] - prefix) ** 0.5)
         if not grid or side * side != old[1] - prefix:
-            raise ValueError(
+            raise UserError(
                 f"weights {path}: pos_embed {old} is not {prefix} prefix token(s) plus a square grid"
             )
         state["pos_embed"] = resample_abs_pos_embed(
@@ -109,7 +111,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
         if state[k].shape != own[k].shape
     )
     if shapes:
-        raise ValueError(
+        raise UserError(
             f"weights {path} do not fit {type(module).__name__}: {len(shapes)} of another shape "
             f"(e.g. {shapes[:3]})"
         )

@@ -25,6 +25,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.baselines.common import (
     Baseline,
     ResNetTrunk,
@@ -61,7 +62,7 @@ class Calandra(Baseline):
         c = self.vision_trunk.num_features
         nt = touch_frames - 1 if touch_difference else touch_frames
         if nt < 1:
-            raise ValueError("touch_difference needs at least 2 touch frames")
+            raise UserError("touch_difference needs at least 2 touch frames")
         self.head = nn.Sequential(
             nn.Linear(c * (vision_frames + nt), hidden),
             nn.ReLU(inplace=True),

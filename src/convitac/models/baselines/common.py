@@ -26,6 +26,7 @@ import torch
 from einops import rearrange
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.weights import load_backbone_weights
 from convitac.registry import MODELS
 
@@ -174,7 +175,7 @@ class DualEncoder(Baseline):
         self.pretraining, self.num_samples = pretraining, num_samples
         self.augment, self.embed_dim = augment, embed_dim
         if probe_features not in PROBE_FEATURES:
-            raise ValueError(
+            raise UserError(
                 f"probe_features must be one of {PROBE_FEATURES}, got {probe_features!r}"
             )
         self.num_classes = num_classes

@@ -26,6 +26,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.baselines.common import Baseline, ResNetTrunk, check_frames, register_sizes
 
 
@@ -63,7 +64,7 @@ class VTFSA(Baseline):
     ) -> None:
         super().__init__()
         if tactile_input not in ("last", "difference"):
-            raise ValueError(f"tactile_input must be 'last' or 'difference', got {tactile_input!r}")
+            raise UserError(f"tactile_input must be 'last' or 'difference', got {tactile_input!r}")
         self.num_classes, self.tactile_input = num_classes, tactile_input
         self.vision_trunk = ResNetTrunk(arch, widths, layers, vision_weights, stem_width)
         self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)

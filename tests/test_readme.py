@@ -1,0 +1,30 @@
+"""The README's Python API example runs as printed (small settings, a fresh directory)."""
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def python_api_example() -> str:
+    section = README.read_text().split("## Python API", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.S)
+    assert len(blocks) == 1, "the Python API section holds one example"
+    return blocks[0]
+
+
+def test_the_python_api_example_runs(tmp_path, monkeypatch, capsys):
+    code = python_api_example()
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(compile(code, "README.md:python-api", "exec"), namespace)
+    out = capsys.readouterr().out
+    assert re.search(r"test accuracy \d\.\d{3}, best epoch \d", out)
+    assert re.search(r"^ConViTac \S+$", out, flags=re.M)  # the model class, a predicted name
+    assert "| cec | 2 |" in out  # the study's table
+    assert (tmp_path / "runs" / "api-study" / "results.md").is_file()
+    assert (tmp_path / "runs" / "api-tables" / "table_5.md").is_file()
+    # every name the example binds is used by a later line of it
+    for name in re.findall(r"^(\w+) = ", code, flags=re.M):
+        uses = re.findall(rf"\b{name}\b", code)
+        assert len(uses) >= 2, f"README example binds {name!r} and never uses it"
