@@ -84,10 +84,14 @@ class ModelConfig:
     cec_tokens: str = "patch"  # patch | pooled (the reference release's length-one attention)
     cec_residual: bool = False  # add the query to the attention output (the reference's form)
     cec_shared_proj: bool = True  # one query projection for both modalities (false: one each)
+    cec_frames: int | None = None  # E^c on the last k frames of each modality only (null: all)
+    cec_image_size: int | None = None  # E^c on frames resized to this side (null: data's size)
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)
     drop_rate: float | None = None  # dropout before the classifier (preset default when null)
+    vision_weights: str | None = None  # local file for the vision encoder (timm/DINO ViT, ResNet)
+    touch_weights: str | None = None  # local file for the touch encoder; nothing is downloaded
     kwargs: dict[str, Any] = field(default_factory=dict)  # more factory arguments, e.g. baselines'
 
 
@@ -153,6 +157,8 @@ class RunConfig:
     num_nodes: int = 1
     strategy: str = "auto"  # auto | ddp | fsdp
     precision: str = "auto"  # auto | 32-true | bf16-mixed | 16-mixed
+    attention: str = "auto"  # auto | sdpa | math: attention kernel (auto: per device, dtype, phase)
+    compile: bool = False  # torch.compile the model in place (README: measured, off by default)
     progress: bool = True
     log_every: int = 20  # steps between metrics.jsonl rows
     ckpt_every: int = 0  # also checkpoint every N steps (0: only at epoch ends)

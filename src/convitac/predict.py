@@ -94,7 +94,13 @@ class Predictor:
     """A trained model and what it needs to read inputs; see the module docstring."""
 
     def __init__(self, model: torch.nn.Module, spec: dict[str, Any], device: str = "cpu") -> None:
+        from convitac.models.speed import attention_kernel, set_attention, set_patch_embed
+
         self.model = model.eval().to(device)
+        kind = self.device_type(device)
+        set_attention(self.model, attention_kernel("auto", kind, None, False), include_cec=False)
+        if kind == "cpu":
+            set_patch_embed(self.model, "matmul")
         self.spec = spec
         self.device = torch.device(device)
         kw = spec["kwargs"]
@@ -105,6 +111,10 @@ class Predictor:
         self.task = spec.get("task")
         n = int(spec.get("num_classes") or kw["num_classes"])
         self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
+
+    @staticmethod
+    def device_type(device: str) -> str:
+        return torch.device(device).type
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu") -> Predictor:
@@ -126,6 +136,10 @@ class Predictor:
         v = prepare(torch.from_numpy(np.ascontiguousarray(vision)).to(self.device))
         t = prepare(torch.from_numpy(np.ascontiguousarray(touch)).to(self.device))
         probs = torch.softmax(self.model(v, t).float(), dim=1).cpu()
+        return self.to_predictions(probs, top_k)
+
+    def to_predictions(self, probs: torch.Tensor, top_k: int = 3) -> list[Prediction]:
+        """(B, classes) probabilities -> one :class:`Prediction` per row."""
         k = min(top_k, probs.shape[1])
         out = []
         for row in probs:
@@ -142,36 +156,92 @@ class Predictor:
         t = as_frames(touch_frames, self.image_size, self.touch_frames, "touch")
         return self.predict_batch(v[None], t[None], top_k)[0]
 
-    def stream(self, stride: int = 1, top_k: int = 3) -> StreamPredictor:
-        return StreamPredictor(self, stride, top_k)
+    def stream(self, stride: int = 1, top_k: int = 3, cache: bool = True) -> StreamPredictor:
+        """A :class:`StreamPredictor`: push frame pairs, get a prediction per full window."""
+        return StreamPredictor(self, stride, top_k, cache)
 
 
 class StreamPredictor:
-    """Sliding-window prediction over a live (camera, tactile) frame stream."""
+    """Sliding-window prediction over a live (camera, tactile) frame stream.
 
-    def __init__(self, predictor: Predictor, stride: int = 1, top_k: int = 3) -> None:
+    A window of ``N`` frames shares ``N - 1`` with the previous one. For ConViTac the per-frame
+    work (each modality's ViT, and the frozen ``E^c`` on that frame) depends on that frame alone,
+    so it runs once per frame and its tokens wait in a ring buffer; a prediction then costs one
+    frame per encoder plus the frame fusion, CEC's attention and the head. The outputs equal the
+    windowed model's (a test). Other models recompute the window (``cached`` is False).
+    """
+
+    def __init__(
+        self, predictor: Predictor, stride: int = 1, top_k: int = 3, cache: bool = True
+    ) -> None:
         if stride < 1:
             raise UserError(f"stride must be >= 1, got {stride}")
         self.p, self.stride, self.top_k = predictor, stride, top_k
-        self.vision: collections.deque[np.ndarray] = collections.deque(
-            maxlen=predictor.vision_frames
-        )
-        self.touch: collections.deque[np.ndarray] = collections.deque(maxlen=predictor.touch_frames)
+        nv, nt = predictor.vision_frames, predictor.touch_frames
+        self.vision: collections.deque[np.ndarray] = collections.deque(maxlen=nv)
+        self.touch: collections.deque[np.ndarray] = collections.deque(maxlen=nt)
+        model = predictor.model
+        self.cached = cache and hasattr(model, "features_from_frame_tokens")
+        cec = getattr(model, "cec", None)
+        self._cec = cec if cec is not None and cec.cacheable else None
+        k = getattr(self._cec, "frames", None) if self._cec is not None else None
+        # Ring buffers of per-frame tokens: the ViTs' (P, D) and E^c's (p, Dc) per modality.
+        self.tokens: dict[str, collections.deque[torch.Tensor]] = {
+            "vision": collections.deque(maxlen=nv),
+            "touch": collections.deque(maxlen=nt),
+            "cec_vision": collections.deque(maxlen=min(k or nv, nv)),
+            "cec_touch": collections.deque(maxlen=min(k or nt, nt)),
+        }
         self.pushed = 0
+
+    @torch.no_grad()
+    def _encode_frame(self, vision: np.ndarray, touch: np.ndarray) -> None:
+        model: Any = self.p.model
+        dev = self.p.device
+        for mod, frame, enc in (
+            ("vision", vision, model.vision_encoder),
+            ("touch", touch, model.touch_encoder),
+        ):
+            x = prepare(torch.from_numpy(np.ascontiguousarray(frame[None, None])).to(dev))
+            self.tokens[mod].append(enc.frames(x)[:, 0])  # (1, P, D)
+            if self._cec is not None and mod in self._cec.modalities:
+                self.tokens[f"cec_{mod}"].append(self._cec.encode_frames(x[:, 0]))  # (1, p, Dc)
 
     def push(self, vision_frame: Any, touch_frame: Any) -> Prediction | None:
         """Add one frame pair; a :class:`Prediction` when a full window ends here, else None."""
-        self.vision.append(as_frames(vision_frame, self.p.image_size, 1, "vision frame")[0])
-        self.touch.append(as_frames(touch_frame, self.p.image_size, 1, "touch frame")[0])
+        v = as_frames(vision_frame, self.p.image_size, 1, "vision frame")[0]
+        t = as_frames(touch_frame, self.p.image_size, 1, "touch frame")[0]
+        self.vision.append(v)
+        self.touch.append(t)
+        if self.cached:
+            self._encode_frame(v, t)
         self.pushed += 1
         need = max(self.p.vision_frames, self.p.touch_frames)
         if self.pushed < need or (self.pushed - need) % self.stride:
             return None
-        pred = self.p.predict_batch(
-            np.stack(self.vision)[None], np.stack(self.touch)[None], self.top_k
-        )[0]
+        if self.cached:
+            pred = self._predict_cached()
+        else:
+            pred = self.p.predict_batch(
+                np.stack(self.vision)[None], np.stack(self.touch)[None], self.top_k
+            )[0]
         pred.source = {"frame": self.pushed - 1}
         return pred
+
+    @torch.no_grad()
+    def _predict_cached(self) -> Prediction:
+        model: Any = self.p.model
+        vt = torch.stack(list(self.tokens["vision"]), 1)  # (1, Nv, P, D)
+        tt = torch.stack(list(self.tokens["touch"]), 1)  # (1, Nt, P, D)
+        q = None
+        if model.cec is not None and self._cec is None:  # the learned control: parameters
+            q = model.cec.encode(vt, tt)
+        if self._cec is not None:
+            q = torch.cat(
+                [torch.cat(list(self.tokens[f"cec_{m}"]), 1) for m in self._cec.modalities], 1
+            )  # (1, sum of k*p, Dc), vision then touch
+        logits = model.forward_head(model.features_from_frame_tokens(vt, tt, q))
+        return self.p.to_predictions(torch.softmax(logits.float(), dim=1).cpu(), self.top_k)[0]
 
 
 # --- inputs of `convitac predict` --------------------------------------------------------------

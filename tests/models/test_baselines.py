@@ -247,11 +247,13 @@ def test_dino_vit_s16_release_loads_strictly_and_resamples_position_embeddings(t
         "dino_vit_s16", img_size=224, weights=str(tmp_path / "dino_full.pth")
     )
     assert torch.equal(enc2.backbone.state_dict()["pos_embed"], state["pos_embed"])
-    # The plain ViT row has no class token, so the DINO file does not fit it: an error, not a guess.
-    with pytest.raises(ValueError, match="1 unexpected.*cls_token"):
-        create_contrastive_encoder(
-            "vit_small", img_size=224, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth")
-        )
+    # A ViT without a class token takes the patch tokens' weights and position rows; the class
+    # token and its row are dropped, and the report says so.
+    plain = create_contrastive_encoder(
+        "vit_small", img_size=224, weights=str(tmp_path / "dino_deitsmall16_pretrain.pth")
+    )
+    assert torch.equal(plain.backbone.state_dict()["pos_embed"], state["pos_embed"][:, 1:])
+    assert "cls_token" in plain.backbone.weights_report["dropped"]
 
 
 def test_timm_imagenet_vit_layout_drops_the_classifier(tmp_path):

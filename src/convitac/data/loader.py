@@ -95,6 +95,15 @@ class BatchLoader:
             for idx in plan:
                 yield get_batch(idx)
             return
+        if get_batch is not None:  # workers read whole batches (memory-mapped slices), in order
+            yield from torch.utils.data.DataLoader(
+                _Batches(get_batch, plan),
+                batch_size=None,
+                num_workers=self.num_workers,
+                prefetch_factor=2,
+                persistent_workers=False,
+            )
+            return
         loader = torch.utils.data.DataLoader(
             _Indexed(self.dataset),
             batch_sampler=[list(map(int, b)) for b in plan],
@@ -102,6 +111,19 @@ class BatchLoader:
             collate_fn=_collate_with_index,
         )
         yield from loader
+
+
+class _Batches(torch.utils.data.Dataset):
+    """Item ``j`` is the ``j``-th planned batch: one ``get_batch`` call, no per-sample Python."""
+
+    def __init__(self, get_batch: Any, plan: list[np.ndarray]) -> None:
+        self.get_batch, self.plan = get_batch, plan
+
+    def __len__(self) -> int:
+        return len(self.plan)
+
+    def __getitem__(self, j: int) -> dict[str, Any]:
+        return self.get_batch(self.plan[j])
 
 
 class _Indexed(torch.utils.data.Dataset):

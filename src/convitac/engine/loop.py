@@ -64,6 +64,24 @@ def _devices(text: str) -> int | str | list[int]:
     return int(text)
 
 
+def speed_options(model: torch.nn.Module, run: RunConfig, fabric: Fabric) -> str:
+    """Apply ``run.attention`` (per device, dtype and phase) and ``run.compile`` to a model about
+    to be trained; returns the attention kernel chosen."""
+    from convitac.models.speed import (
+        attention_kernel,
+        maybe_compile,
+        set_attention,
+        set_patch_embed,
+    )
+
+    kernel = attention_kernel(run.attention, fabric.device.type, autocast_dtype(fabric), True)
+    set_attention(model, kernel, include_cec=run.attention != "auto")
+    if fabric.device.type == "cpu":  # measured faster there (benchmarks/bench_paper_scale.py)
+        set_patch_embed(model, "matmul")
+    maybe_compile(model, run.compile)
+    return kernel
+
+
 def setup_fabric(run: RunConfig) -> Fabric:
     """Build and launch Fabric from the run config (precision ``auto`` picks bf16 where it pays)."""
     accelerator = run.accelerator

@@ -28,7 +28,14 @@ from convitac.config import Config
 from convitac.data import create_dataset
 from convitac.data.transforms import normalize, simclr_augment, to_unit
 from convitac.engine.checkpoint import save_encoder
-from convitac.engine.loop import RunDir, build_optimizer, fit, setup_fabric, training_loader
+from convitac.engine.loop import (
+    RunDir,
+    build_optimizer,
+    fit,
+    setup_fabric,
+    speed_options,
+    training_loader,
+)
 from convitac.errors import UserError
 from convitac.losses.contrastive import DINOLoss
 from convitac.losses.ntxent import NTXentLoss
@@ -111,6 +118,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         dino_pretrain(cfg, fabric, encoder, train, run_dir)
     loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
     optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
+    speed_options(encoder, cfg.run, fabric)
     encoder, optimizer = fabric.setup(encoder, optimizer)
     loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
@@ -170,6 +178,7 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
     gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(trainable, "adamw", c.lr, c.weight_decay)
+    speed_options(model, cfg.run, fabric)
     model, optimizer = fabric.setup(model, optimizer)
     raw: Any = model.module if hasattr(model, "module") else model
     loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
@@ -276,6 +285,7 @@ def dino_pretrain(
     loss_fn = DINOLoss(c.dino_out_dim).to(fabric.device)
     params = [p for p in dino.parameters() if p.requires_grad]
     optimizer = build_optimizer(params, "adamw", c.lr, c.weight_decay)
+    speed_options(dino, cfg.run, fabric)
     model, optimizer = fabric.setup(dino, optimizer)
     raw: Any = model.module if hasattr(model, "module") else model
     loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)

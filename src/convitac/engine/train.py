@@ -40,6 +40,7 @@ from convitac.engine.loop import (
     build_optimizer,
     fit,
     setup_fabric,
+    speed_options,
     training_loader,
 )
 from convitac.errors import UserError
@@ -161,6 +162,8 @@ CONVITAC_KEYS = (
     "cec_tokens",
     "cec_residual",
     "cec_shared_proj",
+    "cec_frames",
+    "cec_image_size",
     "token_grid",
     "embed_dim",
     "depth",
@@ -186,6 +189,9 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     )
     m, defaults = cfg.model, ModelConfig()
     baseline = base_name(m.name)
+    for key in WEIGHT_KEYS:  # every model family takes local weight files for its encoders
+        if getattr(m, key) is not None:
+            kw[key] = getattr(m, key)
     for key in (*CONVITAC_KEYS, "drop_rate"):
         value = getattr(m, key)
         if baseline and key in CONVITAC_KEYS:
@@ -318,6 +324,7 @@ def train(
     t = cfg.train
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)
+    speed_options(model, cfg.run, fabric)
     model, optimizer = fabric.setup(model, optimizer)
     device = fabric.device
     amp = autocast_dtype(fabric)

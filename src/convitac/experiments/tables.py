@@ -134,9 +134,16 @@ def cell_config(
 
 
 def _key(cfg: Config, *parts: Any) -> str:
-    d = cfg.to_dict()
+    """The cell's identity: the config values that differ from the defaults (so a config key
+    added later, at its default, keeps every key), without where the cell is written."""
+    d, base = cfg.to_dict(), Config().to_dict()
     placement = ("name", "out_dir", "progress", "resume", "overwrite")  # where, not what
     d["run"] = {k: v for k, v in d["run"].items() if k not in placement}
+    d = {
+        section: {k: v for k, v in values.items() if base.get(section, {}).get(k) != v}
+        for section, values in d.items()
+        if isinstance(values, dict)
+    }
     blob = json.dumps([d, *parts], sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 

@@ -104,6 +104,11 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             counts the encoder would give: frames x P of each conditioning modality).
         shared_proj: one query projection for both modalities (Eq. 5's single projection of
             ``e^p``; chosen on val over 5 seeds, README "Notes on choices"), or one per modality.
+        frames: condition on the last ``frames`` frames of each modality only (``None``: all),
+            which divides ``E^c``'s cost by the frame count over ``frames``.
+        image_size: run ``E^c`` on frames resized to this side (``None``: as given); its tokens are
+            pooled to the same grid (or interpolated up to it), so the attention is unchanged in
+            shape and ``E^c``'s cost falls with the square of the size.
     """
 
     def __init__(
@@ -117,8 +122,15 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         attn_impl: str = "auto",
         learned_tokens: tuple[int, int] | None = None,
         shared_proj: bool = True,
+        frames: int | None = None,
+        image_size: int | None = None,
     ) -> None:
         super().__init__()
+        if frames is not None and frames < 1:
+            raise UserError(f"--model.cec_frames must be >= 1 (or null for all), got {frames}")
+        if image_size is not None and image_size < 8:
+            raise UserError(f"--model.cec_image_size must be >= 8 (or null), got {image_size}")
+        self.frames, self.image_size = frames, image_size
         if conditioning not in CONDITIONING[1:]:
             raise UserError(
                 f"conditioning must be one of {CONDITIONING[1:]} here, got {conditioning!r}"
@@ -180,16 +192,27 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             return self.queries.unsqueeze(0).expand(vision.shape[0], -1, -1)
         seqs = {"vision": [vision], "touch": [touch], "both": [vision, touch]}[self.conditioning]
         out = []
-        with torch.no_grad():
-            for x in seqs:
-                b = x.shape[0]
-                tok = self.encoder.forward_tokens(
-                    rearrange(x, "b n c h w -> (b n) c h w")
-                )  # ((B N), P, Dc)
-                if self.cec_tokens == "pooled":
-                    tok = tok.mean(1, keepdim=True)  # ((B N), 1, Dc)
-                out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=b))
+        for x in seqs:
+            if self.frames is not None:
+                x = x[:, -self.frames :]  # the last k frames (B, k, 3, H, W)
+            tok = self.encode_frames(rearrange(x, "b n c h w -> (b n) c h w"))  # ((B N), p, Dc)
+            out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=x.shape[0]))
         return torch.cat(out, 1)
+
+    @torch.no_grad()
+    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
+        """(M, 3, H, W) single frames -> (M, p, Dc) frozen tokens (resized first if asked).
+
+        Each frame's tokens depend on that frame only, so a stream can compute them once per
+        frame and keep them (``p`` is ``P``, or 1 for ``pooled``).
+        """
+        assert self.encoder is not None
+        if self.image_size is not None and frames.shape[-1] != self.image_size:
+            frames = F.interpolate(
+                frames, size=self.image_size, mode="bilinear", antialias=True, align_corners=False
+            )
+        tok = self.encoder.forward_tokens(frames)  # (M, P, Dc)
+        return tok.mean(1, keepdim=True) if self.cec_tokens == "pooled" else tok
 
     def num_vision_tokens(self, num_tokens: int, vision_frames: int, touch_frames: int) -> int:
         """How many of ``num_tokens`` query tokens (vision first) belong to the vision frames."""
@@ -199,6 +222,11 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             return num_tokens
         if self.conditioning == "touch":
             return 0
+        if self.frames is not None:
+            vision_frames, touch_frames = (
+                min(self.frames, vision_frames),
+                min(self.frames, touch_frames),
+            )
         return num_tokens * vision_frames // (vision_frames + touch_frames)
 
     def modality_ids(self, num_vision_tokens: int, num_touch_tokens: int) -> torch.Tensor:

@@ -99,13 +99,45 @@ class ContrastiveEncoder(nn.Module):
         return self.token_grid**2
 
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        """(M, 3, H, W) -> (M, P, Dc) tokens on the ``token_grid``."""
-        feats = self.backbone.forward_features(x)
+        """(M, 3, H, W) -> (M, P, Dc) tokens on the ``token_grid``.
+
+        Frames of another size than ``img_size`` (CEC's ``image_size`` option) run with the
+        position embedding resampled to their grid.
+        """
         if self.arch == "resnet":  # (M, C, h, w) feature map
+            feats = self.backbone.forward_features(x)
+            if feats.shape[-1] < self.token_grid:
+                feats = nn.functional.interpolate(feats, size=self.token_grid, mode="bilinear")
             feats = nn.functional.adaptive_avg_pool2d(feats, self.token_grid)
             return rearrange(feats, "m c h w -> m (h w) c")
+        if x.shape[-1] == self.config["img_size"]:
+            feats, grid = self.backbone.forward_features(x), self.grid
+        else:
+            feats, grid = self._features_at(x)
         tokens = feats[:, self.prefix :]  # (M, g*g, Dc)
-        return pool_tokens(tokens, self.grid, self.token_grid)
+        return pool_tokens(tokens, grid, self.token_grid)
+
+    def _features_at(self, x: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """The ViT's ``forward_features`` on frames of another size: same weights, the position
+        table resampled (bicubic, timm's ``resample_abs_pos_embed``) to the frames' grid."""
+        from timm.layers import resample_abs_pos_embed
+
+        vit = self.backbone
+        patch = int(vit.patch_embed.patch_size[0])
+        if x.shape[-1] % patch or x.shape[-2] != x.shape[-1]:
+            raise UserError(
+                f"E^c input of {tuple(x.shape[-2:])} px is not square or not a multiple of its "
+                f"{patch} px patches: choose --model.cec_image_size as a multiple of {patch}"
+            )
+        grid = x.shape[-1] // patch
+        t = vit.patch_embed.norm(vit.patch_embed.proj(x).flatten(2).transpose(1, 2))
+        pos = resample_abs_pos_embed(
+            vit.pos_embed, new_size=(grid, grid), num_prefix_tokens=self.prefix
+        )
+        if self.prefix:
+            t = torch.cat([vit.cls_token.expand(t.shape[0], -1, -1), t], 1)
+        t = vit.norm_pre(vit.pos_drop(t + pos))
+        return vit.norm(vit.blocks(t)), grid
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(M, 3, H, W) -> (M, proj_dim) projections for NT-Xent."""

@@ -80,13 +80,38 @@ class ConViTac(nn.Module):
         return_attention: bool = False,
     ) -> Any:
         """(B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, D) [, attention (B, heads, Lq, Lk)]."""
-        fused = self.fusion(self.vision_encoder(vision), self.touch_encoder(touch))  # (B, L, D)
+        if self.cec is not None and tokens is None:
+            tokens = self.cec.encode(vision, touch)
+        for x, enc in ((vision, self.vision_encoder), (touch, self.touch_encoder)):
+            if x.ndim != 5 or x.shape[1] != enc.num_frames:
+                raise ValueError(f"expected (B, {enc.num_frames}, 3, H, W), got {tuple(x.shape)}")
+        return self.features_from_frame_tokens(
+            self.vision_encoder.frames(vision),
+            self.touch_encoder.frames(touch),
+            tokens,
+            return_attention,
+        )
+
+    def features_from_frame_tokens(
+        self,
+        vision_tokens: torch.Tensor,
+        touch_tokens: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        return_attention: bool = False,
+    ) -> Any:
+        """The model after its per-frame work: (B, Nv, P, D), (B, Nt, P, D) frame tokens of the two
+        ViTs and the ``E^c`` query tokens -> (B, D). What a stream calls with kept tokens."""
+        fused = self.fusion(
+            self.vision_encoder.combine(vision_tokens), self.touch_encoder.combine(touch_tokens)
+        )  # (B, L, D)
         if self.cec is None:
             feats = self.fusion.pool(fused)  # type: ignore[operator]
             return (feats, None) if return_attention else feats
         if tokens is None:
-            tokens = self.cec.encode(vision, touch)
-        nv = self.cec.num_vision_tokens(tokens.shape[1], vision.shape[1], touch.shape[1])
+            raise ValueError("features_from_frame_tokens needs the E^c tokens when CEC is on")
+        nv = self.cec.num_vision_tokens(
+            tokens.shape[1], vision_tokens.shape[1], touch_tokens.shape[1]
+        )
         return self.cec(fused, tokens, nv, return_attention=return_attention)
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
@@ -96,6 +121,13 @@ class ConViTac(nn.Module):
         self, vision: torch.Tensor, touch: torch.Tensor, tokens: torch.Tensor | None = None
     ) -> torch.Tensor:
         return self.forward_head(self.forward_features(vision, touch, tokens))
+
+    def weights_report(self) -> dict[str, Any]:
+        """Where each trainable encoder's initial weights came from (file + SHA-256, or random)."""
+        return {
+            "vision_encoder": self.vision_encoder.frames.weights_report,
+            "touch_encoder": self.touch_encoder.frames.weights_report,
+        }
 
     def cam_target_layers(self) -> dict[str, nn.Module]:
         """Layers whose activations Grad-CAM explains: the last block of each modality's ViT."""
@@ -127,6 +159,10 @@ def create_convitac(
     contrastive_name: str = "vit_tiny",
     drop_rate: float = 0.0,
     drop_path_rate: float = 0.0,
+    vision_weights: str | None = None,
+    touch_weights: str | None = None,
+    cec_frames: int | None = None,
+    cec_image_size: int | None = None,
 ) -> ConViTac:
     """Build ConViTac from keyword hyperparameters (timm style).
 
@@ -135,6 +171,10 @@ def create_convitac(
     ``contrastive_name`` encoder is built and frozen: the ``random_frozen`` control, and what shape
     checks use. ``learned`` builds no encoder: the queries are parameters, as many as the encoder
     would give (frames x ``token_grid**2``; one per frame for ``cec_tokens="pooled"``).
+    ``vision_weights`` / ``touch_weights`` initialise each modality's ViT from a local file (see
+    :func:`~convitac.models.weights.load_backbone_weights`). ``cec_frames`` and ``cec_image_size``
+    make ``E^c`` cheap (the last k frames only; frames resized for it): see
+    :class:`~convitac.models.cec.ContrastiveEmbeddingConditioning`.
     """
     if conditioning not in CONDITIONING:
         raise UserError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
@@ -151,7 +191,7 @@ def create_convitac(
             torch.manual_seed(seeds[i])
             return build()
 
-    def encoder(n: int) -> SequenceEncoder:
+    def encoder(n: int, weights: str | None) -> SequenceEncoder:
         frames = FrameEncoder(
             img_size,
             patch_size,
@@ -160,11 +200,12 @@ def create_convitac(
             num_heads,
             token_grid=token_grid,
             drop_path_rate=drop_path_rate,
+            weights=weights,
         )
         return SequenceEncoder(frames, n)
 
-    vision_encoder = seeded(0, lambda: encoder(vision_frames))
-    touch_encoder = seeded(1, lambda: encoder(touch_frames))
+    vision_encoder = seeded(0, lambda: encoder(vision_frames, vision_weights))
+    touch_encoder = seeded(1, lambda: encoder(touch_frames, touch_weights))
     fuse = seeded(2, lambda: create_fusion(fusion, embed_dim))
     cec = None
     if conditioning != "none":
@@ -185,10 +226,15 @@ def create_convitac(
                 cec_tokens,
                 cec_residual,
                 attn_impl,
-                learned_tokens=(vision_frames * per_frame, touch_frames * per_frame)
+                learned_tokens=(
+                    min(vision_frames, cec_frames or vision_frames) * per_frame,
+                    min(touch_frames, cec_frames or touch_frames) * per_frame,
+                )
                 if learned
                 else None,
                 shared_proj=cec_shared_proj,
+                frames=cec_frames,
+                image_size=cec_image_size,
             )
 
         cec = seeded(3, build_cec)

@@ -17,7 +17,8 @@ from convitac.errors import UserError
 
 
 def pool_tokens(tokens: torch.Tensor, grid: int, token_grid: int) -> torch.Tensor:
-    """Average-pool a square token map to ``token_grid x token_grid`` tokens.
+    """Average-pool a square token map to ``token_grid x token_grid`` tokens (a smaller map, as
+    from a lower-resolution input, is interpolated up to it bilinearly).
 
     Args:
         tokens: (M, grid*grid, D).
@@ -27,7 +28,10 @@ def pool_tokens(tokens: torch.Tensor, grid: int, token_grid: int) -> torch.Tenso
     if grid == token_grid:
         return tokens
     x = rearrange(tokens, "m (h w) d -> m d h w", h=grid)  # (M, D, g, g)
-    x = F.adaptive_avg_pool2d(x, token_grid)  # (M, D, t, t)
+    if grid < token_grid:
+        x = F.interpolate(x, size=token_grid, mode="bilinear", align_corners=False)
+    else:
+        x = F.adaptive_avg_pool2d(x, token_grid)  # (M, D, t, t)
     return rearrange(x, "m d h w -> m (h w) d")
 
 
@@ -41,6 +45,9 @@ class FrameEncoder(nn.Module):
         token_grid: side of the output token grid; ``P = token_grid**2`` (the paper uses P = 16).
             A larger native grid is average-pooled down to it.
         drop_rate, drop_path_rate: regularisation, as in timm.
+        weights: a local ViT file (timm/ImageNet or DINO ViT layout, class token or not) loaded
+            strictly, position embeddings resampled to this grid; ``weights_report`` says what
+            was loaded (file, SHA-256) or ``{"init": "random"}``.
     """
 
     def __init__(
@@ -54,6 +61,7 @@ class FrameEncoder(nn.Module):
         token_grid: int = 4,
         drop_rate: float = 0.0,
         drop_path_rate: float = 0.0,
+        weights: str | None = None,
     ) -> None:
         super().__init__()
         if img_size % patch_size:
@@ -81,6 +89,11 @@ class FrameEncoder(nn.Module):
             drop_rate=drop_rate,
             drop_path_rate=drop_path_rate,
         )
+        self.weights_report: dict[str, Any] = {"init": "random"}
+        if weights is not None:
+            from convitac.models.weights import load_backbone_weights
+
+            self.weights_report = load_backbone_weights(self.vit, weights)
 
     @property
     def num_tokens(self) -> int:
@@ -118,5 +131,15 @@ class SequenceEncoder(nn.Module):
         """(B, N, 3, H, W) -> (B, P, D)."""
         if x.ndim != 5 or x.shape[1] != self.num_frames:
             raise ValueError(f"expected (B, {self.num_frames}, 3, H, W), got {tuple(x.shape)}")
-        tokens = self.frames(x)  # (B, N, P, D)
+        return self.combine(self.frames(x))
+
+    def combine(self, tokens: torch.Tensor) -> torch.Tensor:
+        """(B, N, P, D) per-frame tokens -> (B, P, D): Eq. 1's concatenation and linear map.
+
+        Split from :meth:`forward` so a stream can encode each frame once and keep its tokens.
+        """
+        if tokens.ndim != 4 or tokens.shape[1] != self.num_frames:
+            raise ValueError(
+                f"expected (B, {self.num_frames}, 3, H, W) frames, got {tokens.shape[1]} frames"
+            )
         return self.proj(rearrange(tokens, "b n p d -> b p (n d)"))  # (B, P, D)

@@ -79,6 +79,12 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
     dropped = sorted(k for k in state if k.startswith(CLASSIFIER))
     state = {k: v for k, v in state.items() if not k.startswith(CLASSIFIER)}
     own = module.state_dict()
+    if "cls_token" in state and "cls_token" not in own and "pos_embed" in own:
+        # A class-token ViT (timm/ImageNet, DINO) into one without: the patch tokens' weights
+        # and their position rows carry over; the class token and its position row are dropped.
+        state.pop("cls_token")
+        state["pos_embed"] = state["pos_embed"][:, 1:]
+        dropped += ["cls_token", "pos_embed[:, 0] (the class token's position)"]
     own_keys = {k for k in own if not k.startswith(CLASSIFIER)}
     missing = sorted(own_keys - set(state))
     unexpected = sorted(set(state) - own_keys)

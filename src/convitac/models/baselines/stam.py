@@ -26,6 +26,7 @@ import torch
 from einops import rearrange
 from torch import nn
 
+from convitac.errors import UserError
 from convitac.models.baselines.common import Baseline, ResNetTrunk, check_frames, register_sizes
 
 
@@ -39,9 +40,12 @@ class STAM(Baseline):
         stem_width: int | None = None,
         touch_weights: str | None = None,
         drop_rate: float = 0.0,
+        vision_weights: str | None = None,
         **data: Any,
     ) -> None:
         super().__init__()
+        if vision_weights is not None:
+            raise UserError("stam reads touch only: it has no vision encoder for vision_weights")
         self.num_classes = num_classes
         self.touch_trunk = ResNetTrunk(arch, widths, layers, touch_weights, stem_width)
         c = self.touch_trunk.num_features
