@@ -109,13 +109,19 @@ def configure(
 
 
 # ---- one training step / one inference batch, per variant -------------------------------------
-def train_step(
-    model: torch.nn.Module, variant: str, dtype: torch.dtype | None, batch: int, size: int
-) -> Callable[[], None]:
-    g = torch.Generator().manual_seed(1)
+def inputs(batch: int, size: int, seed: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Normalised 2+2-frame vision and touch batches and labels on the benchmark's device."""
+    g = torch.Generator().manual_seed(seed)
     v = normalize(torch.rand(batch, 2, 3, size, size, generator=g)).to(DEVICE)
     t = normalize(torch.rand(batch, 2, 3, size, size, generator=g)).to(DEVICE)
     y = torch.randint(NUM_CLASSES, (batch,), generator=g).to(DEVICE)
+    return v, t, y
+
+
+def train_step(
+    model: torch.nn.Module, variant: str, dtype: torch.dtype | None, batch: int, size: int
+) -> Callable[[], None]:
+    v, t, y = inputs(batch, size, seed=1)
     trainable = [p for p in model.parameters() if p.requires_grad]
     if variant == "bare":
         opt: torch.optim.Optimizer = torch.optim.AdamW(trainable, lr=1e-4)
@@ -141,9 +147,7 @@ def train_step(
 def infer_step(
     model: torch.nn.Module, variant: str, dtype: torch.dtype | None, batch: int, size: int
 ) -> Callable[[], None]:
-    g = torch.Generator().manual_seed(2)
-    v = normalize(torch.rand(batch, 2, 3, size, size, generator=g)).to(DEVICE)
-    t = normalize(torch.rand(batch, 2, 3, size, size, generator=g)).to(DEVICE)
+    v, t, _ = inputs(batch, size, seed=2)
     model.eval()
 
     @torch.no_grad()

@@ -97,7 +97,7 @@ class Predictor:
         from convitac.models.speed import attention_kernel, set_attention, set_patch_embed
 
         self.model = model.eval().to(device)
-        kind = self.device_type(device)
+        kind = torch.device(device).type
         set_attention(self.model, attention_kernel("auto", kind, None, False), include_cec=False)
         if kind == "cpu":
             set_patch_embed(self.model, "matmul")
@@ -111,10 +111,6 @@ class Predictor:
         self.task = spec.get("task")
         n = int(spec.get("num_classes") or kw["num_classes"])
         self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
-
-    @staticmethod
-    def device_type(device: str) -> str:
-        return torch.device(device).type
 
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu") -> Predictor:
@@ -211,10 +207,11 @@ class StreamPredictor:
         """Add one frame pair; a :class:`Prediction` when a full window ends here, else None."""
         v = as_frames(vision_frame, self.p.image_size, 1, "vision frame")[0]
         t = as_frames(touch_frame, self.p.image_size, 1, "touch frame")[0]
-        self.vision.append(v)
-        self.touch.append(t)
-        if self.cached:
+        if self.cached:  # the tokens are kept, not the frames
             self._encode_frame(v, t)
+        else:
+            self.vision.append(v)
+            self.touch.append(t)
         self.pushed += 1
         need = max(self.p.vision_frames, self.p.touch_frames)
         if self.pushed < need or (self.pushed - need) % self.stride:

@@ -4,19 +4,13 @@ import numpy as np
 import pytest
 import torch
 
-from convitac.config import build_config
+from convitac.config import DEMO_QUICK, build_config
 from convitac.engine.pretrain import pretrain
 from convitac.engine.train import train
 
 TINY = {
+    **DEMO_QUICK,  # the demo's smoke settings, a little larger and in fp32
     "synthetic.num_samples": 160,
-    "synthetic.num_objects": 24,
-    "data.image_size": 32,
-    "data.vision_frames": 2,
-    "data.touch_frames": 2,
-    "model.name": "test_convitac",
-    "contrastive.encoder": "test_vit",
-    "contrastive.epochs": 1,
     "contrastive.batch_size": 32,
     "train.epochs": 2,
     "train.batch_size": 32,

@@ -148,6 +148,9 @@ class FolderDataset:
         split: keep only rows of this split (``None``: all rows).
         image_size: resize frames to this square size (``None``: keep, all must match).
         skip_missing: drop rows whose files are missing instead of failing; ``skipped`` counts them.
+        allow_duplicates: drop rows listing the same frames as an earlier row (with a warning).
+        check_files: check that every listed frame exists (off: read the manifest's rules and
+            classes only).
     """
 
     def __init__(
@@ -157,6 +160,7 @@ class FolderDataset:
         image_size: int | None = None,
         skip_missing: bool = False,
         allow_duplicates: bool = False,
+        check_files: bool = True,
     ) -> None:
         path = Path(root)
         self.manifest = path if path.suffix == ".csv" else path / MANIFEST
@@ -194,7 +198,7 @@ class FolderDataset:
         for row in rows:
             if split is not None and row["split"] != split:
                 continue
-            absent = [p for p in row["vision"] + row["touch"] if not p.is_file()]
+            absent = [p for p in row["vision"] + row["touch"] if check_files and not p.is_file()]
             if absent:
                 if not skip_missing:
                     raise DataError(

@@ -35,7 +35,7 @@ from convitac.data.loader import BatchLoader
 from convitac.data.transforms import prepare
 from convitac.engine.checkpoint import export_model, load_model_and_spec
 from convitac.engine.evaluate import format_confusion, score
-from convitac.engine.train import declared_classes, select_task, task_labels
+from convitac.engine.train import declared_names, select_task, task_labels
 from convitac.errors import MissingFileError, UserError
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -117,11 +117,12 @@ def probe(
         )
     s = probe_settings(cfg)
     task = cfg.data.task
+    declared = declared_names(cfg)
     splits, num_classes = select_task(
         splits if splits is not None else create_dataset(cfg),
         task,
         cfg.data.dataset,
-        declared_classes(cfg).get(task, 0),
+        len(declared.get(task, [])),
     )
     sample = splits["train"][0]
     kwargs = dict(pre_spec["kwargs"])
@@ -204,7 +205,7 @@ def probe(
         "contrastive": None,
         "task": task,
         "num_classes": num_classes,
-        "class_names": class_names(cfg, task, num_classes),
+        "class_names": class_names(declared, task, num_classes),
         "input": input_spec(kwargs),
         "precision": "32-true",
         "stage": "probe",

@@ -70,7 +70,7 @@ def declared_names(cfg: Config) -> dict[str, list[str]]:
 
         if not cfg.data.root:
             return {}
-        return FolderDataset(cfg.data.root, split="__none__", allow_duplicates=True).classes
+        return FolderDataset(cfg.data.root, allow_duplicates=True, check_files=False).classes
     from convitac.data.real import LOADERS
 
     loader = LOADERS.get(cfg.data.dataset)
@@ -92,9 +92,10 @@ def declared_names(cfg: Config) -> dict[str, list[str]]:
     return names
 
 
-def class_names(cfg: Config, task: str, num_classes: int) -> list[str]:
-    """Names of a task's classes as the dataset defines them (they travel with the model)."""
-    names = declared_names(cfg).get(task)
+def class_names(declared: dict[str, list[str]], task: str, num_classes: int) -> list[str]:
+    """Names of a task's classes as the dataset declares them (``declared_names``; they travel
+    with the model), or ``task_i`` where it declares none."""
+    names = declared.get(task)
     if names is None or len(names) != num_classes:
         names = [f"{task}_{i}" for i in range(num_classes)]
     return names
@@ -280,14 +281,15 @@ def train(
         )
     fabric = setup_fabric(cfg.run)
     task = cfg.data.task
+    declared = declared_names(cfg)  # once: it reads a folder's manifest or builds the world
     splits, num_classes = select_task(
         splits if splits is not None else create_dataset(cfg),
         task,
         cfg.data.dataset,
-        declared_classes(cfg).get(task, 0),
+        len(declared.get(task, [])),
     )
     train_ds = splits["train"]
-    names = class_names(cfg, task, num_classes)  # built once: the synthetic world names them
+    names = class_names(declared, task, num_classes)
     warn_missing_classes(splits, task, names, fabric.print)
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
     if "val" not in splits:
