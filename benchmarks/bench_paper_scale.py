@@ -4,6 +4,7 @@
     python benchmarks/bench_paper_scale.py --quick              # convitac_micro at 64 px: a smoke run
     python benchmarks/bench_paper_scale.py --profile            # where a bf16 training step goes
     python benchmarks/bench_paper_scale.py --sections compile   # run.compile against eager
+    python benchmarks/bench_paper_scale.py --sections kernels   # attention and patch-embed kernels
 
 One process; every variant of a (precision, batch) group is timed in turn, the group repeated
 ``--reps`` times (median and min-max reported), so a noisy neighbour slows every variant alike.
@@ -384,6 +385,54 @@ def profile(args: argparse.Namespace, name: str, size: int) -> None:
     print()
 
 
+def kernel_table(args: argparse.Namespace, name: str, size: int) -> None:
+    """One ViT of the model (timm, as ConViTac builds it) on a batch of frames: each kernel choice
+    against the other, fwd+bwd (training) and fwd (inference), bf16; time ratio > 1: the first
+    choice is slower."""
+    from convitac.models.encoders import FrameEncoder
+
+    big = name == "convitac_small"
+    torch.manual_seed(0)
+    enc = FrameEncoder(size, 16, 384 if big else 64, 12 if big else 2, 6 if big else 4).to(DEVICE)
+    x = torch.randn(args.batch[-1], 1, 3, size, size, device=DEVICE)
+
+    def run(attn: str, patch: str, train: bool) -> Callable[[], None]:
+        def step() -> None:
+            set_attention(enc, attn)
+            set_patch_embed(enc, patch)
+            with autocast(torch.bfloat16), torch.set_grad_enabled(train):
+                y = enc(x)
+            if train:
+                y.float().sum().backward()
+
+        return step
+
+    print(fmt_row(["frames", "phase", "choice", "A ms", "B ms", "A / B"]))
+    print(fmt_row(["---"] * 6))
+    for train in (True, False):
+        pairs = {
+            "attention: SDPA (A) vs explicit (B)": (run("sdpa", "conv", train), run("math", "conv", train)),
+            "patch embedding: conv (A) vs matmul (B)": (run("math", "conv", train), run("math", "matmul", train)),
+        }  # fmt: skip
+        for label, (a, b) in pairs.items():
+            times = run_group({"A": a, "B": b}, args.reps, args.steps)
+            ta, tb = statistics.median(times["A"]), statistics.median(times["B"])
+            phase = "train" if train else "infer"
+            print(
+                fmt_row(
+                    [
+                        x.shape[0],
+                        phase,
+                        label,
+                        f"{ta * 1e3:.0f}",
+                        f"{tb * 1e3:.0f}",
+                        f"{ta / tb:.2f}",
+                    ]
+                )
+            )
+    print()
+
+
 def cec_table(args: argparse.Namespace, name: str, size: int) -> None:
     """CEC's inference overhead per setting: each repetition times every setting in turn and the
     overhead is the median over repetitions of (time with the setting / time without CEC) - 1,
@@ -472,7 +521,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=1)
     ap.add_argument("--stream-frames", type=int, nargs="+", default=[2, 4, 8])
     ap.add_argument("--sections", nargs="+", default=["speed", "cec", "loader", "stream"],
-                    choices=["speed", "cec", "loader", "stream", "profile", "compile"])  # fmt: skip
+                    choices=["speed", "kernels", "cec", "loader", "stream", "profile", "compile"])  # fmt: skip
     ap.add_argument("--cec-reps", type=int, default=7)
     ap.add_argument("--profile", action="store_true", help="only the bf16 training-step profile")
     ap.add_argument("--step-rate", type=float, default=None,
@@ -494,6 +543,8 @@ def main() -> None:
         return
     if "speed" in args.sections:
         speed_tables(args, name, size)
+    if "kernels" in args.sections:
+        kernel_table(args, name, size)
     if "cec" in args.sections:
         cec_table(args, name, size)
     if "loader" in args.sections:

@@ -20,8 +20,8 @@ def attention_kernel(impl: str, device_type: str, dtype: torch.dtype | None, tra
     """The attention kernel to use: ``sdpa`` (``F.scaled_dot_product_attention``) or ``math``.
 
     ``auto`` takes the explicit form for training on a CPU under bf16, where SDPA's backward is
-    slower (measured on this project's CPU: a ViT-S/16 block stack at 224 px, batch 16, trains
-    about 1.2x faster with the explicit form, while inference is about 4% faster with SDPA), and
+    slower (``benchmarks/bench_paper_scale.py --sections kernels``: a ViT-S/16 at 224 px on 16
+    frames trains 1.32x faster with the explicit form, and infers 1.12x faster with SDPA), and
     SDPA everywhere else (on CUDA it dispatches to flash / memory-efficient kernels).
     """
     if impl not in ATTENTION:
