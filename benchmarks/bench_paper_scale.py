@@ -321,8 +321,8 @@ def loader_table(args: argparse.Namespace, size: int, step_rate: float | None) -
 
 
 def stream_table(args: argparse.Namespace, name: str, size: int) -> None:
+    from convitac.deploy.predict import Predictor
     from convitac.engine.train import input_spec
-    from convitac.predict import Predictor
 
     print(fmt_row(["N frames", "windowed ms/prediction", "ring buffer ms/prediction", "speed-up"]))
     print(fmt_row(["---"] * 4))

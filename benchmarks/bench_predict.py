@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from convitac.export_onnx import export_onnx, onnx_parity
-from convitac.predict import Predictor
+from convitac.deploy.onnx import export_onnx, onnx_parity
+from convitac.deploy.predict import Predictor
 
 
 def _quartiles(xs: list[float]) -> tuple[float, float, float]:

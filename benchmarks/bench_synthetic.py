@@ -12,7 +12,7 @@ import time
 
 import torch
 
-from convitac.data.synthetic import SyntheticWorld
+from convitac.data.worlds.procedural import SyntheticWorld
 
 
 def rate(threads: int, frames: int, size: int, n: int = 1024) -> float:

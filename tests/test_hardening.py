@@ -8,7 +8,7 @@ import stat
 
 import pytest
 
-from convitac import cli
+from convitac.cli import inspect as cli_inspect
 from convitac.cli import main
 from convitac.config import build_config
 from convitac.engine.train import train
@@ -56,7 +56,7 @@ def test_an_internal_error_is_not_flattened_into_a_message(monkeypatch):
     def broken(args, cfg):
         raise ValueError("an internal invariant broke")
 
-    monkeypatch.setattr(cli, "cmd_list", broken)
+    monkeypatch.setattr(cli_inspect, "cmd_list", broken)
     with pytest.raises(ValueError, match="internal invariant"):
         main(["list", "models"])
 
@@ -76,14 +76,16 @@ def test_a_permission_or_space_problem_is_a_message_and_other_os_errors_keep_the
     def denied(args, cfg):
         raise PermissionError(errno.EACCES, "Permission denied", "/data/runs/x")
 
-    monkeypatch.setattr(cli, "cmd_list", denied)  # (tests run as root here: chmod is no test)
+    monkeypatch.setattr(
+        cli_inspect, "cmd_list", denied
+    )  # (tests run as root here: chmod is no test)
     assert main(["list", "models"]) == 1
     assert capsys.readouterr().err.strip() == "error: Permission denied (/data/runs/x)"
 
     def other(args, cfg):
         raise OSError(errno.EIO, "I/O error")
 
-    monkeypatch.setattr(cli, "cmd_list", other)
+    monkeypatch.setattr(cli_inspect, "cmd_list", other)
     with pytest.raises(OSError, match="I/O error"):
         main(["list", "models"])
 
@@ -191,7 +193,7 @@ def test_stage1_honours_the_token_grid(tmp_path):
 
 def test_demo_uses_run_out_dir_and_refuses_a_conflict(tmp_path, capsys, monkeypatch):
     seen = {}
-    import convitac.engine.demo as demo
+    import convitac.experiments.demo as demo
 
     monkeypatch.setattr(demo, "run_demo", lambda cfg, out_dir, **kw: seen.setdefault("out", out_dir) and 0)  # fmt: skip
     assert main(["demo", "--quick", "--run.out_dir", str(tmp_path / "d")]) == 0

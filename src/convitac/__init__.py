@@ -16,7 +16,7 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # before timm is imported anywhere
 
 from typing import Any
 
-__version__ = "0.1.0"
+from convitac.version import __version__
 
 __all__ = [
     "Predictor",
@@ -84,7 +84,7 @@ def load_model(path: str | os.PathLike[str]) -> Any:
 def __getattr__(name: str) -> Any:
     """``convitac.Predictor`` is imported on first use (it pulls in torch and the models)."""
     if name == "Predictor":
-        from convitac.predict import Predictor
+        from convitac.deploy.predict import Predictor
 
         return Predictor
     raise AttributeError(f"module 'convitac' has no attribute {name!r}")

@@ -59,7 +59,7 @@ class DataConfig:
 
 @dataclass
 class SyntheticConfig:
-    """The procedural visual-tactile world (see :mod:`convitac.data.synthetic`)."""
+    """The procedural visual-tactile world (see :mod:`convitac.data.worlds.procedural`)."""
 
     num_samples: int = 3000
     num_objects: int = 80  # distinct physical objects; splits are by object

@@ -14,3 +14,7 @@ class UserError(ValueError):
 
 class MissingFileError(UserError, FileNotFoundError):
     """A file or directory the user named does not exist."""
+
+
+class DataError(UserError):
+    """Bad input data; the message names the file (and row) at fault."""

@@ -19,7 +19,9 @@ from convitac.cli import build_parser, main
 SNAPSHOT = Path(__file__).with_name("help_snapshot.json")
 
 
-def _commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+def _commands(
+    parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()
+) -> list[tuple[str, ...]]:
     out = [prefix]
     for action in parser._actions:
         if isinstance(action, argparse._SubParsersAction):
@@ -28,7 +30,9 @@ def _commands(parser: argparse.ArgumentParser, prefix: tuple[str, ...] = ()) -> 
     return out
 
 
-def help_texts(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> dict[str, str]:
+def help_texts(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> dict[str, str]:
     monkeypatch.setenv("COLUMNS", "100")  # argparse wraps to the terminal width
     texts = {}
     for cmd in _commands(build_parser()):

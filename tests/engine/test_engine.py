@@ -149,7 +149,7 @@ def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
 
 
 def test_class_count_comes_from_the_dataset_not_the_labels_seen(tmp_path, tiny_data):
-    from convitac.engine.train import declared_classes, select_task
+    from convitac.data.tasks import declared_classes, select_task
 
     cfg = _cfg(tmp_path)
     assert declared_classes(cfg)["material"] == cfg.synthetic.num_materials

@@ -6,7 +6,7 @@ import math
 import pytest
 
 from convitac.config import build_config
-from convitac.engine.demo import QUICK
+from convitac.experiments.demo import QUICK
 from convitac.experiments.stats import paired, t_quantile_975
 from convitac.experiments.study import parse_variant, run_study
 

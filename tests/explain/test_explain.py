@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from convitac.bench import bench, format_bench, write_bench
 from convitac.data.transforms import prepare
+from convitac.deploy.bench import bench, format_bench, write_bench
 from convitac.explain.attention import cec_attention_maps
 from convitac.explain.gradcam import modality_cams, vit_reshape_transform
 from convitac.explain.pca import pca_2d

@@ -145,8 +145,8 @@ def test_cec_image_size_runs_e_c_on_resized_frames_with_resampled_positions():
     ids=["both", "none", "touch-last2", "learned", "lowres-sws"],
 )
 def test_streaming_with_cached_tokens_equals_the_windowed_model(kw):
+    from convitac.deploy.predict import Predictor
     from convitac.engine.train import input_spec
-    from convitac.predict import Predictor
 
     model = _model(**kw)
     spec = {"kwargs": KW, "input": input_spec(KW), "num_classes": 5}

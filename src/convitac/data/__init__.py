@@ -5,11 +5,11 @@ from __future__ import annotations
 from typing import Any
 
 from convitac.config import Config, DataConfig, SyntheticConfig
-from convitac.data.folder import DataError, FolderDataset
+from convitac.data.formats.folder import FolderDataset
 from convitac.data.loader import BatchLoader
 from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
-from convitac.data.synthetic import SyntheticWorld
-from convitac.errors import UserError
+from convitac.data.worlds.procedural import SyntheticWorld
+from convitac.errors import DataError, UserError
 from convitac.registry import DATASETS
 
 __all__ = [

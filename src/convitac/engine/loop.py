@@ -23,12 +23,12 @@ import torch
 from lightning.fabric import Fabric
 from tqdm import tqdm
 
-from convitac import __version__
 from convitac.config import Config, RunConfig
 from convitac.data.loader import BatchLoader
 from convitac.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
 from convitac.engine.evaluate import precision_dtype
 from convitac.errors import UserError
+from convitac.version import __version__
 
 
 def cpu_has_bf16() -> bool:

@@ -32,10 +32,10 @@ import torch.nn.functional as F
 from convitac.config import Config
 from convitac.data import create_dataset
 from convitac.data.loader import BatchLoader
+from convitac.data.tasks import declared_names, select_task, task_labels
 from convitac.data.transforms import prepare
 from convitac.engine.checkpoint import export_model, load_model_and_spec
 from convitac.engine.evaluate import format_confusion, score
-from convitac.engine.train import declared_names, select_task, task_labels
 from convitac.errors import MissingFileError, UserError
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -197,7 +197,8 @@ def probe(
     head.load_state_dict(best_state)
     root = source.parent if source.name == "export" else source
     out = root / f"probe-{task}-{s['features']}"
-    from convitac.engine.train import class_names, input_spec
+    from convitac.data.tasks import class_names
+    from convitac.engine.train import input_spec
 
     spec = {
         "name": pre_spec["name"],

@@ -11,13 +11,12 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 
-from convitac.config import TASKS, Config
+from convitac.config import Config
 from convitac.data import create_dataset
-from convitac.data.sample import BINARY_NAMES, ArrayDataset
+from convitac.data.tasks import class_names, declared_names, select_task, warn_missing_classes
 from convitac.data.transforms import light_augment, normalize, to_unit
 from convitac.engine.checkpoint import (
     atomic_save,
@@ -45,116 +44,6 @@ from convitac.engine.loop import (
 )
 from convitac.errors import UserError
 from convitac.models import create_contrastive_encoder, create_model, param_mib
-
-
-def task_labels(ds: Any, task: str) -> np.ndarray:
-    if isinstance(ds, ArrayDataset):
-        return np.asarray(ds.labels[task])
-    return np.array([ds[i]["labels"][task] for i in range(len(ds))])
-
-
-def declared_classes(cfg: Config) -> dict[str, int]:
-    """Class counts a dataset defines, whatever subset of classes a split happens to contain."""
-    return {t: len(names) for t, names in declared_names(cfg).items()}
-
-
-def declared_names(cfg: Config) -> dict[str, list[str]]:
-    """Each task's class names, in label order, as the dataset defines them."""
-    if cfg.data.dataset == "synthetic":
-        from convitac.data import world_from_config
-
-        materials = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
-        return {"material": materials, **BINARY_NAMES}
-    if cfg.data.dataset == "folder":
-        from convitac.data.folder import FolderDataset
-
-        if not cfg.data.root:
-            return {}
-        return FolderDataset(cfg.data.root, allow_duplicates=True, check_files=False).classes
-    from convitac.data.real import LOADERS
-
-    loader = LOADERS.get(cfg.data.dataset)
-    if loader is None:
-        return {}
-    counts = dict(loader.num_classes())
-    names: dict[str, list[str]] = {}
-    for t, n in counts.items():
-        if t in BINARY_NAMES and n == 2:
-            names[t] = list(BINARY_NAMES[t])
-        elif t == "material" and cfg.data.dataset in ("touch_and_go", "objectfolder_real"):
-            import importlib
-
-            names[t] = list(importlib.import_module(f"convitac.data.{cfg.data.dataset}").MATERIALS)
-        else:
-            names[t] = [f"{t}_{i}" for i in range(n)]
-        if len(names[t]) != n:
-            names[t] = [f"{t}_{i}" for i in range(n)]
-    return names
-
-
-def class_names(declared: dict[str, list[str]], task: str, num_classes: int) -> list[str]:
-    """Names of a task's classes as the dataset declares them (``declared_names``; they travel
-    with the model), or ``task_i`` where it declares none."""
-    names = declared.get(task)
-    if names is None or len(names) != num_classes:
-        names = [f"{task}_{i}" for i in range(num_classes)]
-    return names
-
-
-def warn_missing_classes(
-    splits: dict[str, Any], task: str, names: list[str], say: Any = print
-) -> dict[str, list[str]]:
-    """Warn, per split, about classes with no sample (their accuracy would read 0 silently).
-
-    ``splits`` maps a split's name to its dataset or to its label array.
-    """
-    absent: dict[str, list[str]] = {}
-    for split, ds in splits.items():
-        y = ds if isinstance(ds, np.ndarray) else task_labels(ds, task)
-        counts = np.bincount(y[y >= 0], minlength=len(names))
-        missing = [names[i] for i in range(len(names)) if counts[i] == 0]
-        if missing:
-            absent[split] = missing
-            say(
-                f"warning: {split} split ({len(y)} samples) has no {task} sample of "
-                f"{len(missing)} class(es): {', '.join(missing)}; per-class counts "
-                + ", ".join(f"{n} {int(c)}" for n, c in zip(names, counts, strict=False))
-            )
-    return absent
-
-
-def select_task(
-    splits: dict[str, Any], task: str, dataset: str, declared: int = 0
-) -> tuple[dict[str, Any], int]:
-    """Keep samples that have a label for ``task``; returns the splits and the class count.
-
-    The count is the dataset's ``declared`` one (a label beyond it is an error); with none
-    declared, the largest label + 1.
-    """
-    if task not in TASKS:
-        raise UserError(f"data.task must be one of {TASKS}, got {task!r}")
-    if "train" not in splits:
-        raise UserError(f"dataset {dataset!r} has no 'train' split (splits: {sorted(splits)})")
-    out, top = {}, -1
-    for name, ds in splits.items():
-        y = task_labels(ds, task)
-        keep = np.flatnonzero(y >= 0)
-        if len(keep) == 0:
-            if name == "train":
-                raise UserError(
-                    f"dataset {dataset!r} has no {task!r} labels; choose another data.task"
-                )
-            continue
-        out[name] = ds if len(keep) == len(y) else ds.subset(keep)
-        label = int(y[keep].max())
-        if declared and label >= declared:
-            raise UserError(
-                f"dataset {dataset!r}, {name} split: {task} label {label} is outside the "
-                f"{declared} classes the dataset declares (0..{declared - 1})"
-            )
-        top = max(top, label)
-    return out, max(top + 1, declared, 2)
-
 
 CONVITAC_KEYS = (
     "fusion",

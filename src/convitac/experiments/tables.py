@@ -509,8 +509,8 @@ def _readme(
 ) -> str:
     import torch
 
-    from convitac import __version__
     from convitac.engine.loop import git_sha
+    from convitac.version import __version__
 
     cell_s = sum(float(r["wall_s"]) for r in cache.rows.values())
     lines = [

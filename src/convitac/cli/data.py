@@ -1,0 +1,188 @@
+"""``convitac data synth | limits | show | prepare | verify``: make, look at, cache and check data."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from convitac.cli.options import Commands
+from convitac.config import Config
+from convitac.errors import MissingFileError, UserError
+
+
+def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import world_from_config
+    from convitac.data.formats.folder import MANIFEST, write_folder
+
+    if (Path(args.out) / MANIFEST).exists() and not args.overwrite:
+        raise UserError(
+            f"{Path(args.out) / MANIFEST} exists: refusing to overwrite a dataset (pass --overwrite, "
+            "or choose another --out)"
+        )
+
+    world = world_from_config(cfg.data, cfg.synthetic)
+    print(world.summary())
+    ds = world.generate(cfg.synthetic.num_samples)
+    splits = world.split_indices(ds)
+    manifest = write_folder(ds, args.out, splits, {"material": list(world.materials.names)})
+    counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
+    print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
+    if args.videos:
+        from convitac.data.formats.folder import write_videos
+
+        files = write_videos(ds, args.out, splits.get(args.video_split, splits[next(iter(splits))]))
+        print(f"wrote {', '.join(str(f) for f in files)}")
+    return 0
+
+
+def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import world_from_config
+
+    world = world_from_config(cfg.data, cfg.synthetic)
+    lim = world.limits(args.scenes, seed=args.seed)
+    print(
+        f"Best achievable accuracy on held-out objects ({args.scenes} Monte-Carlo scenes, "
+        f"{world.num_materials} materials, {world.distractors} distractors, "
+        f"confuser_prob {world.confuser_prob}):"
+    )
+    print("| task | vision only | touch only | both | +/- |\n|---|---|---|---|---|")
+    for task, row in lim.items():
+        print(
+            f"| {task} | {row['vision']:.4f} | {row['touch']:.4f} | {row['both']:.4f} | "
+            f"{row['error']:.4f} |"
+        )
+    print("| grasp | n/a | n/a | n/a | depends on continuous press depth and size |")
+    return 0
+
+
+def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data import FolderDataset, world_from_config
+    from convitac.viz.contact_sheet import contact_sheet
+
+    names = None
+    if args.source == "synthetic":
+        world = world_from_config(cfg.data, cfg.synthetic)
+        ds: Any = world.generate(max(args.num, 1))
+        names = world.materials.names
+    else:
+        ds = FolderDataset(args.source, image_size=None)
+    path = contact_sheet(ds, args.out, num_samples=args.num, material_names=names)
+    print(f"wrote {path}")
+    return 0
+
+
+def _apply_dataset_flags(
+    args: argparse.Namespace, cfg: Config, allowed: tuple[str, ...] = ()
+) -> None:
+    if args.dataset:
+        cfg.data.dataset = args.dataset
+    if args.root:
+        cfg.data.root = args.root
+    from convitac.data.real import LOADERS
+
+    names = sorted(LOADERS) + list(allowed)
+    if cfg.data.dataset not in names:
+        raise UserError(f"--dataset must be one of {names}, got {cfg.data.dataset!r}")
+    if not cfg.data.root:
+        raise UserError(f"--root is needed: the {cfg.data.dataset} directory")
+    root = Path(cfg.data.root)
+    if not root.exists():
+        raise MissingFileError(f"--root {root} does not exist")
+    if root.is_file() and not (cfg.data.dataset == "folder" and root.suffix == ".csv"):
+        raise UserError(f"--root {root} is a file; expected the {cfg.data.dataset} directory")
+
+
+def cmd_data_prepare(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data.real import prepare
+
+    _apply_dataset_flags(args, cfg)
+    out = prepare(cfg.data.dataset, cfg.data, args.out, progress=cfg.run.progress)
+    print(f"cache ready: train with --data.dataset {cfg.data.dataset} --data.cache {out}")
+    return 0
+
+
+def cmd_data_verify(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.data.formats.index import format_problems
+    from convitac.data.real import verify
+    from convitac.data.verify import verify_folder
+
+    _apply_dataset_flags(args, cfg, allowed=("folder",))
+    if cfg.data.dataset == "folder":
+        return 1 if verify_folder(str(cfg.data.root), cfg.data.allow_duplicates) else 0
+    entries, problems = verify(cfg.data.dataset, cfg.data)
+    if problems:
+        print(format_problems(problems, cfg.data.dataset, cfg.data.root or ""))
+        return 1
+    print(f"{cfg.data.dataset} at {cfg.data.root}: OK, {len(entries)} samples, no problems")
+    return 0
+
+
+def register(cmds: Commands) -> None:
+    data = cmds.sub.add_parser(
+        "data",
+        help="make, look at, prepare and verify datasets",
+        formatter_class=cmds.fmt,
+        allow_abbrev=False,
+    )
+    dsub = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+    p = cmds.add(
+        "synth",
+        "write the synthetic world in the folder format (manifest.csv + PNG)",
+        cmd_data_synth,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument(
+        "--videos",
+        action="store_true",
+        help="also write one split as vision.mp4 + touch.mp4 with per-frame labels (frames.csv)",
+    )
+    p.add_argument("--video-split", default="test", help="the split the videos show")
+    p.add_argument("--overwrite", action="store_true", help="replace a dataset already at --out")
+    p = cmds.add(
+        "limits",
+        "best achievable accuracy per task from vision only, touch only and both (synthetic world)",
+        cmd_data_limits,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
+    p.add_argument("--scenes", type=int, default=1_000_000, help="Monte-Carlo scene draws")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Monte-Carlo draws")
+    p = cmds.add(
+        "show",
+        "write a contact sheet PNG of samples",
+        cmd_data_show,
+        ("data", "synthetic"),
+        None,
+        dsub,
+    )
+    p.add_argument("source", help="a folder-format directory, or 'synthetic'")
+    p.add_argument("--out", default="sheet.png", help="PNG path")
+    p.add_argument("--num", type=int, default=8, help="number of samples (rows)")
+
+    for name, help_text, handler in (
+        (
+            "prepare",
+            "decode a real dataset once into a resized uint8 cache (resumable)",
+            cmd_data_prepare,
+        ),
+        (
+            "verify",
+            "check a real dataset tree and list every problem (exit 1 if any)",
+            cmd_data_verify,
+        ),
+    ):
+        p = cmds.add(name, help_text, handler, ("data", "run"), None, dsub)
+        p.add_argument(
+            "--dataset",
+            default=None,
+            help="touch_and_go | objectfolder_real | feeling_of_success"
+            + (" | folder (your own manifest.csv)" if name == "verify" else ""),
+        )
+        p.add_argument("--root", default=None, help="the dataset directory as downloaded")
+        if name == "prepare":
+            p.add_argument("--out", required=True, help="cache directory")

@@ -1,0 +1,158 @@
+"""``convitac demo``, ``study``, ``tables`` and ``probe``: experiments that train and compare models."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from convitac.cli.options import ALL, Commands
+from convitac.config import DEMO_QUICK, Config
+from convitac.errors import UserError
+
+
+def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.demo import run_demo
+
+    given = getattr(args, "run.out_dir", None)
+    if given and args.out and Path(given) != Path(args.out):
+        raise UserError(
+            f"--out {args.out} and --run.out_dir {given} disagree: the demo writes everything "
+            "under one directory (give one of them)"
+        )
+    if getattr(args, "run.name", None):
+        raise UserError(
+            "--run.name does not apply to `convitac demo`: it names its runs itself (pretrain, "
+            "train-TASK-cec, train-TASK-no_cec) inside --out"
+        )
+    out = Path(args.out or given or "runs/demo")
+    return run_demo(cfg, out_dir=out, quick=args.quick, tasks=tuple(args.tasks))
+
+
+def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.study import run_study
+
+    variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
+    res = run_study(cfg, variants, args.seeds, args.out, args.reference, cfg.run.progress)
+    print(res["files"]["md"].read_text())
+    print("files: " + ", ".join(str(f) for f in res["files"].values()))
+    return 0
+
+
+def cmd_probe(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.probe import probe
+
+    res = probe(cfg, args.run)
+    print(f"probe directory: {res['run_dir']}")
+    return 0
+
+
+def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
+    import shlex
+    import sys
+
+    from convitac.experiments.tables import TABLE_IDS, run_tables
+
+    tables: list[int | str] = []
+    for t in args.table:
+        tables += list(TABLE_IDS) if t == "all" else [int(t) if t.isdigit() else t]
+    overrides = {k: v for k, v in vars(args).items() if "." in k}
+    command = "convitac " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+    res = run_tables(
+        tables, args.data, args.seeds, args.budget, args.out, overrides, cfg.run.progress, command
+    )
+    for tid, f in res["files"].items():
+        if tid != "readme":
+            print(f["md"].read_text())
+    print(f"tables written to {args.out} in {res['wall_s']:.0f} s (see {res['files']['readme']})")
+    return 0
+
+
+def register_demo(cmds: Commands) -> None:
+    command = cmds.add
+    p = command(
+        "demo",
+        "the whole method on the synthetic world: pretrain, train with and without CEC, evaluate",
+        cmd_demo,
+        ("data", "synthetic", "model", "contrastive", "train", "run"),
+        "demo",
+    )
+    p.add_argument(
+        "--out",
+        default=None,
+        help="demo output directory (same as --run.out_dir; default runs/demo)",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a smoke test in seconds, not a result: "
+        + ", ".join(f"{k} {v}" for k, v in DEMO_QUICK.items()),
+    )
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=["material", "grasp"],
+        help="tasks to train (material, hardness, roughness, grasp)",
+    )
+
+
+def register(cmds: Commands) -> None:
+    command = cmds.add
+    p = command(
+        "study",
+        "variants x seeds: train each variant on each seed's world, select on val, test once, "
+        "compare in pairs (results.csv, results.md, study.png; resumable)",
+        cmd_study,
+        ALL,
+        "demo",
+    )
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["no_cec,learned,random_frozen,cec"],
+        help="built-in variants, comma- or space-separated: no_cec, learned, random_frozen, cec, "
+        "cec_residual, cec_per_modality_proj, cec_stage1_aug",
+    )
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        help="a custom variant NAME:section.key=value,... (repeatable)",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="seeds")
+    p.add_argument(
+        "--reference",
+        default=None,
+        help="variant the others are paired against (default: the first)",
+    )
+    p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
+    p = command(
+        "probe",
+        "fit the frozen linear probe of a self-supervised baseline (vt_cmc, ssvtp, mvitac), "
+        "selected on val",
+        cmd_probe,
+        ("data", "synthetic", "probe", "run"),
+        None,
+    )
+    p.add_argument(
+        "run", help="a `convitac pretrain --model.name vt_cmc|ssvtp|mvitac` run directory"
+    )
+    p = command(
+        "tables",
+        "the paper's Tables I-V: rows x columns x seeds, selected on val, paired against the "
+        "table's reference, beside the paper's numbers (resumable)",
+        cmd_tables,
+        (*ALL, "probe"),
+        None,
+    )
+    p.add_argument(
+        "--table", nargs="+", default=["all"], help="1 2 3 4 5, all, or a table YAML path"
+    )
+    p.add_argument(
+        "--data",
+        default="synthetic",
+        help="synthetic | touch_and_go | objectfolder_real | feeling_of_success (real datasets "
+        "read --data.cache or --data.root)",
+    )
+    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds")
+    p.add_argument("--budget", default="smoke", help="smoke | demo | paper")
+    p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")

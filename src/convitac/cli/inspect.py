@@ -1,0 +1,152 @@
+"""``convitac list``, ``explain`` and ``bench``: what is registered, what a model looks at, what it
+costs to run."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from convitac.cli.options import Commands, given_options
+from convitac.config import Config, preset_names
+from convitac.errors import UserError
+
+
+def cmd_list(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac import list_datasets, list_encoders, list_models
+
+    what = {
+        "models": list_models,
+        "datasets": list_datasets,
+        "encoders": list_encoders,
+        "presets": preset_names,
+    }[args.what]
+    for name in what():
+        print(name)
+    return 0
+
+
+def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.checkpoint import load_model_and_spec
+    from convitac.engine.saved import data_for_model, model_path
+    from convitac.explain.report import explain, format_scores, label_of
+
+    paths = [Path(args.model)] + ([Path(args.compare)] if args.compare else [])
+    loaded = [load_model_and_spec(model_path(p)) for p in paths]
+    tasks = {spec["task"] for _, spec in loaded}
+    if len(tasks) > 1:
+        raise UserError(f"--compare needs models of one task, got {sorted(tasks)}")
+    task = tasks.pop()
+    splits = data_for_model(
+        model_path(paths[0]),
+        cfg,
+        task,
+        args.split,
+        given_options(args, "data", "synthetic"),
+        bool(args.config),
+        loaded[0][1],
+    )
+    entries: list[tuple[str, Any]] = []
+    for (model, spec), p in zip(loaded, paths, strict=True):
+        label = label_of(spec)
+        if any(label == e[0] for e in entries):
+            label = f"{label} ({p.name})"
+        entries.append((label, model))
+    # sws/add/concat and CEC-or-not ordered as given; the no-CEC model first reads like the paper
+    entries.sort(key=lambda e: e[0] != "without CEC")
+    names = None
+    if cfg.data.dataset == "synthetic" and task == "material":
+        from convitac.data import world_from_config
+
+        names = list(world_from_config(cfg.data, cfg.synthetic).materials.names)
+    res = explain(
+        entries,
+        splits[args.split],
+        args.out,
+        n=args.n,
+        max_score=args.max_score,
+        contact_radius=args.contact_radius,
+        class_names=names,
+        task=task,
+    )
+    if res["scores"]:
+        print(format_scores(res["scores"]))
+    else:
+        print("no ground-truth contact in this data: pictures only")
+    print("wrote " + ", ".join(str(f) for f in res["files"]))
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.deploy.bench import bench, format_bench, write_bench
+
+    if args.config:  # a preset or YAML gives the defaults; explicit flags still win
+        args.model = args.model or cfg.model.name
+        args.image_size = args.image_size or cfg.data.image_size
+        args.frames = args.frames or cfg.data.vision_frames
+    args.model = args.model or "convitac_small"
+    args.image_size = args.image_size or 224
+    args.frames = args.frames or 2
+    rows = bench(
+        model=args.model,
+        image_size=args.image_size,
+        frames=args.frames,
+        batch_size=args.batch_size,
+        repeats=args.repeats,
+        precisions=args.precisions,
+        device=args.device,
+    )
+    print(
+        f"{args.model} at {args.image_size} px, {args.frames}+{args.frames} frames, median of "
+        f"{args.repeats} interleaved repeats (warm-up excluded), on {args.device}:"
+    )
+    print(format_bench(rows))
+    if args.out:
+        print(f"wrote {write_bench(rows, args.out)}")
+    return 0
+
+
+def register_list(cmds: Commands) -> None:
+    command = cmds.add
+    p = command("list", "list registered models, datasets, encoders or presets", cmd_list)
+    p.add_argument("what", choices=["models", "datasets", "encoders", "presets"])
+
+
+def register(cmds: Commands) -> None:
+    command = cmds.add
+    p = command(
+        "explain",
+        "Grad-CAM per modality, CEC attention and PCA, scored against the true contact",
+        cmd_explain,
+        ("data", "synthetic"),
+        None,
+    )
+    p.add_argument("model", help="a run directory, best.ckpt or an export directory")
+    p.add_argument("--compare", default=None, help="a second model (e.g. the run without CEC)")
+    p.add_argument("--split", default="test", help="which split to explain and score")
+    p.add_argument("--n", type=int, default=16, help="samples in the pictures")
+    p.add_argument("--max-score", type=int, default=None, help="score at most this many samples")
+    p.add_argument(
+        "--contact-radius",
+        type=float,
+        default=0.12,
+        help="vision contact region: disc around the sensor tip, radius as a share of the image side",
+    )
+    p.add_argument("--out", required=True, help="output directory")
+    p = command(
+        "bench",
+        "parameters, latency and throughput with and without CEC",
+        cmd_bench,
+        ("data", "model"),
+        None,
+    )
+    p.add_argument(
+        "--model", default=None, help="a registered ConViTac model (default: convitac_small)"
+    )
+    p.add_argument("--image-size", type=int, default=None, help="frame side (default: 224)")
+    p.add_argument("--frames", type=int, default=None, help="frames per modality (default: 2)")
+    p.add_argument("--batch-size", type=int, default=8, help="batch of the throughput run")
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--out", default=None, help="also write the rows to FILE.csv or FILE.json")

@@ -1,0 +1,148 @@
+"""Options every command shares: ``--config`` and one ``--section.key`` option per config field,
+the short device flags, and the factory that adds a subcommand with them."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from convitac.config import Config, build_config, iter_fields, override, preset_names
+from convitac.errors import UserError
+
+Handler = Callable[[argparse.Namespace, Config], int]
+# Every section of the config: what the training commands take.
+ALL = ("data", "synthetic", "model", "contrastive", "train", "run")
+
+
+def _type_name(tp: Any) -> str:
+    return str(tp).replace("typing.", "").replace("<class '", "").replace("'>", "")
+
+
+def add_config_args(
+    parser: argparse.ArgumentParser,
+    sections: Sequence[str],
+    preset: str | None,
+    shown: tuple[str, Config] | None = None,
+) -> None:
+    """Add ``--config`` and one ``--section.key VALUE`` option per config field of ``sections``.
+
+    ``shown`` is ``(name, config)`` of a ``--config`` given with ``--help``: the help then lists
+    that config's values instead of the base defaults.
+    """
+    parser.add_argument(
+        "--config",
+        default=preset,
+        help=f"preset name ({', '.join(preset_names())}) or YAML path",
+    )
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    source = f", from --config {shown[0]}" if shown else ""
+    for key, tp, default, note in iter_fields(shown[1] if shown else Config()):
+        section = key.split(".")[0]
+        if section not in sections:
+            continue
+        if section not in groups:
+            groups[section] = parser.add_argument_group(f"{section} options")
+        groups[section].add_argument(
+            f"--{key}",
+            dest=key,
+            default=argparse.SUPPRESS,
+            metavar=_type_name(tp).upper().replace(" | NONE", "?"),
+            help=f"{note} (default: {default}{source})".replace("%", "%%").strip(),
+        )
+
+
+def help_config(argv: Sequence[str]) -> tuple[str, Config] | None:
+    """With ``--help``, the config that ``--config NAME`` names (to show its values)."""
+    if not ({"-h", "--help"} & set(argv)):
+        return None
+    for i, a in enumerate(argv):
+        name = a.partition("=")[2] if a.startswith("--config=") else None
+        if a == "--config" and i + 1 < len(argv):
+            name = argv[i + 1]
+        if name:
+            try:
+                return name, build_config(name, {})
+            except UserError:
+                return None  # the command itself then reports the bad --config
+    return None
+
+
+def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
+    """Preset, then the ``--section.key`` options given, then unknown ``--a.b`` ones (an error)."""
+    overrides = {k: v for k, v in vars(args).items() if "." in k}
+    cfg = build_config(getattr(args, "config", None), overrides)
+    it = iter(extra)
+    sections = getattr(args, "sections", None)
+    for token in it:
+        if token.startswith("--") and "." in token:
+            key, _, value = token[2:].partition("=")
+            section = key.split(".")[0]
+            if sections is not None and section in {f.name for f in dataclasses.fields(cfg)}:
+                if section not in sections:
+                    name = " ".join(
+                        x for x in (args.command, getattr(args, "data_command", None)) if x
+                    )
+                    raise UserError(
+                        f"--{key} does not apply to `convitac {name}`"
+                        + (
+                            f" (its options: {', '.join(f'--{s}.*' for s in sections)})"
+                            if sections
+                            else " (it takes no config options)"
+                        )
+                    )
+            override(cfg, key, value if value else next(it, ""))  # raises: names valid keys
+        else:
+            raise UserError(f"unrecognised argument {token!r}")
+    return cfg
+
+
+def given_options(args: argparse.Namespace, *sections: str) -> dict[str, Any]:
+    """The dotted ``--section.key`` values given on the command line for ``sections``."""
+    return {k: v for k, v in vars(args).items() if k.split(".")[0] in sections and "." in k}
+
+
+class Commands:
+    """Adds subcommands that share the config options, ``--skip-missing`` and the device flags.
+
+    ``shown`` is ``(name, config)`` of a ``--config`` given with ``--help`` (its values are shown).
+    """
+
+    def __init__(self, sub: Any, shown: tuple[str, Config] | None) -> None:
+        self.sub, self.shown = sub, shown
+        self.fmt = argparse.ArgumentDefaultsHelpFormatter
+
+    def add(
+        self,
+        name: str,
+        help: str,
+        handler: Handler,
+        sections: Sequence[str] = (),
+        preset: str | None = None,
+        parent: Any = None,
+    ) -> argparse.ArgumentParser:
+        p = (parent or self.sub).add_parser(
+            name, help=help, description=help, formatter_class=self.fmt, allow_abbrev=False
+        )
+        if sections:
+            if self.shown is None and preset is not None:  # the command's own preset, e.g. demo
+                add_config_args(p, sections, preset, (preset, build_config(preset, {})))
+            else:
+                add_config_args(p, sections, preset, self.shown)
+        if "data" in sections:
+            p.add_argument(
+                "--skip-missing",
+                action="store_true",
+                help="skip and count bad samples (same as --data.skip_missing true)",
+            )
+        if "run" in sections:
+            for flag in ("accelerator", "devices", "precision"):
+                p.add_argument(
+                    f"--{flag}",
+                    dest=f"run.{flag}",
+                    default=argparse.SUPPRESS,
+                    help=f"same as --run.{flag}",
+                )
+        p.set_defaults(handler=handler, sections=tuple(sections))
+        return p

@@ -1,0 +1,110 @@
+"""``convitac pretrain``, ``train`` and ``eval``: the two stages, and scoring a saved model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from convitac.cli.options import ALL, Commands, given_options
+from convitac.config import Config
+from convitac.errors import UserError
+
+
+def cmd_pretrain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.pretrain import pretrain
+
+    res = pretrain(cfg)
+    print(f"contrastive encoder: {res['encoder']}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.train import train
+
+    res = train(cfg, args.contrastive_encoder)
+    print(f"run directory: {res['run_dir']}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
+    import torch
+
+    from convitac.engine.checkpoint import load_model_and_spec
+    from convitac.engine.evaluate import eval_report, format_confusion, precision_dtype, score
+    from convitac.engine.saved import data_for_model
+
+    path = Path(args.checkpoint)
+    model, spec = load_model_and_spec(path)
+    asked = getattr(args, "data.task", None)
+    if asked is not None and asked != spec["task"]:
+        raise UserError(
+            f"--data.task {asked}: {path} was trained for {spec['task']!r} and scores only that task"
+        )
+    splits = data_for_model(
+        path,
+        cfg,
+        spec["task"],
+        args.split,
+        given_options(args, "data", "synthetic"),
+        bool(args.config),
+        spec,
+    )
+    # The same scoring function and precision as the run's own final evaluation (eval.json).
+    # (--precision overrides it.)
+    precision = getattr(args, "run.precision", None) or spec.get("precision")
+    m = score(
+        model,
+        splits[args.split],
+        spec["task"],
+        spec["num_classes"],
+        "cuda" if torch.cuda.is_available() else "cpu",
+        precision_dtype(precision),
+    )
+    print(
+        f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']}, "
+        f"precision {precision or '32-true'})"
+    )
+    print(
+        f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
+    )
+    print("confusion matrix (rows: true class, columns: predicted)")
+    print(format_confusion(m["confusion"], spec.get("class_names")))
+    if args.out:
+        report = eval_report(
+            spec["task"],
+            args.split,
+            path,
+            spec.get("class_names"),
+            m,
+            dataset=cfg.data.dataset,
+            precision=precision or "32-true",
+        )
+        Path(args.out).write_text(json.dumps(report, indent=2))
+    return 0
+
+
+def register(cmds: Commands) -> None:
+    command = cmds.add
+    command("pretrain", "Stage 1: SimCLR-pretrain the contrastive encoder", cmd_pretrain, ALL, None)
+    p = command(
+        "train",
+        "Stage 2: train a classifier (ConViTac with or without CEC) and evaluate it",
+        cmd_train,
+        ALL,
+        None,
+    )
+    p.add_argument(
+        "--contrastive-encoder", default=None, help="Stage-1 encoder file or pretrain run directory"
+    )
+    p = command(
+        "eval",
+        "evaluate a checkpoint or export directory",
+        cmd_eval,
+        ("data", "synthetic", "run"),
+        None,
+    )
+    p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
+    p.add_argument("--split", default="test", help="which split to score")
+
+    p.add_argument("--out", default=None, help="also write the metrics as JSON here")

@@ -1,0 +1,377 @@
+"""Use a trained model: :class:`Predictor` for arrays, files, manifests and live streams.
+
+``Predictor.from_pretrained(path)`` takes a run directory, a ``best.ckpt`` or an ``export/``
+directory; everything it needs (task, class names, image size, frame counts, normalisation)
+comes from the model's ``config.json``. Frames go through the same conversion as training
+(:func:`convitac.data.decode.image_to_frame`: any mode to RGB, bilinear resize), then the same
+scaling and normalisation (:func:`convitac.data.transforms.prepare`).
+
+``predictor.stream()`` returns a :class:`StreamPredictor`: ``push(vision_frame, touch_frame)``
+keeps the last ``Nv`` / ``Nt`` frames and returns a prediction once the window is full (every
+``stride`` pushes), computed by the windowed model on that window.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import json
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from PIL import Image
+
+from convitac.data.decode import image_to_frame, read_image
+from convitac.data.transforms import prepare
+from convitac.errors import DataError, UserError
+
+
+@dataclass
+class Prediction:
+    """One prediction: the class, its probability and the top-k, plus where the input came from."""
+
+    label: int
+    name: str
+    probability: float
+    top: list[tuple[str, float]]
+    source: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            **self.source,
+            "predicted": self.label,
+            "class": self.name,
+            "probability": self.probability,
+            "top": [{"class": n, "probability": p} for n, p in self.top],
+        }
+
+
+def _model_dir(path: Path) -> Path:
+    """A run directory's ``export/``; an export directory or checkpoint itself."""
+    if path.is_dir() and not (path / "config.json").is_file() and (path / "export").is_dir():
+        return path / "export"
+    return path
+
+
+def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
+    """(N, H, W, C) or (N, C, H, W) uint8 arrays/tensors, or a list of PIL images or paths ->
+    (count, 3, size, size) uint8, through the training conversion."""
+    if isinstance(frames, (list, tuple)) and frames and isinstance(frames[0], (str, Path)):
+        out = [read_image(Path(f), size, f"{what}: ") for f in frames]
+    elif isinstance(frames, (list, tuple)) and frames and isinstance(frames[0], Image.Image):
+        out = [image_to_frame(im, size) for im in frames]
+    else:
+        arr = (
+            frames.detach().cpu().numpy()
+            if isinstance(frames, torch.Tensor)
+            else np.asarray(frames)
+        )
+        if arr.ndim == 3:  # one frame
+            arr = arr[None]
+        if arr.ndim != 4:
+            raise UserError(
+                f"{what}: expected frames (N, H, W, 3) or (N, 3, H, W), got shape {arr.shape}"
+            )
+        if arr.dtype != np.uint8:
+            raise UserError(f"{what}: expected uint8 frames (0-255), got {arr.dtype}")
+        if arr.shape[1] in (1, 3, 4) and arr.shape[-1] not in (1, 3, 4):
+            arr = arr.transpose(0, 2, 3, 1)  # channels first -> last
+        out = []
+        for f in arr:
+            im = Image.fromarray(f[..., 0] if f.shape[-1] == 1 else f)
+            out.append(image_to_frame(im, size))
+    if len(out) != count:
+        raise UserError(f"{what}: the model takes {count} frames per sample, got {len(out)}")
+    return np.stack(out)
+
+
+class Predictor:
+    """A trained model and what it needs to read inputs; see the module docstring."""
+
+    def __init__(self, model: torch.nn.Module, spec: dict[str, Any], device: str = "cpu") -> None:
+        from convitac.models.speed import attention_kernel, set_attention, set_patch_embed
+
+        self.model = model.eval().to(device)
+        kind = torch.device(device).type
+        set_attention(self.model, attention_kernel("auto", kind, None, False), include_cec=False)
+        if kind == "cpu":
+            set_patch_embed(self.model, "matmul")
+        self.spec = spec
+        self.device = torch.device(device)
+        kw = spec["kwargs"]
+        inp = spec.get("input") or {}
+        self.image_size = int(inp.get("image_size", kw["img_size"]))
+        self.vision_frames = int(inp.get("vision_frames", kw["vision_frames"]))
+        self.touch_frames = int(inp.get("touch_frames", kw["touch_frames"]))
+        self.task = spec.get("task")
+        n = int(spec.get("num_classes") or kw["num_classes"])
+        self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
+
+    @classmethod
+    def from_pretrained(cls, path: str | Path, device: str = "cpu") -> Predictor:
+        from convitac.engine.checkpoint import load_model_and_spec
+
+        model, spec = load_model_and_spec(_model_dir(Path(path)))
+        if spec.get("stage") == "pretrain":
+            raise UserError(
+                f"{path} is a self-supervised pretraining export with no classifier: fit its probe "
+                "with `convitac probe RUN` and predict with RUN/probe-*/export"
+            )
+        return cls(model, spec, device)
+
+    @torch.no_grad()
+    def predict_batch(
+        self, vision: np.ndarray, touch: np.ndarray, top_k: int = 3
+    ) -> list[Prediction]:
+        """(B, Nv, 3, S, S), (B, Nt, 3, S, S) uint8 -> one :class:`Prediction` per sample."""
+        v = prepare(torch.from_numpy(np.ascontiguousarray(vision)).to(self.device))
+        t = prepare(torch.from_numpy(np.ascontiguousarray(touch)).to(self.device))
+        probs = torch.softmax(self.model(v, t).float(), dim=1).cpu()
+        return self.to_predictions(probs, top_k)
+
+    def to_predictions(self, probs: torch.Tensor, top_k: int = 3) -> list[Prediction]:
+        """(B, classes) probabilities -> one :class:`Prediction` per row."""
+        k = min(top_k, probs.shape[1])
+        out = []
+        for row in probs:
+            p, i = row.topk(k)
+            top = [
+                (self.class_names[j], float(q)) for q, j in zip(p.tolist(), i.tolist(), strict=True)
+            ]
+            out.append(Prediction(int(i[0]), self.class_names[int(i[0])], float(p[0]), top))
+        return out
+
+    def __call__(self, vision_frames: Any, touch_frames: Any, top_k: int = 3) -> Prediction:
+        """One sample: ``Nv`` camera and ``Nt`` tactile frames (arrays, tensors, images or paths)."""
+        v = as_frames(vision_frames, self.image_size, self.vision_frames, "vision")
+        t = as_frames(touch_frames, self.image_size, self.touch_frames, "touch")
+        return self.predict_batch(v[None], t[None], top_k)[0]
+
+    def stream(self, stride: int = 1, top_k: int = 3, cache: bool = True) -> StreamPredictor:
+        """A :class:`StreamPredictor`: push frame pairs, get a prediction per full window."""
+        return StreamPredictor(self, stride, top_k, cache)
+
+
+class StreamPredictor:
+    """Sliding-window prediction over a live (camera, tactile) frame stream.
+
+    A window of ``N`` frames shares ``N - 1`` with the previous one. For ConViTac the per-frame
+    work (each modality's ViT, and the frozen ``E^c`` on that frame) depends on that frame alone,
+    so it runs once per frame and its tokens wait in a ring buffer; a prediction then costs one
+    frame per encoder plus the frame fusion, CEC's attention and the head. The outputs equal the
+    windowed model's (a test). Other models recompute the window (``cached`` is False).
+    """
+
+    def __init__(
+        self, predictor: Predictor, stride: int = 1, top_k: int = 3, cache: bool = True
+    ) -> None:
+        if stride < 1:
+            raise UserError(f"stride must be >= 1, got {stride}")
+        self.p, self.stride, self.top_k = predictor, stride, top_k
+        nv, nt = predictor.vision_frames, predictor.touch_frames
+        self.vision: collections.deque[np.ndarray] = collections.deque(maxlen=nv)
+        self.touch: collections.deque[np.ndarray] = collections.deque(maxlen=nt)
+        model = predictor.model
+        self.cached = cache and hasattr(model, "features_from_frame_tokens")
+        cec = getattr(model, "cec", None)
+        self._cec = cec if cec is not None and cec.cacheable else None
+        k = getattr(self._cec, "frames", None) if self._cec is not None else None
+        # Ring buffers of per-frame tokens: the ViTs' (P, D) and E^c's (p, Dc) per modality.
+        self.tokens: dict[str, collections.deque[torch.Tensor]] = {
+            "vision": collections.deque(maxlen=nv),
+            "touch": collections.deque(maxlen=nt),
+            "cec_vision": collections.deque(maxlen=min(k or nv, nv)),
+            "cec_touch": collections.deque(maxlen=min(k or nt, nt)),
+        }
+        self.pushed = 0
+
+    @torch.no_grad()
+    def _encode_frame(self, vision: np.ndarray, touch: np.ndarray) -> None:
+        model: Any = self.p.model
+        dev = self.p.device
+        for mod, frame, enc in (
+            ("vision", vision, model.vision_encoder),
+            ("touch", touch, model.touch_encoder),
+        ):
+            x = prepare(torch.from_numpy(np.ascontiguousarray(frame[None, None])).to(dev))
+            self.tokens[mod].append(enc.frames(x)[:, 0])  # (1, P, D)
+            if self._cec is not None and mod in self._cec.modalities:
+                self.tokens[f"cec_{mod}"].append(self._cec.encode_frames(x[:, 0]))  # (1, p, Dc)
+
+    def push(self, vision_frame: Any, touch_frame: Any) -> Prediction | None:
+        """Add one frame pair; a :class:`Prediction` when a full window ends here, else None."""
+        v = as_frames(vision_frame, self.p.image_size, 1, "vision frame")[0]
+        t = as_frames(touch_frame, self.p.image_size, 1, "touch frame")[0]
+        if self.cached:  # the tokens are kept, not the frames
+            self._encode_frame(v, t)
+        else:
+            self.vision.append(v)
+            self.touch.append(t)
+        self.pushed += 1
+        need = max(self.p.vision_frames, self.p.touch_frames)
+        if self.pushed < need or (self.pushed - need) % self.stride:
+            return None
+        if self.cached:
+            pred = self._predict_cached()
+        else:
+            pred = self.p.predict_batch(
+                np.stack(self.vision)[None], np.stack(self.touch)[None], self.top_k
+            )[0]
+        pred.source = {"frame": self.pushed - 1}
+        return pred
+
+    @torch.no_grad()
+    def _predict_cached(self) -> Prediction:
+        model: Any = self.p.model
+        vt = torch.stack(list(self.tokens["vision"]), 1)  # (1, Nv, P, D)
+        tt = torch.stack(list(self.tokens["touch"]), 1)  # (1, Nt, P, D)
+        q = None
+        if model.cec is not None and self._cec is None:  # the learned control: parameters
+            q = model.cec.encode(vt, tt)
+        if self._cec is not None:
+            q = torch.cat(
+                [torch.cat(list(self.tokens[f"cec_{m}"]), 1) for m in self._cec.modalities], 1
+            )  # (1, sum of k*p, Dc), vision then touch
+        logits = model.forward_head(model.features_from_frame_tokens(vt, tt, q))
+        return self.p.to_predictions(torch.softmax(logits.float(), dim=1).cpu(), self.top_k)[0]
+
+
+# --- inputs of `convitac predict` --------------------------------------------------------------
+def read_manifest(
+    path: Path, predictor: Predictor
+) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
+    """A folder-format manifest (``vision``, ``touch`` columns of ``;``-separated paths, labels
+    optional) -> rows, vision (M, Nv, 3, S, S), touch (M, Nt, 3, S, S)."""
+    if not path.is_file():
+        raise DataError(f"no manifest at {path}")
+    rows, vis, tac = [], [], []
+    with path.open(newline="") as fh:
+        reader = csv.DictReader(fh)
+        for col in ("vision", "touch"):
+            if col not in (reader.fieldnames or []):
+                raise DataError(f"{path}: missing column {col!r} (columns: {reader.fieldnames})")
+        for line, raw in enumerate(reader, start=2):
+            where = f"{path} row {line}"
+            frames = {}
+            for mod, count in (
+                ("vision", predictor.vision_frames),
+                ("touch", predictor.touch_frames),
+            ):
+                cells = [c.strip() for c in (raw[mod] or "").split(";") if c.strip()]
+                if len(cells) != count:
+                    raise DataError(
+                        f"{where}: {len(cells)} {mod} frame(s), the model takes {count} "
+                        f"({predictor.image_size} px, {predictor.vision_frames}+{predictor.touch_frames} frames)"
+                    )
+                frames[mod] = np.stack(
+                    [read_image(path.parent / c, predictor.image_size, f"{where}: ") for c in cells]
+                )
+            vis.append(frames["vision"])
+            tac.append(frames["touch"])
+            label = (raw.get(predictor.task or "") or "").strip()
+            rows.append({"row": line, "label": int(label) if label not in ("", "-1") else None})
+    if not rows:
+        raise DataError(f"{path}: no rows")
+    return rows, np.stack(vis), np.stack(tac)
+
+
+def read_video(path: Path, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """All frames of a video as (T, 3, S, S) uint8 and their times in seconds."""
+    from convitac.data.decode import optional_module
+
+    av = optional_module("av", "video", "reading videos")
+    if not path.is_file():
+        raise DataError(f"no video file at {path}")
+    frames: list[np.ndarray] = []
+    times: list[float] = []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            for frame in container.decode(stream):
+                frames.append(image_to_frame(frame.to_image(), size))
+                times.append(float(frame.time) if frame.time is not None else len(times))
+    except av.error.FFmpegError as e:  # type: ignore[attr-defined]
+        raise DataError(f"unreadable video {path}: {e}") from None
+    if not frames:
+        raise DataError(f"video {path} has no frames")
+    return np.stack(frames), np.asarray(times)
+
+
+def pair_streams(tv: np.ndarray, tt: np.ndarray, how: str) -> np.ndarray:
+    """For every camera frame, the index of its tactile frame: same index, or nearest in time."""
+    if how == "index":
+        return np.arange(min(len(tv), len(tt)))
+    if how == "time":
+        j = np.searchsorted(tt, tv).clip(1, len(tt) - 1)
+        nearer = np.where(np.abs(tt[j - 1] - tv) <= np.abs(tt[j] - tv), j - 1, j)
+        return nearer
+    raise UserError(f"--pair must be 'index' or 'time', got {how!r}")
+
+
+def predict_videos(
+    predictor: Predictor,
+    vision_video: Path,
+    touch_video: Path,
+    stride: int = 1,
+    pair: str = "index",
+    top_k: int = 3,
+    labels: Path | None = None,
+) -> tuple[list[Prediction], list[int | None]]:
+    """Sliding windows over two videos (the windowed model): one prediction per window end."""
+    vf, tv = read_video(vision_video, predictor.image_size)
+    tf, tt = read_video(touch_video, predictor.image_size)
+    need = max(predictor.vision_frames, predictor.touch_frames)
+    for path, n in ((vision_video, len(vf)), (touch_video, len(tf))):
+        if n < need:
+            raise DataError(f"video {path} has {n} frame(s); one window of this model needs {need}")
+    match = pair_streams(tv, tt, pair)
+    truth: dict[int, int] = {}
+    if labels is not None:
+        with labels.open(newline="") as fh:
+            for r in csv.DictReader(fh):
+                if predictor.task and r.get(predictor.task, "") not in ("", None):
+                    truth[int(r["frame"])] = int(r[predictor.task])
+    stream = predictor.stream(stride, top_k)
+    preds, gold = [], []
+    for i, j in enumerate(match):
+        pred = stream.push(vf[i][None].transpose(0, 2, 3, 1), tf[j][None].transpose(0, 2, 3, 1))
+        if pred is not None:
+            pred.source = {"frame": i, "time_s": float(tv[i]), "touch_frame": int(j)}
+            preds.append(pred)
+            gold.append(truth.get(i))
+    return preds, gold
+
+
+def write_predictions(preds: Sequence[Prediction], out: Path) -> Path:
+    """``.csv`` (top-k flattened into columns) or ``.jsonl``."""
+    rows = [p.as_dict() for p in preds]
+    if out.suffix == ".jsonl":
+        out.write_text("".join(json.dumps(r) + "\n" for r in rows))
+        return out
+    if out.suffix != ".csv":
+        raise UserError(f"--out must end in .csv or .jsonl, got {out}")
+    flat = []
+    for r in rows:
+        f = {k: v for k, v in r.items() if k != "top"}
+        for i, t in enumerate(r["top"], 1):
+            f[f"top{i}"], f[f"top{i}_probability"] = t["class"], t["probability"]
+        flat.append(f)
+    keys: list[str] = []
+    for f in flat:
+        keys += [k for k in f if k not in keys]
+    with out.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(flat)
+    return out
+
+
+def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
+    t0 = time.perf_counter()
+    out = fn(*args, **kwargs)
+    return out, time.perf_counter() - t0

@@ -1,0 +1,282 @@
+"""Using a trained model: predict on frames, manifests and videos, the Predictor, ONNX, the card."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+import convitac
+from convitac.cli import main
+from convitac.config import build_config
+from convitac.engine.train import train
+from convitac.errors import DataError
+from tests.engine.test_engine import TINY
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("pred")
+    cfg = build_config(
+        None,
+        {
+            **TINY,
+            "run.out_dir": str(tmp),
+            "run.name": "m",
+            "model.conditioning": "none",
+            "train.epochs": 1,
+        },
+    )
+    res = train(cfg)
+    world = tmp / "world"
+    args = ["data", "synth", "--out", str(world), "--videos", "--data.image_size", "32"]
+    args += [
+        "--data.vision_frames",
+        "2",
+        "--data.touch_frames",
+        "2",
+        "--synthetic.num_samples",
+        "40",
+    ]
+    args += ["--synthetic.num_objects", "24"]
+    assert main(args) == 0
+    return tmp, res, world
+
+
+def test_export_carries_classes_inputs_and_a_model_card(trained):
+    _, res, _ = trained
+    spec = json.loads((res["run_dir"] / "export" / "config.json").read_text())
+    assert spec["task"] == "material" and spec["class_names"][:2] == [
+        "ochre-ridged",
+        "ochre-pitted",
+    ]
+    assert spec["input"]["image_size"] == 32 and spec["input"]["vision_frames"] == 2
+    assert spec["input"]["mean"] == [0.485, 0.456, 0.406]
+    card = (res["run_dir"] / "export" / "README.md").read_text()
+    assert (
+        card.startswith("---\nlibrary_name: convitac") and f"{res['test']['accuracy']:.4f}" in card
+    )
+
+
+def test_predictor_agrees_with_the_model_on_arrays_images_paths_and_layouts(trained):
+    _, res, world = trained
+    predictor = convitac.Predictor.from_pretrained(res["run_dir"])
+    rows = list(csv.DictReader((world / "manifest.csv").open()))
+    vpaths = [world / p for p in rows[0]["vision"].split(";")]
+    tpaths = [world / p for p in rows[0]["touch"].split(";")]
+    v = np.stack([np.asarray(Image.open(p).convert("RGB")) for p in vpaths])  # (N, H, W, 3)
+    t = np.stack([np.asarray(Image.open(p).convert("RGB")) for p in tpaths])
+    a = predictor(v, t)
+    b = predictor(torch.from_numpy(v).permute(0, 3, 1, 2), torch.from_numpy(t).permute(0, 3, 1, 2))
+    c = predictor([str(p) for p in vpaths], [str(p) for p in tpaths])
+    d = predictor(
+        [Image.open(p).convert("RGBA") for p in vpaths],
+        [Image.open(p).convert("L").convert("RGB") for p in tpaths],
+    )
+    assert a.label == b.label == c.label and a.probability == pytest.approx(c.probability)
+    assert d.top[0][0] in predictor.class_names
+    # Against the model itself on the training pipeline's tensors.
+    model = convitac.load_model(res["run_dir"] / "export")
+    x_v = torch.from_numpy(v).permute(0, 3, 1, 2)[None].float() / 255
+    x_t = torch.from_numpy(t).permute(0, 3, 1, 2)[None].float() / 255
+    from convitac.data.transforms import normalize
+
+    with torch.no_grad():
+        probs = torch.softmax(model(normalize(x_v), normalize(x_t)), 1)[0]
+    assert a.probability == pytest.approx(float(probs.max()), abs=1e-5) and a.label == int(
+        probs.argmax()
+    )
+    assert [n for n, _ in a.top] == [
+        predictor.class_names[i] for i in probs.topk(3).indices.tolist()
+    ]
+    with pytest.raises(ValueError, match="the model takes 2 frames per sample, got 1"):
+        predictor(v[:1], t)
+    with pytest.raises(ValueError, match="expected uint8"):
+        predictor(v.astype(np.float32), t)
+
+
+def test_stream_matches_the_windowed_model(trained):
+    _, res, world = trained
+    predictor = convitac.Predictor.from_pretrained(res["run_dir"] / "export")
+    frames = np.random.default_rng(0).integers(0, 255, (6, 32, 32, 3), dtype=np.uint8)
+    stream = predictor.stream(stride=2)
+    outs = [stream.push(frames[i], frames[5 - i]) for i in range(6)]
+    assert [o is None for o in outs] == [True, False, True, False, True, False]
+    want = predictor(frames[2:4], np.stack([frames[3], frames[2]]))  # the window ending at push 4
+    assert outs[3].probability == pytest.approx(want.probability) and outs[3].source == {"frame": 3}
+
+
+def test_cli_predict_every_input_form(trained, capsys, tmp_path):
+    tmp, res, world = trained
+    rows = list(csv.DictReader((world / "manifest.csv").open()))
+    vis = [str(world / p) for p in rows[0]["vision"].split(";")]
+    tac = [str(world / p) for p in rows[0]["touch"].split(";")]
+    assert main(["predict", str(res["run_dir"]), "--vision", *vis, "--touch", *tac]) == 0
+    assert "1 prediction(s)" in capsys.readouterr().out
+    out = tmp_path / "preds.csv"
+    assert (
+        main(
+            [
+                "predict",
+                str(res["run_dir"]),
+                "--manifest",
+                str(world / "manifest.csv"),
+                "--out",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    text = capsys.readouterr().out
+    preds = list(csv.DictReader(out.open()))
+    assert len(preds) == len(rows) and {
+        "row",
+        "class",
+        "probability",
+        "top1",
+        "top3_probability",
+        "true",
+    } <= set(preds[0])
+    acc = np.mean([p["class"] == p["true"] for p in preds])
+    assert f"accuracy {acc:.3f} on {len(rows)} labelled input(s)" in text
+    jl = tmp_path / "v.jsonl"
+    args = [
+        "predict",
+        str(res["run_dir"]),
+        "--vision-video",
+        str(world / "vision.mp4"),
+        "--touch-video",
+    ]
+    args += [
+        str(world / "touch.mp4"),
+        "--labels",
+        str(world / "frames.csv"),
+        "--stride",
+        "2",
+        "--out",
+        str(jl),
+    ]
+    assert main(args) == 0
+    lines = [json.loads(line) for line in jl.read_text().splitlines()]
+    frames = list(csv.DictReader((world / "frames.csv").open()))
+    assert len(lines) == len(frames) // 2 and all(frames[r["frame"]]["last"] == "1" for r in lines)
+    assert "accuracy" in capsys.readouterr().out
+
+
+def test_predict_errors_name_the_file_and_what_was_expected(trained, tmp_path, capsys):
+    _, res, world = trained
+    bad = tmp_path / "bad.png"
+    bad.write_bytes(b"not a png")
+    assert (
+        main(
+            [
+                "predict",
+                str(res["run_dir"]),
+                "--vision",
+                str(bad),
+                str(bad),
+                "--touch",
+                str(bad),
+                str(bad),
+            ]
+        )
+        == 2
+    )
+    assert f"unreadable image {bad}" in capsys.readouterr().err
+    one = world / "vision" / "000000_0.png"
+    assert (
+        main(["predict", str(res["run_dir"]), "--vision", str(one), "--touch", str(one), str(one)])
+        == 2
+    )
+    assert "vision: the model takes 2 frames per sample, got 1" in capsys.readouterr().err
+    m = tmp_path / "m.csv"
+    m.write_text("vision,touch\nvision/000000_0.png,touch/000000_0.png\n")
+    (tmp_path / "vision").mkdir()
+    with pytest.raises(DataError, match="row 2: 1 vision frame.*the model takes 2"):
+        from convitac.deploy.predict import Predictor, read_manifest
+
+        read_manifest(m, Predictor.from_pretrained(res["run_dir"]))
+    assert main(["predict", str(res["run_dir"])]) == 2
+    assert "give exactly one input" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                "predict",
+                str(res["run_dir"]),
+                "--vision-video",
+                str(tmp_path / "no.mp4"),
+                "--touch-video",
+                str(tmp_path / "no.mp4"),
+            ]
+        )
+        == 2
+    )
+    assert "no video file at" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("conditioning", ["none", "both"])
+def test_onnx_export_matches_pytorch(tmp_path, conditioning):
+    pytest.importorskip("onnxruntime")
+    from convitac.deploy.onnx import export_onnx, onnx_parity
+
+    torch.manual_seed(0)
+    model = convitac.create_model(
+        "test_convitac",
+        num_classes=4,
+        img_size=32,
+        vision_frames=2,
+        touch_frames=3,
+        conditioning=conditioning,
+    )
+    spec = {"kwargs": {"img_size": 32, "vision_frames": 2, "touch_frames": 3}}
+    path = export_onnx(model, spec, tmp_path / "model.onnx")
+    assert onnx_parity(model, path, batch=1) < 1e-4 and onnx_parity(model, path, batch=5) < 1e-4
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["test_vt_cmc", "test_stam", "test_vtfsa", "test_calandra"])
+def test_onnx_export_of_the_baselines(tmp_path, name):
+    pytest.importorskip("onnxruntime")
+    from convitac.deploy.onnx import export_onnx, onnx_parity
+
+    model = convitac.create_model(name, num_classes=3, img_size=32, vision_frames=2, touch_frames=2)
+    path = export_onnx(
+        model,
+        {"kwargs": {"img_size": 32, "vision_frames": 2, "touch_frames": 2}},
+        tmp_path / "m.onnx",
+    )
+    assert onnx_parity(model, path, batch=2) < 1e-4
+
+
+def test_cli_export_onnx_of_a_run(trained, capsys):
+    pytest.importorskip("onnxruntime")
+    _, res, _ = trained
+    assert main(["export", str(res["run_dir"]), "--format", "onnx"]) == 0
+    assert "max |logit diff|" in capsys.readouterr().out
+    assert (res["run_dir"] / "export" / "model.onnx").is_file()
+
+
+def test_a_video_shorter_than_one_window_is_an_error(trained, tmp_path):
+    from tests.data.fixtures import write_video
+
+    _, res, _ = trained
+    write_video(tmp_path / "one.mp4", [128])
+    from convitac.deploy.predict import Predictor, predict_videos
+
+    with pytest.raises(DataError, match="one.mp4 has 1 frame.*needs 2"):
+        predict_videos(
+            Predictor.from_pretrained(res["run_dir"]), tmp_path / "one.mp4", tmp_path / "one.mp4"
+        )
+
+
+def test_a_pretraining_export_is_not_a_predictor(tmp_path):
+    from convitac.engine.pretrain import pretrain
+
+    cfg = build_config(
+        None, {**TINY, "run.out_dir": str(tmp_path), "run.name": "ssl", "model.name": "test_ssvtp"}
+    )
+    res = pretrain(cfg)
+    with pytest.raises(ValueError, match="no classifier: fit its probe"):
+        convitac.Predictor.from_pretrained(res["run_dir"])
