@@ -8,6 +8,7 @@ name the key and list the valid ones (nanoGPT's rule: a typo must never be silen
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -54,6 +55,7 @@ class DataConfig:
     properties_csv: str | None = None  # per-object hardness/roughness labels (ObjectFolder Real)
     skip_missing: bool = False  # skip and count bad samples instead of failing
     allow_duplicates: bool = False  # folder: drop rows listing the same frames (warn)
+    allow_outside_root: bool = False  # folder: allow frame paths outside the manifest's folder
     num_workers: int = 0
 
 
@@ -320,6 +322,102 @@ def build_config(preset: str | None = None, overrides: dict[str, Any] | None = N
 
 def config_from_dict(values: dict[str, Any]) -> Config:
     return update(Config(), values, source="saved config")
+
+
+# What each value may be, checked by :func:`validate` before anything runs or is written.
+# Numbers: (low, high, closed-low, closed-high); None is allowed for optional fields.
+RANGES: dict[str, tuple[float, float, bool, bool]] = {
+    "data.image_size": (8, math.inf, True, True),
+    "data.vision_frames": (1, math.inf, True, True),
+    "data.touch_frames": (1, math.inf, True, True),
+    "data.frame_stride": (1, math.inf, True, True),
+    "data.test_fraction": (0, 1, True, False),
+    "data.val_fraction": (0, 1, True, False),
+    "data.num_workers": (0, math.inf, True, True),
+    "synthetic.num_samples": (1, math.inf, True, True),
+    "synthetic.num_objects": (1, math.inf, True, True),
+    "synthetic.confuser_prob": (0, 1, True, True),
+    "synthetic.noise": (0, 1, True, True),
+    "synthetic.label_noise": (0, 0.5, True, True),
+    "model.cec_frames": (1, math.inf, True, True),
+    "model.cec_image_size": (8, math.inf, True, True),
+    "model.token_grid": (1, math.inf, True, True),
+    "model.embed_dim": (1, math.inf, True, True),
+    "model.depth": (1, math.inf, True, True),
+    "model.drop_rate": (0, 1, True, False),
+    "contrastive.temperature": (0, math.inf, False, True),
+    "contrastive.epochs": (0, math.inf, True, True),
+    "contrastive.batch_size": (2, math.inf, True, True),
+    "contrastive.lr": (0, math.inf, False, True),
+    "contrastive.weight_decay": (0, math.inf, True, True),
+    "contrastive.warmup_epochs": (0, math.inf, True, True),
+    "contrastive.dino_epochs": (0, math.inf, True, True),
+    "contrastive.dino_out_dim": (1, math.inf, True, True),
+    "contrastive.dino_momentum": (0, 1, True, True),
+    "train.lr": (0, math.inf, False, True),
+    "train.weight_decay": (0, math.inf, True, True),
+    "train.momentum": (0, 1, True, False),
+    "train.epochs": (0, math.inf, True, True),
+    "train.batch_size": (1, math.inf, True, True),
+    "train.warmup_epochs": (0, math.inf, True, True),
+    "train.grad_clip": (0, math.inf, False, True),
+    "train.label_smoothing": (0, 1, True, False),
+    "probe.epochs": (1, math.inf, True, True),
+    "probe.lr": (0, math.inf, False, True),
+    "probe.batch_size": (1, math.inf, True, True),
+    "run.num_nodes": (1, math.inf, True, True),
+    "run.log_every": (1, math.inf, True, True),
+    "run.ckpt_every": (0, math.inf, True, True),
+}
+CHOICES: dict[str, tuple[str, ...]] = {
+    "data.task": TASKS,
+    "model.conditioning": ("none", "vision", "touch", "both"),
+    "model.conditioning_source": ("stage1", "random_frozen", "learned"),
+    "model.cec_tokens": ("patch", "pooled"),
+    "train.optimizer": ("adamw", "adam", "sgd"),
+    "train.schedule": ("cosine", "constant"),
+    "probe.preset": ("mvitac", "touch_and_go"),
+    "probe.features": ("concat", "touch", "vision"),
+    "run.accelerator": ("auto", "cpu", "cuda", "gpu", "mps"),
+    "run.strategy": ("auto", "ddp", "ddp_spawn", "fsdp"),
+    "run.precision": (
+        "auto", "32-true", "32", "bf16-mixed", "16-mixed", "bf16-true", "16-true", "64-true",
+    ),
+    "run.attention": ("auto", "sdpa", "math"),
+}  # fmt: skip
+
+
+def _describe(low: float, high: float, closed_low: bool, closed_high: bool) -> str:
+    lo = f"{'>=' if closed_low else '>'} {low:g}"
+    if math.isinf(high):
+        return lo
+    return f"in {'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
+
+
+def validate(cfg: Config) -> Config:
+    """Check every value against :data:`RANGES` and :data:`CHOICES`; all problems in one error.
+
+    Called before a command reads data or writes anything, so a bad value never leaves a run
+    directory behind (or replaces one).
+    """
+    problems = []
+    for key, _, value, _ in iter_fields(cfg):
+        if value is None:
+            continue
+        if key in RANGES:
+            low, high, cl, ch = RANGES[key]
+            ok = (value >= low if cl else value > low) and (value <= high if ch else value < high)
+            if not ok or (isinstance(value, float) and math.isnan(value)):
+                problems.append(f"{key} must be {_describe(low, high, cl, ch)}, got {value!r}")
+        if key in CHOICES and value not in CHOICES[key]:
+            problems.append(f"{key} must be one of {', '.join(CHOICES[key])}; got {value!r}")
+    if cfg.run.resume not in (None, "last") and not Path(str(cfg.run.resume)).is_file():
+        problems.append(
+            f"run.resume must be 'last' or a checkpoint file; {cfg.run.resume!r} is neither"
+        )
+    if problems:
+        raise UserError("invalid configuration: " + "; ".join(problems))
+    return cfg
 
 
 def field_comments(cls: type) -> dict[str, str]:

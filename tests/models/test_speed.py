@@ -128,8 +128,12 @@ def test_cec_image_size_runs_e_c_on_resized_frames_with_resampled_positions():
     torch.testing.assert_close(tok[:, :16], small.cec.encoder.forward_tokens(resized))
     assert tok.shape == _model().contrastive_tokens(v, t).shape  # same 16 tokens per frame
     assert small(v, t).shape == (2, 5)
-    with pytest.raises(ValueError, match="multiple of its 8 px patches"):
-        _model(cec_image_size=20).contrastive_tokens(v, t)
+    with pytest.raises(
+        ValueError, match="cec_image_size 20 is not a multiple of the contrastive encoder's 8 px"
+    ):
+        _model(
+            cec_image_size=20
+        )  # refused when the model is built, before any run directory exists
 
 
 # ---- streaming: a ring buffer of per-frame tokens equals the windowed model ------------------------

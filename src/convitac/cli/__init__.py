@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import os
 import sys
 import traceback
 from collections.abc import Sequence
@@ -32,6 +33,11 @@ def build_parser(shown: tuple[str, Config] | None = None) -> argparse.ArgumentPa
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     parser.add_argument("--version", action="store_true", help="print the version and exit")
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the traceback of any error (also accepted anywhere on the line)",
+    )
     cmds = Commands(parser.add_subparsers(dest="command", metavar="COMMAND"), shown)
     # The order of `convitac --help`.
     experiments.register_demo(cmds)
@@ -71,6 +77,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             traceback.print_exc()
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `convitac eval ... | head`: the reader left; files are written
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())  # no second error when Python flushes at exit
+        return 141
     except OSError as e:
         if e.errno not in ENVIRONMENT_ERRNOS:
             raise

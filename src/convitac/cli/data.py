@@ -6,14 +6,14 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands
+from convitac.cli.options import Commands, positive_int
 from convitac.config import Config
 from convitac.errors import MissingFileError, UserError
 
 
 def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.data import world_from_config
-    from convitac.data.formats.folder import MANIFEST, write_folder
+    from convitac.data.formats.folder import MANIFEST, clear_folder, write_folder
 
     if (Path(args.out) / MANIFEST).exists() and not args.overwrite:
         raise UserError(
@@ -25,6 +25,8 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
     print(world.summary())
     ds = world.generate(cfg.synthetic.num_samples)
     splits = world.split_indices(ds)
+    if args.overwrite:  # nothing of the old dataset stays beside the new one
+        clear_folder(args.out)
     manifest = write_folder(ds, args.out, splits, {"material": list(world.materials.names)})
     counts = ", ".join(f"{k} {len(v)}" for k, v in splits.items())
     print(f"wrote {len(ds)} samples ({counts}) to {manifest}")
@@ -109,7 +111,12 @@ def cmd_data_verify(args: argparse.Namespace, cfg: Config) -> int:
 
     _apply_dataset_flags(args, cfg, allowed=("folder",))
     if cfg.data.dataset == "folder":
-        return 1 if verify_folder(str(cfg.data.root), cfg.data.allow_duplicates) else 0
+        found = verify_folder(
+            str(cfg.data.root),
+            cfg.data.allow_duplicates,
+            allow_outside_root=cfg.data.allow_outside_root,
+        )
+        return 1 if found else 0
     entries, problems = verify(cfg.data.dataset, cfg.data)
     if problems:
         print(format_problems(problems, cfg.data.dataset, cfg.data.root or ""))
@@ -150,7 +157,7 @@ def register(cmds: Commands) -> None:
         None,
         dsub,
     )
-    p.add_argument("--scenes", type=int, default=1_000_000, help="Monte-Carlo scene draws")
+    p.add_argument("--scenes", type=positive_int, default=1_000_000, help="Monte-Carlo scene draws")
     p.add_argument("--seed", type=int, default=0, help="seed of the Monte-Carlo draws")
     p = cmds.add(
         "show",
@@ -162,7 +169,7 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument("source", help="a folder-format directory, or 'synthetic'")
     p.add_argument("--out", default="sheet.png", help="PNG path")
-    p.add_argument("--num", type=int, default=8, help="number of samples (rows)")
+    p.add_argument("--num", type=positive_int, default=8, help="number of samples (rows)")
 
     for name, help_text, handler in (
         (

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from convitac.cli.options import ALL, Commands
+from convitac.cli.options import ALL, Commands, given_options
 from convitac.config import DEMO_QUICK, Config
 from convitac.errors import UserError
 
@@ -40,7 +40,11 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
 
 def cmd_probe(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.engine.probe import probe
+    from convitac.engine.saved import use_saved_data
 
+    # the data the baseline was pretrained on, unless --config or --data.* name other data
+    given = given_options(args, "data", "synthetic")
+    use_saved_data(cfg, Path(args.run), given, bool(args.config), required=False)
     res = probe(cfg, args.run)
     print(f"probe directory: {res['run_dir']}")
     return 0

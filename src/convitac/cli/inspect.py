@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands, given_options
+from convitac.cli.options import Commands, given_options, positive_int
 from convitac.config import Config, preset_names
 from convitac.errors import UserError
 
@@ -33,6 +33,12 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
 
     paths = [Path(args.model)] + ([Path(args.compare)] if args.compare else [])
     loaded = [load_model_and_spec(model_path(p)) for p in paths]
+    for p, (_, spec) in zip(paths, loaded, strict=True):
+        if spec.get("task") is None:
+            raise UserError(
+                f"{p} is a self-supervised pretraining export with no classifier to explain: fit "
+                "its probe with `convitac probe RUN` and explain RUN/probe-*/export"
+            )
     tasks = {spec["task"] for _, spec in loaded}
     if len(tasks) > 1:
         raise UserError(f"--compare needs models of one task, got {sorted(tasks)}")
@@ -124,8 +130,10 @@ def register(cmds: Commands) -> None:
     p.add_argument("model", help="a run directory, best.ckpt or an export directory")
     p.add_argument("--compare", default=None, help="a second model (e.g. the run without CEC)")
     p.add_argument("--split", default="test", help="which split to explain and score")
-    p.add_argument("--n", type=int, default=16, help="samples in the pictures")
-    p.add_argument("--max-score", type=int, default=None, help="score at most this many samples")
+    p.add_argument("--n", type=positive_int, default=16, help="samples in the pictures")
+    p.add_argument(
+        "--max-score", type=positive_int, default=None, help="score at most this many samples"
+    )
     p.add_argument(
         "--contact-radius",
         type=float,
@@ -143,10 +151,14 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--model", default=None, help="a registered ConViTac model (default: convitac_small)"
     )
-    p.add_argument("--image-size", type=int, default=None, help="frame side (default: 224)")
-    p.add_argument("--frames", type=int, default=None, help="frames per modality (default: 2)")
-    p.add_argument("--batch-size", type=int, default=8, help="batch of the throughput run")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument(
+        "--image-size", type=positive_int, default=None, help="frame side (default: 224)"
+    )
+    p.add_argument(
+        "--frames", type=positive_int, default=None, help="frames per modality (default: 2)"
+    )
+    p.add_argument("--batch-size", type=positive_int, default=8, help="batch of the throughput run")
+    p.add_argument("--repeats", type=positive_int, default=5)
     p.add_argument("--precisions", nargs="+", default=["fp32", "bf16"])
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=None, help="also write the rows to FILE.csv or FILE.json")

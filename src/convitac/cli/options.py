@@ -8,7 +8,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from convitac.config import Config, build_config, iter_fields, override, preset_names
+from convitac.config import Config, build_config, iter_fields, override, preset_names, validate
 from convitac.errors import UserError
 
 Handler = Callable[[argparse.Namespace, Config], int]
@@ -95,7 +95,18 @@ def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
             override(cfg, key, value if value else next(it, ""))  # raises: names valid keys
         else:
             raise UserError(f"unrecognised argument {token!r}")
-    return cfg
+    return validate(cfg)
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1 (else a usage error naming the value)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
 
 
 def given_options(args: argparse.Namespace, *sections: str) -> dict[str, Any]:

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands
+from convitac.cli.options import Commands, positive_int
 from convitac.config import Config
 from convitac.errors import UserError
 
@@ -70,7 +70,7 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     elif forms[1]:
 
         def manifest() -> tuple[list[Any], list[Any]]:
-            rows, v, t = read_manifest(Path(args.manifest), predictor)
+            rows, v, t = read_manifest(Path(args.manifest), predictor, args.map_classes)
             return rows, predictor.predict_batch(v, t, args.top_k)
 
         (rows, preds), seconds = timed(manifest)
@@ -96,6 +96,8 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             p.source["true"] = (
                 predictor.class_names[g] if 0 <= g < len(predictor.class_names) else g
             )
+    if args.out:  # written before anything is printed: a closed pipe cannot lose it
+        written = write_predictions(preds, Path(args.out))
     print(f"{'input':<28} {'class':<16} {'prob':>6}  top-{args.top_k}")
     for p in preds[: args.show]:
         where = ", ".join(f"{k}={v}" for k, v in p.source.items())[:28]
@@ -116,7 +118,7 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
         print(f"accuracy {acc:.3f} on {len(known)} labelled input(s); confusion (rows = true):")
         print(format_confusion(cm.tolist(), predictor.class_names))
     if args.out:
-        print(f"wrote {write_predictions(preds, Path(args.out))}")
+        print(f"wrote {written}")
     return 0
 
 
@@ -146,8 +148,14 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--labels", default=None, help="per-frame labels CSV for the videos (frame, TASK)"
     )
-    p.add_argument("--stride", type=int, default=1, help="frames between video windows")
+    p.add_argument("--stride", type=positive_int, default=1, help="frames between video windows")
     p.add_argument("--pair", default="index", help="pair video frames by 'index' or 'time'")
-    p.add_argument("--top-k", type=int, default=3)
+    p.add_argument("--top-k", type=positive_int, default=3)
+    p.add_argument(
+        "--map-classes",
+        action="store_true",
+        help="map a labelled manifest's classes onto the model's by name when they are declared "
+        "in another order (else that is an error)",
+    )
     p.add_argument("--show", type=int, default=20, help="rows printed on stdout")
     p.add_argument("--out", default=None, help="write every prediction to FILE.csv or FILE.jsonl")

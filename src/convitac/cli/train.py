@@ -32,10 +32,15 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
 
     from convitac.engine.checkpoint import load_model_and_spec
     from convitac.engine.evaluate import eval_report, format_confusion, precision_dtype, score
-    from convitac.engine.saved import data_for_model
+    from convitac.engine.saved import data_for_model, model_path
 
-    path = Path(args.checkpoint)
+    path = model_path(Path(args.checkpoint))
     model, spec = load_model_and_spec(path)
+    if spec.get("task") is None:
+        raise UserError(
+            f"{path} is a self-supervised pretraining export with no classifier: fit its probe "
+            "with `convitac probe RUN` and evaluate RUN/probe-*/export"
+        )
     asked = getattr(args, "data.task", None)
     if asked is not None and asked != spec["task"]:
         raise UserError(
@@ -49,6 +54,7 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
         given_options(args, "data", "synthetic"),
         bool(args.config),
         spec,
+        args.map_classes,
     )
     # The same scoring function and precision as the run's own final evaluation (eval.json).
     # (--precision overrides it.)
@@ -61,16 +67,7 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
         "cuda" if torch.cuda.is_available() else "cpu",
         precision_dtype(precision),
     )
-    print(
-        f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']}, "
-        f"precision {precision or '32-true'})"
-    )
-    print(
-        f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
-    )
-    print("confusion matrix (rows: true class, columns: predicted)")
-    print(format_confusion(m["confusion"], spec.get("class_names")))
-    if args.out:
+    if args.out:  # written before anything is printed: a closed pipe cannot lose it
         report = eval_report(
             spec["task"],
             args.split,
@@ -81,6 +78,15 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
             precision=precision or "32-true",
         )
         Path(args.out).write_text(json.dumps(report, indent=2))
+    print(
+        f"{path} on {cfg.data.dataset}/{args.split} ({spec['task']}, n={m['n']}, "
+        f"precision {precision or '32-true'})"
+    )
+    print(
+        f"| metric | value |\n|---|---|\n| accuracy | {m['accuracy']:.4f} |\n| macro-F1 | {m['macro_f1']:.4f} |\n| chance (majority) | {m['chance']:.4f} |\n| samples/s | {m['samples_per_s']:.0f} |"
+    )
+    print("confusion matrix (rows: true class, columns: predicted)")
+    print(format_confusion(m["confusion"], spec.get("class_names")))
     return 0
 
 
@@ -104,7 +110,15 @@ def register(cmds: Commands) -> None:
         ("data", "synthetic", "run"),
         None,
     )
-    p.add_argument("checkpoint", help="best.ckpt / last.ckpt, or an export directory")
+    p.add_argument(
+        "checkpoint", help="a run directory, best.ckpt / last.ckpt, or an export directory"
+    )
     p.add_argument("--split", default="test", help="which split to score")
+    p.add_argument(
+        "--map-classes",
+        action="store_true",
+        help="map the data's classes onto the model's by name when they are declared in another "
+        "order (else that is an error)",
+    )
 
     p.add_argument("--out", default=None, help="also write the metrics as JSON here")

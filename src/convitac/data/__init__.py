@@ -61,14 +61,19 @@ def _folder(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
         image_size=data.image_size,
         skip_missing=data.skip_missing,
         allow_duplicates=data.allow_duplicates,
+        allow_outside_root=data.allow_outside_root,
     )
-    if full.skipped:
-        print(f"skipped {len(full.skipped)} rows with missing files (data.skip_missing=true)")
     from convitac.data.splits import carve_val
 
     groups = [r["group"] for r in full.rows]
     idx = carve_val(full.splits(), groups, data.val_fraction, data.split_seed, str(full.manifest))
-    return {name: full.to_arrays(i) for name, i in idx.items() if len(i)}
+    out = {name: full.to_arrays(i) for name, i in idx.items() if len(i)}
+    if full.skipped:
+        print(
+            f"skipped {len(full.skipped)} sample(s) with missing or unreadable files "
+            f"(data.skip_missing true), e.g. {full.skipped[0]}"
+        )
+    return out
 
 
 def create_dataset(cfg: Config | None = None, **overrides: Any) -> dict[str, Any]:

@@ -17,12 +17,26 @@ from convitac.errors import DataError
 
 
 def image_to_frame(im: Image.Image, size: int | None = None) -> np.ndarray:
-    """The one conversion every input goes through: any PIL mode (grayscale, RGBA, palette) to RGB,
-    bilinear resize to ``size`` x ``size`` when given, then (3, H, W) uint8."""
-    rgb = im.convert("RGB")
+    """The one conversion every input goes through: any PIL mode (grayscale, RGBA, palette, 16-bit)
+    to RGB, bilinear resize to ``size`` x ``size`` when given, then (3, H, W) uint8.
+
+    16-bit images (modes ``I;16*``, and ``I`` with values above 255, as PIL opens 16-bit PNGs) are
+    scaled to 8 bits (``/ 257``); PIL's own conversion would clip them to white.
+    """
+    rgb = to_8bit(im).convert("RGB")
     if size is not None and rgb.size != (size, size):
         rgb = rgb.resize((size, size), Image.Resampling.BILINEAR)
     return np.asarray(rgb, dtype=np.uint8).transpose(2, 0, 1).copy()
+
+
+def to_8bit(im: Image.Image) -> Image.Image:
+    """A 16- or 32-bit integer image as 8-bit grayscale (scaled, not clipped); others unchanged."""
+    if not (im.mode.startswith("I;16") or im.mode == "I"):
+        return im
+    a = np.asarray(im, dtype=np.float64)
+    if im.mode == "I" and a.max(initial=0) <= 255:  # 8-bit values stored as 32-bit integers
+        return Image.fromarray(a.clip(0, 255).astype(np.uint8))
+    return Image.fromarray((a.clip(0, 65535) / 257.0).round().astype(np.uint8))
 
 
 def read_image(path: Path, size: int | None = None, where: str = "") -> np.ndarray:

@@ -39,7 +39,7 @@ def declared_names(cfg: Config) -> dict[str, list[str]]:
 
         if not cfg.data.root:
             return {}
-        return FolderDataset(cfg.data.root, allow_duplicates=True, check_files=False).classes
+        return FolderDataset.declared_classes(cfg.data.root)
     from convitac.data.real import LOADERS
 
     loader = LOADERS.get(cfg.data.dataset)
@@ -95,12 +95,13 @@ def warn_missing_classes(
 
 
 def select_task(
-    splits: dict[str, Any], task: str, dataset: str, declared: int = 0
+    splits: dict[str, Any], task: str, dataset: str, declared: int = 0, say: Any = print
 ) -> tuple[dict[str, Any], int]:
     """Keep samples that have a label for ``task``; returns the splits and the class count.
 
     The count is the dataset's ``declared`` one (a label beyond it is an error); with none
-    declared, the largest label + 1.
+    declared, the largest label + 1. Samples left out for want of a label are counted per split
+    through ``say``.
     """
     if task not in TASKS:
         raise UserError(f"data.task must be one of {TASKS}, got {task!r}")
@@ -115,7 +116,13 @@ def select_task(
                 raise UserError(
                     f"dataset {dataset!r} has no {task!r} labels; choose another data.task"
                 )
+            say(f"note: {name} split: none of its {len(y)} samples has a {task} label; left out")
             continue
+        if len(keep) < len(y):
+            say(
+                f"note: {name} split: {len(y) - len(keep)} of {len(y)} samples have no {task} "
+                "label and are left out"
+            )
         out[name] = ds if len(keep) == len(y) else ds.subset(keep)
         label = int(y[keep].max())
         if declared and label >= declared:
@@ -125,3 +132,26 @@ def select_task(
             )
         top = max(top, label)
     return out, max(top + 1, declared, 2)
+
+
+def remap_labels(ds: Any, task: str, lut: list[int]) -> Any:
+    """``ds`` with its ``task`` labels mapped through ``lut`` (label ``i`` becomes ``lut[i]``)."""
+    table = np.asarray(lut, dtype=np.int64)
+    if isinstance(ds, ArrayDataset):
+        y = np.asarray(ds.labels[task])
+        labels = dict(ds.labels)
+        labels[task] = np.where(y >= 0, table[np.clip(y, 0, None)], y)
+        return ArrayDataset(ds.vision, ds.touch, labels, ds.meta, ds.rows)
+    entries = getattr(ds, "entries", None)
+    if entries is None:
+        raise UserError(f"cannot map the {task} labels of a {type(ds).__name__}")
+    import copy
+
+    out = copy.copy(ds)
+    out.entries = []
+    for e in entries:
+        e = copy.copy(e)
+        label = e.labels.get(task, -1)
+        e.labels = {**e.labels, task: int(table[label]) if label >= 0 else label}
+        out.entries.append(e)
+    return out

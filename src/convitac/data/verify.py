@@ -16,7 +16,10 @@ from convitac.errors import DataError
 
 
 def verify_folder(
-    root: str | Path, allow_duplicates: bool = False, say: Callable[[str], None] = print
+    root: str | Path,
+    allow_duplicates: bool = False,
+    say: Callable[[str], None] = print,
+    allow_outside_root: bool = False,
 ) -> list[str]:
     """Check a folder dataset and report on it through ``say``; returns the problems found.
 
@@ -26,11 +29,13 @@ def verify_folder(
     line with the count of problems.
     """
     try:
-        ds = FolderDataset(str(root), allow_duplicates=allow_duplicates)
+        ds = FolderDataset(
+            str(root), allow_duplicates=allow_duplicates, allow_outside_root=allow_outside_root
+        )
     except DataError as e:
         say(f"problem: {e}")
         return [str(e)]
-    problems = []
+    problems = [] if len(ds) else [f"{ds.manifest}: no samples (a header and no rows)"]
     sizes: dict[str, set[tuple[int, ...]]] = {"vision": set(), "touch": set()}
     for i in range(len(ds)):
         try:

@@ -24,6 +24,8 @@ from convitac.models import create_model, param_mib
 # The paper's numbers: parameters (MiB) and FPS without / with CEC, on an RTX 3080Ti.
 PAPER = {"none": {"params_mib": 168.07, "fps": 38.17}, "both": {"params_mib": 259.86, "fps": 31.85}}
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
+# The paper's figures describe this architecture at this size; other sizes are not comparable.
+PAPER_MODEL, PAPER_IMAGE_SIZE = "convitac_small", 224
 
 
 def _timed(
@@ -115,37 +117,66 @@ def bench(
                 "samples_s": statistics.median(thr),
                 "samples_s_min": min(thr),
                 "samples_s_max": max(thr),
+                "samples_s_repeats": list(thr),  # in repeat order: pairs with the other variant's
                 "paper_params_mib": PAPER.get(c if c == "none" else "both", {}).get("params_mib"),
                 "paper_fps": PAPER.get(c if c == "none" else "both", {}).get("fps"),
+                "paper_comparable": model == PAPER_MODEL and image_size == PAPER_IMAGE_SIZE,
             }
         )
     return rows
 
 
 def format_bench(rows: Sequence[dict[str, Any]]) -> str:
+    """The table, then per precision what CEC changes, from ratios paired within each repeat.
+
+    The paper's figures appear only for its architecture and size (``convitac_small``, 224 px);
+    the throughput change is the median of per-repeat ratios (with / without CEC, measured back
+    to back), with their range, beside the run-to-run spread of the same variant, so a change
+    inside the noise reads as such.
+    """
+    comparable = all(r.get("paper_comparable", True) for r in rows)
+    paper_cols = " paper: params MiB | paper: FPS (RTX 3080Ti) |" if comparable else ""
     lines = [
         "| CEC | precision | params MiB (trainable / frozen) | latency b=1 ms (min-max) | "
-        "samples/s b=B (min-max) | paper: params MiB | paper: FPS (RTX 3080Ti) |",
-        "|---|---|---|---|---|---|---|",
+        "samples/s b=B (min-max) |" + paper_cols,
+        "|---|---|---|---|---|" + ("---|---|" if comparable else ""),
     ]
     for r in rows:
+        paper = f" {r['paper_params_mib']} | {r['paper_fps']} |" if comparable else ""
         lines.append(
             f"| {'with' if r['cec'] else 'without'} | {r['precision']} | {r['params_mib']:.2f} "
             f"({r['trainable_mib']:.2f} / {r['frozen_mib']:.2f}) | {r['latency_ms_b1']:.1f} "
             f"({r['latency_ms_min']:.1f}-{r['latency_ms_max']:.1f}) | {r['samples_s']:.2f} "
-            f"({r['samples_s_min']:.2f}-{r['samples_s_max']:.2f}), B={r['batch']} | "
-            f"{r['paper_params_mib']} | {r['paper_fps']} |"
+            f"({r['samples_s_min']:.2f}-{r['samples_s_max']:.2f}), B={r['batch']} |" + paper
         )
     by = {(r["cec"], r["precision"]): r for r in rows}
     for p in sorted({r["precision"] for r in rows}):
-        if (False, p) in by and (True, p) in by:
-            a, b = by[False, p], by[True, p]
-            lines.append(
-                f"\n{p}: CEC adds {100 * (b['params_mib'] / a['params_mib'] - 1):+.1f}% parameters "
-                f"(paper: 168.07 -> 259.86 MiB, +54.6%; its text's +35.4% is the increase as a share "
-                f"of the larger size) and changes throughput by "
-                f"{100 * (b['samples_s'] / a['samples_s'] - 1):+.1f}% (paper: 38.17 -> 31.85 FPS, -16.6%)"
+        if (False, p) not in by or (True, p) not in by:
+            continue
+        a, b = by[False, p], by[True, p]
+        ratios = [
+            y / x for x, y in zip(a["samples_s_repeats"], b["samples_s_repeats"], strict=True)
+        ]
+        change = [100 * (q - 1) for q in ratios]
+        spread = 100 * (a["samples_s_max"] - a["samples_s_min"]) / a["samples_s"]
+        text = (
+            f"\n{p}: CEC adds {100 * (b['params_mib'] / a['params_mib'] - 1):+.1f}% parameters and "
+            f"changes throughput by {statistics.median(change):+.1f}% (median of {len(change)} "
+            f"paired repeats, range {min(change):+.1f}% to {max(change):+.1f}%; the same "
+            f"variant's throughput varied by {spread:.0f}% across repeats)"
+        )
+        if comparable:
+            text += (
+                " (paper: 168.07 -> 259.86 MiB, +54.6%, its text's +35.4% being the increase as "
+                "a share of the larger size; 38.17 -> 31.85 FPS, -16.6%, on an RTX 3080Ti)"
             )
+        lines.append(text)
+    if not comparable:
+        lines.append(
+            f"\n(The paper's figures, +54.6% parameters and -16.6% FPS with CEC on an RTX "
+            f"3080Ti, describe {PAPER_MODEL} at {PAPER_IMAGE_SIZE} px; this model and size are "
+            "not comparable with them.)"
+        )
     return "\n".join(lines)
 
 

@@ -51,13 +51,6 @@ class Prediction:
         }
 
 
-def _model_dir(path: Path) -> Path:
-    """A run directory's ``export/``; an export directory or checkpoint itself."""
-    if path.is_dir() and not (path / "config.json").is_file() and (path / "export").is_dir():
-        return path / "export"
-    return path
-
-
 def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
     """(N, H, W, C) or (N, C, H, W) uint8 arrays/tensors, or a list of PIL images or paths ->
     (count, 3, size, size) uint8, through the training conversion."""
@@ -115,8 +108,9 @@ class Predictor:
     @classmethod
     def from_pretrained(cls, path: str | Path, device: str = "cpu") -> Predictor:
         from convitac.engine.checkpoint import load_model_and_spec
+        from convitac.engine.saved import model_path
 
-        model, spec = load_model_and_spec(_model_dir(Path(path)))
+        model, spec = load_model_and_spec(model_path(Path(path)))
         if spec.get("stage") == "pretrain":
             raise UserError(
                 f"{path} is a self-supervised pretraining export with no classifier: fit its probe "
@@ -243,18 +237,32 @@ class StreamPredictor:
 
 # --- inputs of `convitac predict` --------------------------------------------------------------
 def read_manifest(
-    path: Path, predictor: Predictor
+    path: Path, predictor: Predictor, map_classes: bool = False
 ) -> tuple[list[dict[str, Any]], np.ndarray, np.ndarray]:
     """A folder-format manifest (``vision``, ``touch`` columns of ``;``-separated paths, labels
-    optional) -> rows, vision (M, Nv, 3, S, S), touch (M, Nt, 3, S, S)."""
+    optional) -> rows, vision (M, Nv, 3, S, S), touch (M, Nt, 3, S, S).
+
+    Read like every manifest (:func:`~convitac.data.formats.folder.open_manifest`). With a label
+    column for the model's task, the manifest's declared classes must be the model's (or are
+    mapped by name with ``map_classes``), and every label must be one of them.
+    """
+    from convitac.data.formats.folder import FolderDataset, open_manifest
+    from convitac.engine.saved import class_mapping
+
     if not path.is_file():
         raise DataError(f"no manifest at {path}")
+    reader, fh = open_manifest(path, ("vision", "touch"))
+    task = predictor.task or ""
+    lut = None
+    if task in (reader.fieldnames or []):
+        try:
+            declared = FolderDataset.declared_classes(path).get(task)
+        except DataError:  # a predict manifest may lack the training columns: labels only
+            declared = None
+        lut = class_mapping(predictor.class_names, declared, task, str(path), map_classes)
     rows, vis, tac = [], [], []
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        for col in ("vision", "touch"):
-            if col not in (reader.fieldnames or []):
-                raise DataError(f"{path}: missing column {col!r} (columns: {reader.fieldnames})")
+    k = len(predictor.class_names)
+    with fh:
         for line, raw in enumerate(reader, start=2):
             where = f"{path} row {line}"
             frames = {}
@@ -273,11 +281,32 @@ def read_manifest(
                 )
             vis.append(frames["vision"])
             tac.append(frames["touch"])
-            label = (raw.get(predictor.task or "") or "").strip()
-            rows.append({"row": line, "label": int(label) if label not in ("", "-1") else None})
+            label = _label(raw.get(task), where, task, k)
+            if label is not None and lut is not None:
+                label = lut[label]
+            rows.append({"row": line, "label": label})
     if not rows:
         raise DataError(f"{path}: no rows")
     return rows, np.stack(vis), np.stack(tac)
+
+
+def _label(cell: str | None, where: str, task: str, num_classes: int) -> int | None:
+    """A label cell: empty or -1 is unknown; anything else must be one of the model's classes."""
+    text = (cell or "").strip()
+    if text in ("", "-1"):
+        return None
+    try:
+        label = int(text)
+    except ValueError:
+        raise DataError(
+            f"{where}: column {task!r}: expected an integer label, got {text!r}"
+        ) from None
+    if not 0 <= label < num_classes:
+        raise DataError(
+            f"{where}: column {task!r}: label {label} is not one of the model's {num_classes} "
+            f"{task} classes (0..{num_classes - 1})"
+        )
+    return label
 
 
 def read_video(path: Path, size: int) -> tuple[np.ndarray, np.ndarray]:
@@ -329,13 +358,13 @@ def predict_videos(
     for path, n in ((vision_video, len(vf)), (touch_video, len(tf))):
         if n < need:
             raise DataError(f"video {path} has {n} frame(s); one window of this model needs {need}")
+    if pair == "index" and len(vf) != len(tf):
+        print(
+            f"warning: {vision_video} has {len(vf)} frames and {touch_video} {len(tf)}: paired by "
+            f"index, only the first {min(len(vf), len(tf))} are used (--pair time pairs by time)"
+        )
     match = pair_streams(tv, tt, pair)
-    truth: dict[int, int] = {}
-    if labels is not None:
-        with labels.open(newline="") as fh:
-            for r in csv.DictReader(fh):
-                if predictor.task and r.get(predictor.task, "") not in ("", None):
-                    truth[int(r["frame"])] = int(r[predictor.task])
+    truth = read_frame_labels(labels, predictor, len(vf)) if labels is not None else {}
     stream = predictor.stream(stride, top_k)
     preds, gold = [], []
     for i, j in enumerate(match):
@@ -345,6 +374,38 @@ def predict_videos(
             preds.append(pred)
             gold.append(truth.get(i))
     return preds, gold
+
+
+def read_frame_labels(path: Path, predictor: Predictor, num_frames: int) -> dict[int, int]:
+    """Per-frame labels of a camera video (``frames.csv``: ``frame`` and a task column): one row
+    per frame of the video, labels within the model's classes."""
+    from convitac.data.formats.folder import open_manifest
+
+    if not path.is_file():
+        raise DataError(f"no labels file at {path}")
+    task = predictor.task or ""
+    reader, fh = open_manifest(path, ("frame", task))
+    truth: dict[int, int] = {}
+    rows = 0
+    with fh:
+        for line, r in enumerate(reader, start=2):
+            rows += 1
+            where = f"{path} row {line}"
+            try:
+                frame = int(r["frame"])
+            except ValueError:
+                raise DataError(
+                    f"{where}: column 'frame': expected an integer, got {r['frame']!r}"
+                ) from None
+            label = _label(r.get(task), where, task, len(predictor.class_names))
+            if label is not None:
+                truth[frame] = label
+    if rows != num_frames:
+        raise DataError(
+            f"{path} labels {rows} frame(s) but the video has {num_frames}: labels from another "
+            "video?"
+        )
+    return truth
 
 
 def write_predictions(preds: Sequence[Prediction], out: Path) -> Path:

@@ -121,10 +121,18 @@ def filter_state_dict(
     return {k: v for k, v in clean.items() if k in expected}
 
 
+# Every file an export directory may hold that convitac wrote: a new export removes them first,
+# so nothing of an earlier model (its ONNX graph, its model card) sits beside the new weights.
+EXPORT_FILES = ("model.safetensors", "config.json", "README.md", "model.onnx", "model.onnx.data")
+
+
 def export_model(model: nn.Module, spec: dict[str, Any], out_dir: str | Path) -> Path:
-    """Write ``model.safetensors`` + ``config.json`` (``spec`` must rebuild the model)."""
+    """Write ``model.safetensors`` + ``config.json`` (``spec`` must rebuild the model) into a
+    directory emptied of an earlier export (:data:`EXPORT_FILES`; nothing else is touched)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for name in EXPORT_FILES:
+        (out / name).unlink(missing_ok=True)
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tmp = out / ".model.safetensors.tmp"
     save_file(state, str(tmp))
@@ -217,9 +225,17 @@ def load_model_and_spec(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[s
         for f in (cfg_file, weights):
             if not f.is_file():
                 raise MissingFileError(f"export directory {path} lacks {f.name}")
-        spec = json.loads(cfg_file.read_text())
+        try:
+            spec = json.loads(cfg_file.read_text())
+        except json.JSONDecodeError as e:
+            raise UserError(f"{cfg_file} is not valid JSON ({e}): a damaged export?") from None
+        if not isinstance(spec, dict) or "name" not in spec or "kwargs" not in spec:
+            raise UserError(f"{cfg_file} is not a convitac model config (no 'name' and 'kwargs')")
         model = build_from_spec(spec)
-        state = load_file(str(weights))
+        try:
+            state = load_file(str(weights))
+        except (SafetensorError, OSError) as e:
+            raise UserError(f"cannot read {weights}: {e} (a truncated or damaged file?)") from None
     else:
         ckpt = load_checkpoint(path)
         if "spec" not in ckpt:

@@ -8,13 +8,15 @@ SLURM); the loop itself is plain and reads top to bottom: for each epoch, for ea
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
+import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -87,9 +89,14 @@ def setup_fabric(run: RunConfig) -> Fabric:
     accelerator = run.accelerator
     if accelerator == "auto":
         accelerator = "cuda" if torch.cuda.is_available() else "cpu"
-    if accelerator == "cuda" and not torch.cuda.is_available():
+    if accelerator in ("cuda", "gpu") and not torch.cuda.is_available():
         raise UserError(
-            "--accelerator cuda: no CUDA device is visible to torch on this machine (use "
+            f"--accelerator {accelerator}: no CUDA device is visible to torch on this machine (use "
+            "--accelerator cpu or auto)"
+        )
+    if accelerator == "mps" and not torch.backends.mps.is_available():
+        raise UserError(
+            "--accelerator mps: Apple's Metal backend is not available on this machine (use "
             "--accelerator cpu or auto)"
         )
     fabric = Fabric(
@@ -118,8 +125,14 @@ def git_sha() -> str:
     return out.stdout.strip() if out.returncode == 0 else "unknown"
 
 
-# Keys a resumed run may change: where and how it runs, not what it computes.
+# Keys a resumed run may change: where and how it runs, not what it computes (the seed is part of
+# what it computes: another seed trains another model).
 RESUMABLE_CHANGES = ("run.", "data.num_workers")
+IDENTITY_RUN_KEYS = ("run.seed",)
+# What makes a directory hold a previous run: something a run produced that took time to make.
+RUN_PRODUCTS = ("last.ckpt", "best.ckpt", "contrastive_encoder.safetensors", "export")
+# What a run writes before its first checkpoint (removed when such a run is started again).
+RUN_PREAMBLE = ("config.yaml", "run.json", "weights.json", "metrics.jsonl", "metrics.csv")
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
@@ -129,26 +142,62 @@ def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[st
         a, b = saved.get(section) or {}, wanted.get(section) or {}
         for key in sorted(set(a) | set(b)):
             dotted = f"{section}.{key}"
-            if dotted.startswith(RESUMABLE_CHANGES):
+            if dotted.startswith(RESUMABLE_CHANGES) and dotted not in IDENTITY_RUN_KEYS:
                 continue
             if a.get(key) != b.get(key):
                 out.append(f"{dotted} (saved {a.get(key)!r}, now {b.get(key)!r})")
     return out
 
 
+def holds_run(path: Path) -> bool:
+    """Whether ``path`` holds a previous run's products (a checkpoint, an encoder, an export)."""
+    return any((path / name).exists() for name in RUN_PRODUCTS)
+
+
+def aside_path(path: Path) -> Path:
+    """Where ``--run.overwrite`` keeps the old run until the new one has its first checkpoint."""
+    return path.with_name(f".{path.name}.replaced")
+
+
+def recover_interrupted_overwrite(path: Path, say: Callable[[str], None] = print) -> None:
+    """Undo an overwrite that was killed before the new run wrote a checkpoint.
+
+    The old run was set aside (:func:`aside_path`); if the new one never got as far as a
+    checkpoint, the old one is put back. If it did, the old one is deleted as planned.
+    """
+    aside = aside_path(path)
+    if not aside.is_dir():
+        return
+    if path.is_dir() and holds_run(path):
+        shutil.rmtree(aside)
+        return
+    if path.is_dir():
+        shutil.rmtree(path)
+    aside.replace(path)
+    say(f"note: restored {path}, which an interrupted --run.overwrite had set aside")
+
+
 def check_run_dir(cfg: Config, path: Path) -> None:
     """Refuse to reuse a run directory by accident; a resume must ask for the same run.
 
     Called before anything is written, so a refused or failing rerun leaves the old run intact.
+    A directory that holds no checkpoint, encoder or export (a run that failed or was killed
+    before its first checkpoint) is not a previous run: it may be started again.
     """
     import yaml
 
     if path.exists() and not path.is_dir():
         raise UserError(f"run directory {path} exists and is a file")
+    for parent in path.parents:  # --run.out_dir beneath a file
+        if parent.exists() and not parent.is_dir():
+            raise UserError(f"run directory {path}: {parent} is a file, not a directory")
     saved_file = path / "config.yaml"
-    if not saved_file.is_file():
-        return
-    if cfg.run.resume:
+    if cfg.run.resume == "last" and not (path / "last.ckpt").is_file():
+        raise UserError(
+            f"--run.resume last: {path} holds no checkpoint to continue from (the run stopped "
+            "before its first one, or never ran): start it again without --run.resume"
+        )
+    if cfg.run.resume and saved_file.is_file():
         saved = yaml.safe_load(saved_file.read_text()) or {}
         diff = config_differences(saved, cfg.to_dict())
         if diff:
@@ -156,11 +205,27 @@ def check_run_dir(cfg: Config, path: Path) -> None:
                 f"--run.resume: {path} was run with another configuration; differing keys: "
                 + "; ".join(diff)
             )
-    elif not cfg.run.overwrite:
+    elif holds_run(path) and not cfg.run.overwrite:
         raise UserError(
             f"run directory {path} holds a previous run: pass --run.resume last to continue it, "
             "--run.overwrite true to replace it, or choose another --run.name"
         )
+
+
+def record_inputs(cfg: Config, sample: dict[str, Any], say: Callable[[str], None] = print) -> None:
+    """Make ``cfg`` say what the data gives: a folder's rows fix their own frame counts, so a
+    ``data.vision_frames`` that does not apply is replaced (with a note) before it is recorded."""
+    got = {
+        "vision_frames": int(sample["vision"].shape[0]),
+        "touch_frames": int(sample["touch"].shape[0]),
+    }
+    for key, value in got.items():
+        if getattr(cfg.data, key) != value:
+            say(
+                f"note: data.{key} {getattr(cfg.data, key)} does not apply to {cfg.data.dataset} "
+                f"data, whose samples have {value}; recorded as {value}"
+            )
+            setattr(cfg.data, key, value)
 
 
 class RunDir:
@@ -168,6 +233,10 @@ class RunDir:
 
     Create it once everything has been validated (config, data, model): the constructor checks
     the directory (:func:`check_run_dir`) before it writes ``config.yaml`` and ``run.json``.
+    With ``--run.overwrite`` the previous run is moved aside, not deleted: it is deleted when
+    the new run writes its first checkpoint (:meth:`checkpoint_written`) and put back if the
+    new run fails before that (:meth:`abandon`, or on the next start after a kill).
+    Every rank constructs it; rank 0 writes, and the others wait until the directory exists.
     """
 
     def __init__(self, cfg: Config, command: str, fabric: Fabric | None = None) -> None:
@@ -177,12 +246,18 @@ class RunDir:
         self.path = Path(cfg.run.out_dir) / name
         self.is_main = fabric is None or fabric.is_global_zero
         self.metrics_file = self.path / "metrics.jsonl"
+        self.aside: Path | None = None
         if self.is_main:
+            recover_interrupted_overwrite(self.path)
             check_run_dir(cfg, self.path)
+            if not cfg.run.resume and self.path.is_dir():
+                if holds_run(self.path):  # --run.overwrite: keep the old run until a checkpoint
+                    self.aside = aside_path(self.path)
+                    self.path.replace(self.aside)
+                else:  # a run that never reached a checkpoint: start it again from nothing
+                    for old in RUN_PREAMBLE:
+                        (self.path / old).unlink(missing_ok=True)
             self.path.mkdir(parents=True, exist_ok=True)
-            if not cfg.run.resume:  # --run.overwrite: nothing of the old run is mixed in
-                for old in ("metrics.jsonl", "metrics.csv", "last.ckpt", "best.ckpt", "eval.json"):
-                    (self.path / old).unlink(missing_ok=True)
             cfg.save(self.path / "config.yaml")
             meta = {
                 "command": command,
@@ -194,6 +269,25 @@ class RunDir:
                 "precision": str(getattr(fabric._precision, "precision", "")) if fabric else "",
             }
             (self.path / "run.json").write_text(json.dumps(meta, indent=2))
+        if fabric is not None:
+            fabric.barrier()  # the other ranks read and write in the directory rank 0 made
+
+    def checkpoint_written(self) -> None:
+        """The new run has a checkpoint: the run it replaced can go."""
+        if self.aside is not None:
+            shutil.rmtree(self.aside, ignore_errors=True)
+            self.aside = None
+
+    def abandon(self) -> None:
+        """The new run failed before its first checkpoint: put the replaced run back."""
+        if self.aside is None or not self.is_main:
+            return
+        if holds_run(self.path):  # it got as far as a checkpoint (e.g. best.ckpt): keep it
+            self.checkpoint_written()
+            return
+        shutil.rmtree(self.path, ignore_errors=True)
+        self.aside.replace(self.path)
+        self.aside = None
 
     def log(self, row: dict[str, Any]) -> None:
         if self.is_main:
@@ -212,6 +306,17 @@ class RunDir:
             w = csv.DictWriter(fh, fieldnames=keys)
             w.writeheader()
             w.writerows(rows)
+
+
+@contextlib.contextmanager
+def replacing(run_dir: RunDir) -> Iterator[RunDir]:
+    """Run a stage in ``run_dir``; if it fails before its first checkpoint, the run that
+    ``--run.overwrite`` replaced is put back (:meth:`RunDir.abandon`)."""
+    try:
+        yield run_dir
+    except BaseException:
+        run_dir.abandon()
+        raise
 
 
 def warmup_cosine(
@@ -267,6 +372,27 @@ def training_loader(
         world_size=fabric.world_size,
         num_workers=num_workers,
     )
+
+
+# A run whose epoch loss ends far above where it started has diverged (e.g. --train.lr 1e8): it
+# is stopped with a message instead of training on to chance in silence.
+DIVERGENCE_REFERENCE_STEPS = 10
+DIVERGENCE_FACTOR = 3.0
+
+
+def check_divergence(
+    summary: dict[str, Any], start: float | None, global_step: int, stage: str
+) -> None:
+    """Stop when the epoch's mean loss is both 3x and 1.0 above the mean of the run's first steps."""
+    if start is None or global_step < DIVERGENCE_REFERENCE_STEPS:
+        return
+    loss = float(summary["train_loss"])
+    if loss > DIVERGENCE_FACTOR * start and loss > start + 1.0:
+        raise UserError(
+            f"{stage}: the loss diverged (epoch {summary['epoch'] + 1} mean {loss:.3g}, against "
+            f"{start:.3g} over the first {DIVERGENCE_REFERENCE_STEPS} steps): lower the "
+            "learning rate"
+        )
 
 
 StepFn = Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, float]]]
@@ -341,6 +467,8 @@ def fit(
         set_rng_state(ckpt["rng"])
         if start_step and "epoch_sums" in ckpt:
             sums.update(ckpt["epoch_sums"])
+        if "start" in ckpt.get("epoch_sums", {}):  # the divergence check's reference
+            sums["start"] = ckpt["epoch_sums"]["start"]
         if fabric.is_global_zero and run_dir.metrics_file.exists():
             # Rows logged after this checkpoint are replayed by the resumed run: drop them.
             lines = run_dir.metrics_file.read_text().splitlines()
@@ -363,6 +491,7 @@ def fit(
                 **(extra_state() if extra_state else {}),
             }
             atomic_save(state, run_dir.path / name)
+            run_dir.checkpoint_written()
         fabric.barrier()
 
     summary: dict[str, Any] = {}
@@ -404,9 +533,12 @@ def fit(
             seen += n
             loss_value = float(loss.detach())
             if not math.isfinite(loss_value):
-                raise FloatingPointError(
-                    f"{stage}: loss is {loss_value} at epoch {epoch}, step {step_in_epoch}; lower the learning rate"
+                raise UserError(
+                    f"{stage}: the loss diverged to {loss_value} at epoch {epoch + 1}, step "
+                    f"{step_in_epoch}: lower the learning rate"
                 )
+            if global_step <= DIVERGENCE_REFERENCE_STEPS:  # the loss at the start of the run
+                sums["start"] = sums.get("start", 0.0) + loss_value / DIVERGENCE_REFERENCE_STEPS
             sums["loss"] += loss_value * n
             sums["seen"] += n
             for k, v in metrics.items():
@@ -441,6 +573,7 @@ def fit(
             **{k: v / max(seen, 1) for k, v in metric_sums.items()},
             "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
+        check_divergence(summary, sums.get("start"), global_step, stage)
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
         run_dir.log(summary)

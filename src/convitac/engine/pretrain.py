@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from convitac.config import Config
+from convitac.config import Config, validate
 from convitac.data import create_dataset
 from convitac.data.transforms import normalize, simclr_augment, to_unit
 from convitac.engine.checkpoint import save_encoder
@@ -32,6 +32,8 @@ from convitac.engine.loop import (
     RunDir,
     build_optimizer,
     fit,
+    record_inputs,
+    replacing,
     setup_fabric,
     speed_options,
     training_loader,
@@ -87,6 +89,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     """
     from convitac.models.baselines import SSL_BASELINES, base_name
 
+    validate(cfg)
     if base_name(cfg.model.name) in SSL_BASELINES:
         return pretrain_baseline(cfg, splits)
     if base_name(cfg.model.name):
@@ -106,49 +109,56 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     fabric = setup_fabric(cfg.run)
     splits = splits if splits is not None else create_dataset(cfg)
     train = splits["train"]
+    record_inputs(cfg, train[0], fabric.print)
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}  # E^c's 16 tokens
     encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights, **grid)
     run_dir = RunDir(cfg, "pretrain", fabric)  # after data and encoder are validated
-    if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
-        report = getattr(encoder.backbone, "weights_report", {"init": "random"})
-        (run_dir.path / "weights.json").write_text(json.dumps({"contrastive": report}, indent=2))
-    if c.dino_epochs > 0:
-        dino_pretrain(cfg, fabric, encoder, train, run_dir)
-    loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
-    optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
-    speed_options(encoder, cfg.run, fabric)
-    encoder, optimizer = fabric.setup(encoder, optimizer)
-    loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
+    with replacing(run_dir):
+        if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
+            report = getattr(encoder.backbone, "weights_report", {"init": "random"})
+            (run_dir.path / "weights.json").write_text(
+                json.dumps({"contrastive": report}, indent=2)
+            )
+        if c.dino_epochs > 0:
+            dino_pretrain(cfg, fabric, encoder, train, run_dir)
+        loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
+        optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
+        speed_options(encoder, cfg.run, fabric)
+        encoder, optimizer = fabric.setup(encoder, optimizer)
+        loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-    def views(x: torch.Tensor) -> torch.Tensor:
-        x = to_unit(fabric.to_device(x))
-        return normalize(simclr_augment(x) if c.augment else x)
+        def views(x: torch.Tensor) -> torch.Tensor:
+            x = to_unit(fabric.to_device(x))
+            return normalize(simclr_augment(x) if c.augment else x)
 
-    def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        v, t = paired_frames(batch["vision"], batch["touch"])
-        b = v.shape[0]
-        if c.intra_modal:
-            zv, zv2 = encoder(torch.cat([views(v), views(v)])).split(b)  # (B, proj) each
-            zt, zt2 = encoder(torch.cat([views(t), views(t)])).split(b)
-            cross = loss_fn(zv, zt)
-            intra = 0.5 * (loss_fn(zv, zv2) + loss_fn(zt, zt2))
-            return cross + intra, {"cross": float(cross.detach()), "intra": float(intra.detach())}
-        # One pass per modality, so the projector's BatchNorm normalises each modality with its
-        # own batch statistics; a joint pass leaves a constant vision/touch offset that stalled
-        # learning on the synthetic world (see the README's notes on Stage 1).
-        return loss_fn(encoder(views(v)), encoder(views(t))), {}
+        def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+            v, t = paired_frames(batch["vision"], batch["touch"])
+            b = v.shape[0]
+            if c.intra_modal:
+                zv, zv2 = encoder(torch.cat([views(v), views(v)])).split(b)  # (B, proj) each
+                zt, zt2 = encoder(torch.cat([views(t), views(t)])).split(b)
+                cross = loss_fn(zv, zt)
+                intra = 0.5 * (loss_fn(zv, zv2) + loss_fn(zt, zt2))
+                return cross + intra, {
+                    "cross": float(cross.detach()),
+                    "intra": float(intra.detach()),
+                }
+            # One pass per modality, so the projector's BatchNorm normalises each modality with its
+            # own batch statistics; a joint pass leaves a constant vision/touch offset that stalled
+            # learning on the synthetic world (see the README's notes on Stage 1).
+            return loss_fn(encoder(views(v)), encoder(views(t))), {}
 
-    summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir)
-    path = run_dir.path / ENCODER_FILE
-    if fabric.is_global_zero:
-        save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
-        fabric.print(
-            f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}; encoder written to {path}"
-        )
-    fabric.barrier()
-    return {"run_dir": run_dir.path, "encoder": Path(path), "loss": summary.get("train_loss")}
+        summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir)
+        path = run_dir.path / ENCODER_FILE
+        if fabric.is_global_zero:
+            save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
+            fabric.print(
+                f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}; encoder written to {path}"
+            )
+        fabric.barrier()
+        return {"run_dir": run_dir.path, "encoder": Path(path), "loss": summary.get("train_loss")}
 
 
 # --------------------------------------------------------------------------------------------
@@ -169,50 +179,52 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
     fabric = setup_fabric(cfg.run)
     splits = splits if splits is not None else create_dataset(cfg)
     train = splits["train"]
+    record_inputs(cfg, train[0], fabric.print)
     c = cfg.contrastive
     kwargs = model_kwargs(cfg, 2, train[0])
     kwargs.update(pretraining=True, num_samples=len(train))
     model: Any = create_model(cfg.model.name, **kwargs)
     run_dir = RunDir(cfg, "pretrain", fabric)  # after data and model are validated
-    write_weights_report(model, run_dir.path)
-    gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = build_optimizer(trainable, "adamw", c.lr, c.weight_decay)
-    speed_options(model, cfg.run, fabric)
-    model, optimizer = fabric.setup(model, optimizer)
-    raw: Any = model.module if hasattr(model, "module") else model
-    loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
+    with replacing(run_dir):
+        write_weights_report(model, run_dir.path)
+        gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
+        trainable = [p for p in model.parameters() if p.requires_grad]
+        optimizer = build_optimizer(trainable, "adamw", c.lr, c.weight_decay)
+        speed_options(model, cfg.run, fabric)
+        model, optimizer = fabric.setup(model, optimizer)
+        raw: Any = model.module if hasattr(model, "module") else model
+        loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-    def view(x: torch.Tensor) -> torch.Tensor:
-        if not raw.augment:
-            return normalize(x)
-        aug = simclr_augment(
-            x, crop_scale=(0.2, 1.0), jitter_prob=0.0, gray_prob=gray, blur_prob=0.0
-        )
-        return normalize(aug)
+        def view(x: torch.Tensor) -> torch.Tensor:
+            if not raw.augment:
+                return normalize(x)
+            aug = simclr_augment(
+                x, crop_scale=(0.2, 1.0), jitter_prob=0.0, gray_prob=gray, blur_prob=0.0
+            )
+            return normalize(aug)
 
-    def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        v, t = paired_frames(batch["vision"], batch["touch"])
-        v, t = to_unit(fabric.to_device(v)), to_unit(fabric.to_device(t))
-        index = fabric.to_device(torch.as_tensor(batch["index"]))
-        return raw.ssl_loss(v, t, index, view)
+        def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+            v, t = paired_frames(batch["vision"], batch["touch"])
+            v, t = to_unit(fabric.to_device(v)), to_unit(fabric.to_device(t))
+            index = fabric.to_device(torch.as_tensor(batch["index"]))
+            return raw.ssl_loss(v, t, index, view)
 
-    summary = _fit_stage1(cfg, fabric, model, optimizer, loader, step, run_dir)
-    out = run_dir.path / "export"
-    if fabric.is_global_zero:
-        spec = {
-            "name": cfg.model.name,
-            "kwargs": spec_kwargs(kwargs),
-            "task": None,
-            "stage": "pretrain",
-        }
-        export_model(raw, spec, out)
-        fabric.print(
-            f"pretraining of {cfg.model.name} done: loss {summary.get('train_loss', float('nan')):.4f}; "
-            f"encoders in {out} (next: convitac probe {run_dir.path})"
-        )
-    fabric.barrier()
-    return {"run_dir": run_dir.path, "encoder": out, "loss": summary.get("train_loss")}
+        summary = _fit_stage1(cfg, fabric, model, optimizer, loader, step, run_dir)
+        out = run_dir.path / "export"
+        if fabric.is_global_zero:
+            spec = {
+                "name": cfg.model.name,
+                "kwargs": spec_kwargs(kwargs),
+                "task": None,
+                "stage": "pretrain",
+            }
+            export_model(raw, spec, out)
+            fabric.print(
+                f"pretraining of {cfg.model.name} done: loss {summary.get('train_loss', float('nan')):.4f}; "
+                f"encoders in {out} (next: convitac probe {run_dir.path})"
+            )
+        fabric.barrier()
+        return {"run_dir": run_dir.path, "encoder": out, "loss": summary.get("train_loss")}
 
 
 class _DINO(nn.Module):

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from convitac.config import Config
+from convitac.config import Config, validate
 from convitac.data import create_dataset
 from convitac.data.loader import BatchLoader
 from convitac.data.tasks import declared_names, select_task, task_labels
@@ -107,6 +107,7 @@ def probe(
     """
     from convitac.models import create_model, param_mib
 
+    validate(cfg)
     source = _pretrained_export(Path(pretrained))
     pre_model: Any
     pre_model, pre_spec = load_model_and_spec(source)
@@ -213,6 +214,7 @@ def probe(
     }
     model.eval()
     export_model(model, spec, out / "export")
+    cfg.save(out / "config.yaml")  # what `convitac eval` of the export reads for its data
     result: dict[str, Any] = {"run_dir": out, "best_epoch": selected, "val": None, "test": None}
     for name in ("val", "test"):
         if name in splits:

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
-from convitac.config import Config
+from convitac.config import Config, validate
 from convitac.data import create_dataset
 from convitac.data.tasks import class_names, declared_names, select_task, warn_missing_classes
 from convitac.data.transforms import light_augment, normalize, to_unit
@@ -38,6 +38,8 @@ from convitac.engine.loop import (
     autocast_dtype,
     build_optimizer,
     fit,
+    record_inputs,
+    replacing,
     setup_fabric,
     speed_options,
     training_loader,
@@ -148,12 +150,34 @@ def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_siz
                 "--model.conditioning_source random_frozen|learned"
             )
         encoder = load_encoder(contrastive)
+        record_stage1(cfg, Path(contrastive))
     if encoder.config["img_size"] != img_size:
         raise UserError(
             f"contrastive encoder {contrastive} was trained on {encoder.config['img_size']}px frames, "
             f"but data.image_size gives {img_size}px"
         )
     return encoder
+
+
+def record_stage1(cfg: Config, contrastive: Path, say: Any = print) -> None:
+    """Make ``cfg.contrastive`` what the Stage-1 run that wrote ``contrastive`` used (its
+    ``config.yaml``), with a note when the options given said otherwise: the run records the
+    encoder it was conditioned on, not the one its options named."""
+    from convitac.config import config_from_dict
+    from convitac.engine.saved import run_config
+
+    saved = run_config(contrastive).get("contrastive")
+    if not saved:
+        return
+    ran = config_from_dict({"contrastive": saved}).contrastive
+    differ = [k for k in vars(ran) if getattr(ran, k) != getattr(cfg.contrastive, k)]
+    if differ:
+        say(
+            f"note: the contrastive encoder {contrastive} was pretrained with "
+            + ", ".join(f"contrastive.{k} {getattr(ran, k)!r}" for k in differ)
+            + "; recorded as such (the contrastive.* options given do not apply to it)"
+        )
+        cfg.contrastive = ran
 
 
 def train(
@@ -163,6 +187,7 @@ def train(
 
     Returns ``{"run_dir", "test": metrics, "val": metrics or None, "params_mib", "spec"}``.
     """
+    validate(cfg)
     if cfg.train.epochs < 1:
         raise UserError(
             f"train.epochs must be >= 1, got {cfg.train.epochs} (0 would evaluate and export an "
@@ -176,8 +201,15 @@ def train(
         task,
         cfg.data.dataset,
         len(declared.get(task, [])),
+        fabric.print,
     )
     train_ds = splits["train"]
+    record_inputs(cfg, train_ds[0], fabric.print)
+    if "test" not in splits:
+        fabric.print(
+            f"warning: dataset {cfg.data.dataset!r} has no test split: this run is selected on "
+            "val and never tested (eval.json will not be written)"
+        )
     names = class_names(declared, task, num_classes)
     warn_missing_classes(splits, task, names, fabric.print)
     kwargs = model_kwargs(cfg, num_classes, train_ds[0])
@@ -199,135 +231,141 @@ def train(
     model: Any = create_model(cfg.model.name, **kwargs, **extra)
     # Everything is validated (config, data, model, encoder): only now is the run directory touched.
     run_dir = RunDir(cfg, "train", fabric)
-    write_weights_report(model, run_dir.path)
-    spec = {
-        "name": cfg.model.name,
-        "kwargs": spec_kwargs(kwargs),
-        "contrastive": encoder.config if encoder is not None else None,
-        "task": task,
-        "num_classes": num_classes,
-        "class_names": names,
-        "input": input_spec(kwargs),
-        "precision": str(getattr(fabric._precision, "precision", "32-true")),
-    }
-    params_mib = param_mib(model.parameters())
-    trainable_mib = param_mib(p for p in model.parameters() if p.requires_grad)
-    t = cfg.train
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)
-    speed_options(model, cfg.run, fabric)
-    model, optimizer = fabric.setup(model, optimizer)
-    device = fabric.device
-    amp = autocast_dtype(fabric)
+    with replacing(run_dir):
+        if fabric.is_global_zero:
+            write_weights_report(model, run_dir.path)
+        spec = {
+            "name": cfg.model.name,
+            "kwargs": spec_kwargs(kwargs),
+            "contrastive": encoder.config if encoder is not None else None,
+            "task": task,
+            "num_classes": num_classes,
+            "class_names": names,
+            "input": input_spec(kwargs),
+            "precision": str(getattr(fabric._precision, "precision", "32-true")),
+        }
+        params_mib = param_mib(model.parameters())
+        trainable_mib = param_mib(p for p in model.parameters() if p.requires_grad)
+        t = cfg.train
+        trainable = [p for p in model.parameters() if p.requires_grad]
+        optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)
+        speed_options(model, cfg.run, fabric)
+        model, optimizer = fabric.setup(model, optimizer)
+        device = fabric.device
+        amp = autocast_dtype(fabric)
 
-    # Frozen E^c tokens, computed once per split when inputs are not augmented; the same function
-    # (and so the same precision) serves training, validation, the final test and `convitac eval`.
-    caches: dict[str, torch.Tensor] = {}
-    if model.cec is not None and model.cec.cacheable and t.cache_contrastive and not t.augment:
-        for name in ("train", "val"):
-            if name in splits:
-                caches[name] = cache_tokens(model, splits[name], device, amp)
+        # Frozen E^c tokens, computed once per split when inputs are not augmented; the same function
+        # (and so the same precision) serves training, validation, the final test and `convitac eval`.
+        caches: dict[str, torch.Tensor] = {}
+        if model.cec is not None and model.cec.cacheable and t.cache_contrastive and not t.augment:
+            for name in ("train", "val"):
+                if name in splits:
+                    caches[name] = cache_tokens(model, splits[name], device, amp)
 
-    loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
+        loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-    def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-        v = to_unit(fabric.to_device(batch["vision"]))
-        tt = to_unit(fabric.to_device(batch["touch"]))
-        if t.augment:
-            v, tt = light_augment(v), light_augment(tt)
-        tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
-        logits = model(normalize(v), normalize(tt), tokens)
-        y = fabric.to_device(batch["labels"][task])
-        loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
-        return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
+        def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+            v = to_unit(fabric.to_device(batch["vision"]))
+            tt = to_unit(fabric.to_device(batch["touch"]))
+            if t.augment:
+                v, tt = light_augment(v), light_augment(tt)
+            tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
+            logits = model(normalize(v), normalize(tt), tokens)
+            y = fabric.to_device(batch["labels"][task])
+            loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
+            return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
 
-    best = {"score": -1.0}
-    best_path = run_dir.path / "best.ckpt"
-    if cfg.run.resume and best_path.is_file():  # a resumed run keeps its best score and file
-        best["score"] = float(load_checkpoint(best_path).get("val_accuracy", -1.0))
+        best = {"score": -1.0}
+        best_path = run_dir.path / "best.ckpt"
+        if cfg.run.resume and best_path.is_file():  # a resumed run keeps its best score and file
+            best["score"] = float(load_checkpoint(best_path).get("val_accuracy", -1.0))
 
-    def on_epoch_end(epoch: int) -> dict[str, float]:
-        if "val" not in splits:
-            return {}
-        m = evaluate(model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp)
-        if m["accuracy"] > best["score"] and fabric.is_global_zero:
-            best["score"] = m["accuracy"]
+        def on_epoch_end(epoch: int) -> dict[str, float]:
+            if "val" not in splits:
+                return {}
+            m = evaluate(
+                model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp
+            )
+            if m["accuracy"] > best["score"] and fabric.is_global_zero:
+                best["score"] = m["accuracy"]
+                atomic_save(
+                    {
+                        "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                        "spec": spec,
+                        "epoch": epoch,
+                        "val_accuracy": m["accuracy"],
+                    },
+                    best_path,
+                )
+            return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
+
+        fit(
+            fabric,
+            model,
+            optimizer,
+            loader,
+            step,
+            t.epochs,
+            run_dir,
+            stage="train",
+            warmup_epochs=t.warmup_epochs,
+            schedule=t.schedule,
+            grad_clip=t.grad_clip,
+            log_every=cfg.run.log_every,
+            ckpt_every=cfg.run.ckpt_every,
+            progress=cfg.run.progress,
+            resume=cfg.run.resume,
+            extra_state=lambda: {"spec": spec},
+            on_epoch_end=on_epoch_end,
+        )
+        if (
+            "val" not in splits and fabric.is_global_zero
+        ):  # no validation split: best is the last epoch
             atomic_save(
                 {
                     "model": {k: v.cpu() for k, v in model.state_dict().items()},
                     "spec": spec,
-                    "epoch": epoch,
-                    "val_accuracy": m["accuracy"],
+                    "epoch": t.epochs - 1,
                 },
                 best_path,
             )
-        return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
-
-    fit(
-        fabric,
-        model,
-        optimizer,
-        loader,
-        step,
-        t.epochs,
-        run_dir,
-        stage="train",
-        warmup_epochs=t.warmup_epochs,
-        schedule=t.schedule,
-        grad_clip=t.grad_clip,
-        log_every=cfg.run.log_every,
-        ckpt_every=cfg.run.ckpt_every,
-        progress=cfg.run.progress,
-        resume=cfg.run.resume,
-        extra_state=lambda: {"spec": spec},
-        on_epoch_end=on_epoch_end,
-    )
-    if "val" not in splits and fabric.is_global_zero:  # no validation split: best is the last epoch
-        atomic_save(
-            {
-                "model": {k: v.cpu() for k, v in model.state_dict().items()},
-                "spec": spec,
-                "epoch": t.epochs - 1,
-            },
-            best_path,
-        )
-    fabric.barrier()
-    result: dict[str, Any] = {
-        "run_dir": run_dir.path,
-        "spec": spec,
-        "params_mib": params_mib,
-        "trainable_mib": trainable_mib,
-        "val": None,
-        "test": None,
-    }
-    if fabric.is_global_zero:
-        # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split
-        # is scored once, with the function `convitac eval best.ckpt` uses.
-        raw = model.module if hasattr(model, "module") else model
-        best_ckpt = load_checkpoint(best_path)
-        raw.load_state_dict(best_ckpt["model"])
-        result["best_epoch"] = int(best_ckpt["epoch"])
-        export_model(raw, spec, run_dir.path / "export")
-        for name in ("val", "test"):
-            if name in splits:
-                result[name] = score(raw, splits[name], task, num_classes, device, amp)
-        if result["test"] is not None:
-            val = {k: v for k, v in (result["val"] or {}).items() if k != "confusion"} or None
-            report = eval_report(
-                task,
-                "test",
-                best_path,
-                names,
-                result["test"],
-                best_epoch=result["best_epoch"],
-                val=val,
-            )
-            write_eval(run_dir.path, report, f"{spec['name']}, {task}, test (best.ckpt)")
-            fabric.print(
-                f"test {task} (best.ckpt, epoch {result['best_epoch'] + 1}): accuracy "
-                f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
-                f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
-            )
-            fabric.print(format_confusion(result["test"]["confusion"], names))
-        write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
-    return result
+        fabric.barrier()
+        result: dict[str, Any] = {
+            "run_dir": run_dir.path,
+            "spec": spec,
+            "params_mib": params_mib,
+            "trainable_mib": trainable_mib,
+            "val": None,
+            "test": None,
+        }
+        if fabric.is_global_zero:
+            # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split
+            # is scored once, with the function `convitac eval best.ckpt` uses.
+            raw = model.module if hasattr(model, "module") else model
+            best_ckpt = load_checkpoint(best_path)
+            raw.load_state_dict(best_ckpt["model"])
+            result["best_epoch"] = int(best_ckpt["epoch"])
+            export_model(raw, spec, run_dir.path / "export")
+            for name in ("val", "test"):
+                if name in splits:
+                    result[name] = score(raw, splits[name], task, num_classes, device, amp)
+            if result["test"] is not None:
+                val = {k: v for k, v in (result["val"] or {}).items() if k != "confusion"} or None
+                report = eval_report(
+                    task,
+                    "test",
+                    best_path,
+                    names,
+                    result["test"],
+                    best_epoch=result["best_epoch"],
+                    val=val,
+                )
+                write_eval(run_dir.path, report, f"{spec['name']}, {task}, test (best.ckpt)")
+                fabric.print(
+                    f"test {task} (best.ckpt, epoch {result['best_epoch'] + 1}): accuracy "
+                    f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
+                    f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
+                )
+                fabric.print(format_confusion(result["test"]["confusion"], names))
+            write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
+        return result

@@ -25,7 +25,7 @@ from typing import Any
 
 from tqdm import tqdm
 
-from convitac.config import Config, override
+from convitac.config import Config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.stats import mean_std, paired
 
@@ -76,6 +76,29 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
             raise UserError(f"variant {name!r}: expected section.key=value, got {item!r}")
         over[key.strip()] = value.strip()
     return name, over
+
+
+def check_variant(cfg: Config, name: str, over: dict[str, Any]) -> None:
+    """A variant's config is valid and builds its model (on the data's shapes), or an error names
+    the variant: nothing trains until every variant has passed."""
+    import torch
+
+    from convitac.engine.train import model_kwargs
+    from convitac.models import create_model
+
+    c = copy.deepcopy(cfg)
+    try:
+        for key, value in over.items():
+            override(c, key, value)
+        validate(c)
+        s = c.data.image_size
+        sample = {
+            "vision": torch.zeros(c.data.vision_frames, 3, s, s, dtype=torch.uint8),
+            "touch": torch.zeros(c.data.touch_frames, 3, s, s, dtype=torch.uint8),
+        }
+        create_model(c.model.name, **model_kwargs(c, 2, sample))
+    except UserError as e:
+        raise UserError(f"variant {name!r}: {e}") from None
 
 
 def needs_stage1(cfg: Config) -> bool:
@@ -172,6 +195,8 @@ def run_study(
                 f"variant {name!r} changes the data ({', '.join(bad)}): every variant of a seed "
                 "must see identical data; change data and synthetic keys for the whole study"
             )
+    for name, over in parsed.items():  # every variant is checked before any trains
+        check_variant(cfg, name, over)
     results_file = out / "results.csv"
     rows = read_results(results_file)
     done = {(r["seed"], r["variant"]) for r in rows}

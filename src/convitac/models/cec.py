@@ -139,6 +139,12 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             raise UserError(f"cec_tokens must be one of {CEC_TOKENS}, got {cec_tokens!r}")
         if encoder is None and learned_tokens is None:
             raise ValueError("CEC needs a contrastive encoder, or learned_tokens for the control")
+        patch = getattr(getattr(encoder, "backbone", None), "patch_embed", None)
+        if image_size is not None and patch is not None and image_size % patch.patch_size[0]:
+            raise UserError(
+                f"--model.cec_image_size {image_size} is not a multiple of the contrastive "
+                f"encoder's {patch.patch_size[0]} px patches"
+            )
         self.encoder = encoder.requires_grad_(False).eval() if encoder is not None else None
         self.queries: nn.Parameter | None = None
         self.learned_tokens = learned_tokens

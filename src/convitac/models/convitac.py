@@ -182,6 +182,11 @@ def create_convitac(
         raise UserError(
             f"conditioning_source must be one of {CONDITIONING_SOURCES}, got {conditioning_source!r}"
         )
+    if cec_frames is not None and cec_frames > max(vision_frames, touch_frames):
+        raise UserError(
+            f"--model.cec_frames {cec_frames}: the samples have {vision_frames} vision and "
+            f"{touch_frames} touch frames (at most {max(vision_frames, touch_frames)}; null for all)"
+        )
     # One seed per part, drawn in a fixed order: a part's initial weights do not depend on which
     # other parts exist (paired runs of the variants share encoders, fusion and head).
     seeds = torch.randint(2**62, (5,)).tolist()

@@ -181,6 +181,7 @@ def test_unknown_split_group_in_two_splits_and_duplicates_are_errors(folder, cap
     with pytest.raises(DataError, match=rf"row {j + 2}: group .* is in split .* row 2 put it in"):
         FolderDataset(root)
     (root / MANIFEST).write_text(original)
+    labels = {t: rows[4][t] for t in ("material", "hardness", "roughness", "grasp")}
     _set(
         root,
         5,
@@ -188,9 +189,17 @@ def test_unknown_split_group_in_two_splits_and_duplicates_are_errors(folder, cap
         touch=rows[4]["touch"],
         group=rows[4]["group"],
         split=rows[4]["split"],
+        **labels,
     )
     with pytest.raises(DataError, match=r"row 7: lists the same frames as .*row 6"):
         FolderDataset(root)
     ds = FolderDataset(root, allow_duplicates=True)
     assert len(ds) == len(rows) - 1 and ds.duplicates == 1
     assert "dropped 1 duplicate row" in capsys.readouterr().out
+    # a duplicate that disagrees on a label is never dropped silently, whatever the flag
+    _set(root, 5, material=str((int(rows[4]["material"]) + 1) % 8))
+    for flag in (False, True):
+        with pytest.raises(
+            DataError, match=r"row 7: lists the same frames as .*row 6 with other labels \(material"
+        ):
+            FolderDataset(root, allow_duplicates=flag)

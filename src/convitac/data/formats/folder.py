@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,6 +43,69 @@ MANIFEST = "manifest.csv"
 CLASSES = "classes.json"
 REQUIRED = ("split", "group", "vision", "touch")
 SPLITS = ("train", "val", "test")
+
+
+def open_manifest(path: Path, required: Sequence[str]) -> tuple[csv.DictReader[str], Any]:
+    """A manifest's ``csv.DictReader`` and its open file, checked for emptiness and ``required``
+    columns. Every reader of a manifest (training, ``verify``, ``predict``) goes through this."""
+    if path.stat().st_size == 0:
+        raise DataError(
+            f"{path} is empty (0 bytes): expected a header row, e.g. {','.join(REQUIRED)}"
+        )
+    fh = path.open(newline="", encoding="utf-8-sig")
+    reader = csv.DictReader(fh)
+    fields = list(reader.fieldnames or [])
+    missing_cols = [c for c in required if c not in fields]
+    if missing_cols:
+        fh.close()
+        raise DataError(
+            f"{path}: missing column(s) {missing_cols}; a manifest needs {list(required)} "
+            f"(columns found: {fields})"
+        )
+    return reader, fh
+
+
+def frame_path(root: Path, cell: str, where: str, allow_outside_root: bool) -> Path:
+    """A manifest cell as a path under the dataset's folder; a path outside it (``../``, an
+    absolute path) is refused unless allowed."""
+    path = root / cell
+    rel = os.path.normpath(cell)  # lexical: a symlink inside the folder may point anywhere
+    outside = os.path.isabs(cell) or rel == ".." or rel.startswith(".." + os.sep)
+    if outside and not allow_outside_root:
+        raise DataError(
+            f"{where}frame {cell!r} is outside the dataset folder {root}; paths are relative to "
+            "the manifest's folder (pass --data.allow_outside_root true to allow it)"
+        )
+    return path
+
+
+def clear_folder(out: str | Path) -> list[Path]:
+    """Remove what :func:`write_folder` and :func:`write_videos` wrote at ``out`` (the frames the
+    old manifest lists, the manifest, ``classes.json``, the videos and ``frames.csv``), and
+    nothing else; returns what was removed."""
+    out = Path(out)
+    removed: list[Path] = []
+    manifest = out / MANIFEST
+    if manifest.is_file():
+        try:
+            old = FolderDataset.__new__(FolderDataset)
+            rows, _ = old._read(out, allow_outside_root=False)
+            frames = {p for r in rows for p in r["vision"] + r["touch"]}
+        except DataError:  # an unreadable old manifest: its frames are not ours to guess
+            frames = set()
+        for f in sorted(frames):
+            if f.is_file():
+                f.unlink()
+                removed.append(f)
+    for name in (MANIFEST, CLASSES, "vision.mp4", "touch.mp4", "frames.csv"):
+        if (out / name).is_file():
+            (out / name).unlink()
+            removed.append(out / name)
+    for sub in ("vision", "touch"):  # the frame folders, when nothing else is left in them
+        d = out / sub
+        if d.is_dir() and not any(d.iterdir()):
+            d.rmdir()
+    return removed
 
 
 def write_folder(
@@ -138,29 +202,13 @@ class FolderDataset:
         skip_missing: bool = False,
         allow_duplicates: bool = False,
         check_files: bool = True,
+        allow_outside_root: bool = False,
     ) -> None:
-        path = Path(root)
-        self.manifest = path if path.suffix == ".csv" else path / MANIFEST
-        if not self.manifest.is_file():
-            raise DataError(f"no manifest: expected {self.manifest}")
-        self.root = self.manifest.parent
+        rows, fields = self._read(root, allow_outside_root)
         self.image_size = image_size
+        self.skip_missing = skip_missing
         self.skipped: list[str] = []
         self.duplicates = 0
-        rows: list[dict[str, Any]] = []
-        with self.manifest.open(newline="") as fh:
-            reader = csv.DictReader(fh)
-            fields = list(reader.fieldnames or [])
-            missing_cols = [c for c in REQUIRED if c not in fields]
-            if missing_cols:
-                raise DataError(
-                    f"{self.manifest}: missing column(s) {missing_cols}; a manifest needs {list(REQUIRED)}"
-                )
-            for line, raw in enumerate(reader, start=2):
-                where = f"{self.manifest} row {line}: "
-                if None in raw:
-                    raise DataError(f"{where}more cells than the {len(fields)} columns")
-                rows.append(self._parse_row(raw, where))
         self.classes = self._declare_classes(rows, fields)
         for row in rows:
             for t, label in row["labels"].items():
@@ -187,6 +235,36 @@ class FolderDataset:
             self.rows.append(row)
         self.vision_frames = self._frame_count("vision")
         self.touch_frames = self._frame_count("touch")
+
+    @classmethod
+    def declared_classes(cls, root: str | Path) -> dict[str, list[str]]:
+        """Each task's class names as the manifest at ``root`` declares them (nothing decoded,
+        no split or duplicate checks: what the names are, not whether the data is sound)."""
+        self = cls.__new__(cls)
+        rows, fields = self._read(root, allow_outside_root=True)
+        return self._declare_classes(rows, fields)
+
+    def _read(
+        self, root: str | Path, allow_outside_root: bool
+    ) -> tuple[list[dict[str, Any]], list[str]]:
+        """The manifest's rows, parsed, and its columns. Read as UTF-8 (a byte-order mark, as
+        spreadsheet programs write it, is allowed), the same way wherever a manifest is read."""
+        path = Path(root)
+        self.manifest = path if path.suffix == ".csv" else path / MANIFEST
+        if not self.manifest.is_file():
+            raise DataError(f"no manifest: expected {self.manifest}")
+        self.root = self.manifest.parent
+        self.allow_outside_root = allow_outside_root
+        rows: list[dict[str, Any]] = []
+        reader, fh = open_manifest(self.manifest, REQUIRED)
+        with fh:
+            fields = list(reader.fieldnames or [])
+            for line, raw in enumerate(reader, start=2):
+                where = f"{self.manifest} row {line}: "
+                if None in raw:
+                    raise DataError(f"{where}more cells than the {len(fields)} columns")
+                rows.append(self._parse_row(raw, where))
+        return rows, fields
 
     def _declared_where(self, task: str) -> str:
         return f", {self.root / CLASSES}" if task in self._from_json else ""
@@ -295,10 +373,22 @@ class FolderDataset:
                 tuple(str(p) for p in row["vision"]) + ("|",) + tuple(str(p) for p in row["touch"])
             )
             if key in seen:
+                first = seen[key]
+                if first["labels"] != row["labels"] or first["split"] != row["split"]:
+                    differ = [t for t in TASKS if first["labels"][t] != row["labels"][t]]
+                    raise DataError(
+                        f"{row['where']}lists the same frames as {first['where'].rstrip(': ')} "
+                        "with other labels ("
+                        + ", ".join(
+                            f"{t} {first['labels'][t]} there, {row['labels'][t]} here"
+                            for t in differ
+                        )
+                        + "): which one is right? (a duplicate is dropped only when it agrees)"
+                    )
                 if not allow_duplicates:
                     raise DataError(
                         f"{row['where']}lists the same frames as "
-                        f"{seen[key]['where'].rstrip(': ')}: a duplicate row (pass "
+                        f"{first['where'].rstrip(': ')}: a duplicate row (pass "
                         "--data.allow_duplicates true to drop duplicates with a warning)"
                     )
                 self.duplicates += 1
@@ -318,7 +408,7 @@ class FolderDataset:
             cells = [c.strip() for c in (raw[mod] or "").split(";") if c.strip()]
             if not cells:
                 raise DataError(f"{where}column {mod!r} lists no frames")
-            frames[mod] = [self.root / c for c in cells]
+            frames[mod] = [frame_path(self.root, c, where, self.allow_outside_root) for c in cells]
         labels = {t: _parse_label(raw.get(t), where, t) for t in TASKS}
         if not raw["group"]:
             raise DataError(f"{where}column 'group' (the object id) is empty")
@@ -376,7 +466,14 @@ class FolderDataset:
     def to_arrays(self, indices: Sequence[int] | np.ndarray | None = None) -> ArrayDataset:
         """Decode rows into an in-memory :class:`ArrayDataset` (for small sets and tests)."""
         idx = range(len(self)) if indices is None else indices
-        samples = [self[i] for i in idx]
+        samples = []
+        for i in idx:
+            try:
+                samples.append(self[i])
+            except DataError as e:  # unreadable or truncated image
+                if not self.skip_missing:
+                    raise
+                self.skipped.append(str(e))
         if not samples:
             raise DataError(f"{self.manifest}: no samples to load")
         return ArrayDataset(
