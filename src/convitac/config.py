@@ -8,6 +8,7 @@ name the key and list the valid ones (nanoGPT's rule: a typo must never be silen
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -420,8 +421,9 @@ def validate(cfg: Config) -> Config:
     return cfg
 
 
+@functools.cache
 def field_comments(cls: type) -> dict[str, str]:
-    """The ``# comment`` after each field of a config dataclass, for ``--help``."""
+    """The ``# comment`` after each field of a config dataclass, for ``--help`` (read once)."""
     import inspect
     import re
 
@@ -442,7 +444,7 @@ def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any, str]]:
     for sec in dataclasses.fields(cfg):
         section = getattr(cfg, sec.name)
         hints = _field_types(type(section))
-        notes = field_comments(type(section))
+        notes = field_comments(type(section))  # type: ignore[arg-type]  (classes hash)
         for f in dataclasses.fields(section):
             yield (
                 f"{sec.name}.{f.name}",

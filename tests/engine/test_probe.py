@@ -132,3 +132,30 @@ def test_dino_stage_runs_before_simclr_and_changes_the_encoder(tmp_path):
     assert not torch.equal(
         a["backbone.blocks.0.attn.qkv.weight"], b["backbone.blocks.0.attn.qkv.weight"]
     )
+
+
+# ---- issue 23: a probe knows its data; a pretraining export is not a classifier -----------------
+def test_probe_without_config_uses_the_runs_data_and_its_export_evaluates(pretrained, capsys):
+    from convitac.cli import main
+
+    tmp, cfg, _, res = pretrained
+    # the pretraining run's world is TINY's (160 samples, 24 objects), not the default world
+    assert (
+        main(["probe", str(res["run_dir"]), "--probe.epochs", "2", "--run.progress", "false"]) == 0
+    )
+    capsys.readouterr()
+    probe_dir = res["run_dir"] / "probe-material-concat"
+    report = json.loads((probe_dir / "probe.json").read_text())
+    assert report["test"]["n"] < 160  # a split of the run's world, not of the default 3,000
+    assert main(["eval", str(probe_dir / "export")]) == 0  # no "copied export?": it has a config
+    assert "accuracy" in capsys.readouterr().out
+
+
+def test_eval_and_explain_of_a_pretraining_export_say_what_it_is(pretrained, tmp_path, capsys):
+    from convitac.cli import main
+
+    _, _, _, res = pretrained
+    assert main(["eval", str(res["run_dir"] / "export")]) == 2
+    assert "pretraining export with no classifier" in capsys.readouterr().err
+    assert main(["explain", str(res["run_dir"] / "export"), "--out", str(tmp_path / "x")]) == 2
+    assert "no classifier to explain" in capsys.readouterr().err

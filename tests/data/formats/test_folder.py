@@ -203,3 +203,109 @@ def test_unknown_split_group_in_two_splits_and_duplicates_are_errors(folder, cap
             DataError, match=r"row 7: lists the same frames as .*row 6 with other labels \(material"
         ):
             FolderDataset(root, allow_duplicates=flag)
+
+
+# ---- issue 23: every manifest is read one way; nothing is followed, dropped or kept silently ----
+def test_a_manifest_with_a_byte_order_mark_reads_like_any_other(folder):
+    root, ds, _ = folder
+    text = (root / MANIFEST).read_text()
+    (root / MANIFEST).write_bytes(b"\xef\xbb\xbf" + text.encode())  # as spreadsheets save UTF-8
+    assert len(FolderDataset(root)) == len(ds)
+
+
+def test_an_empty_manifest_says_it_is_empty(folder):
+    root = folder[0]
+    (root / MANIFEST).write_text("")
+    with pytest.raises(DataError, match=r"manifest.csv is empty \(0 bytes\)"):
+        FolderDataset(root)
+
+
+def test_frame_paths_outside_the_dataset_folder_are_refused_unless_allowed(folder, tmp_path):
+    root = folder[0]
+    rows = list(csv.DictReader((root / MANIFEST).open()))
+    outside = tmp_path / "elsewhere.png"
+    Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(outside)
+    for cell in ("../elsewhere.png", str(outside)):
+        _set(root, 0, vision=";".join([cell] * len(rows[0]["vision"].split(";"))))
+        with pytest.raises(DataError, match=r"row 2: frame .* is outside the dataset folder"):
+            FolderDataset(root)
+        assert len(FolderDataset(root, allow_outside_root=True)) == len(rows)
+
+
+def test_duplicates_are_reported_only_when_dropping_them_was_asked(folder, capsys):
+    root = folder[0]
+    rows = list(csv.DictReader((root / MANIFEST).open()))
+    same = {k: rows[0][k] for k in rows[0] if k != "sequence_id"}
+    _set(root, 1, **same)
+    from convitac.config import build_config
+    from convitac.data.tasks import declared_names
+
+    cfg = build_config(None, {"data.dataset": "folder", "data.root": str(root)})
+    assert declared_names(cfg)["material"]  # what `train` reads first: the class names
+    with pytest.raises(DataError, match="a duplicate row"):
+        create_dataset(cfg)
+    assert "dropped" not in capsys.readouterr().out  # no note about a flag that was not given
+
+
+def test_skip_missing_skips_and_counts_unreadable_images(folder, capsys):
+    root = folder[0]
+    rows = list(csv.DictReader((root / MANIFEST).open()))
+    bad = root / rows[3]["vision"].split(";")[0]
+    bad.write_bytes(bad.read_bytes()[:40])  # a truncated PNG
+    with pytest.raises(DataError, match=r"unreadable image .*" + bad.name):
+        create_dataset(dataset="folder", root=str(root), image_size=32)
+    splits = create_dataset(dataset="folder", root=str(root), image_size=32, skip_missing=True)
+    assert sum(len(s) for s in splits.values()) == len(rows) - 1
+    assert "skipped 1 sample(s) with missing or unreadable files" in capsys.readouterr().out
+
+
+def test_unlabelled_rows_are_counted_per_split(folder, capsys):
+    from convitac.data.tasks import select_task
+
+    root = folder[0]
+    _set(root, 0, grasp="")
+    _set(root, 1, grasp="")
+    splits = create_dataset(dataset="folder", root=str(root), image_size=32)
+    select_task(splits, "grasp", "folder", 2)
+    out = capsys.readouterr().out
+    assert "samples have no grasp label and are left out" in out
+    n = sum(int(x.split(" of ")[0].split()[-1]) for x in out.splitlines() if "left out" in x)
+    assert n == 2
+
+
+def test_sixteen_bit_images_are_scaled_not_clipped(tmp_path):
+    from convitac.data.decode import read_image
+
+    ramp = (np.arange(64 * 64, dtype=np.uint32).reshape(64, 64) * 16).astype(np.uint16)
+    path = tmp_path / "deep.png"
+    Image.fromarray(ramp).save(path)  # PIL writes a 16-bit grayscale PNG
+    assert Image.open(path).mode.startswith("I")
+    frame = read_image(path)
+    assert frame.dtype == np.uint8 and frame.shape == (3, 64, 64)
+    expected = np.round(ramp / 257.0)
+    assert np.abs(frame[0].astype(float) - expected).max() <= 1
+    assert (frame == 255).mean() < 0.01  # PIL's own conversion turns 99.6% of it white
+
+
+def test_verify_calls_a_header_only_manifest_a_problem(folder, capsys):
+    from convitac.data.verify import verify_folder
+
+    root = folder[0]
+    header = (root / MANIFEST).read_text().splitlines()[0]
+    (root / MANIFEST).write_text(header + "\n")
+    problems = verify_folder(root)
+    assert problems and "no samples" in problems[0]
+    assert "1 problem(s)" in capsys.readouterr().out
+
+
+def test_clear_folder_removes_what_convitac_wrote_and_nothing_else(folder):
+    from convitac.data.formats.folder import clear_folder
+
+    root = folder[0]
+    (root / "notes.txt").write_text("mine")
+    (root / "vision" / "mine.png").write_bytes(b"x")
+    frames = list((root / "vision").glob("0*.png")) + list((root / "touch").glob("*.png"))
+    removed = clear_folder(root)
+    assert set(frames) <= set(removed) and not (root / MANIFEST).exists()
+    assert (root / "notes.txt").read_text() == "mine" and (root / "vision" / "mine.png").exists()
+    assert not (root / "touch").exists()  # emptied, so removed
