@@ -444,7 +444,7 @@ def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any, str]]:
     for sec in dataclasses.fields(cfg):
         section = getattr(cfg, sec.name)
         hints = _field_types(type(section))
-        notes = field_comments(type(section))  # type: ignore[arg-type]  (classes hash)
+        notes = field_comments(type(section))  # type: ignore[arg-type]
         for f in dataclasses.fields(section):
             yield (
                 f"{sec.name}.{f.name}",
