@@ -387,3 +387,18 @@ def test_bench_on_a_small_model_says_the_paper_is_not_comparable():
                  precisions=["fp32"])  # fmt: skip
     text = format_bench(rows)
     assert "not comparable" in text and "paired repeats" in text and "RTX 3080Ti) |" not in text
+
+
+def test_a_dataset_without_test_rows_says_it_was_not_tested(folder_model, tmp_path, capsys):
+    _, w = folder_model
+    w2 = tmp_path / "w2"
+    shutil.copytree(w, w2)
+    text = (w2 / "manifest.csv").read_text().replace("\ntest,", "\nval,")
+    (w2 / "manifest.csv").write_text(text)
+    folder = [a for a in T if a not in ("--config", "demo")]
+    assert main(["train", *folder, "--data.dataset", "folder", "--data.root", str(w2),
+                 "--run.out_dir", str(tmp_path), "--run.name", "nt"]) == 0  # fmt: skip
+    assert (
+        "has no test split: this run is selected on val and never tested" in capsys.readouterr().out
+    )
+    assert not (tmp_path / "nt" / "eval.json").exists()
