@@ -62,13 +62,18 @@ class DataConfig:
 
 @dataclass
 class SyntheticConfig:
-    """The procedural visual-tactile world (see :mod:`convitac.data.worlds.procedural`)."""
+    """The synthetic visual-tactile worlds (see :mod:`convitac.data.worlds`)."""
 
+    world: str = "procedural"  # procedural (drawn in numpy/torch)
+    version: int = 3  # procedural world: 3 (several probes, needs correspondence) or 2 (one probe)
     num_samples: int = 3000
-    num_objects: int = 80  # distinct physical objects; splits are by object
+    num_objects: int = 400  # distinct physical objects; splits are by object
     num_materials: int = 8  # 8, 12 or 16: blocks of 2 appearances x 2 micro-geometries
     distractors: int = 2  # other objects in the camera view (0-3)
     confuser_prob: float = 0.9  # chance a distractor shows the touched block's other appearance
+    probes: int = 2  # v3: probes pressing objects in multi-probe scenes (the touch is one's)
+    single_probe_prob: float = 0.5  # v3: share of scenes with one probe (set on val, README)
+    jitter: float = 1.0  # v3: within-class variability (tint, stripe/grating frequency, rotation)
     noise: float = 0.03  # pixel noise std (0..1 scale)
     label_noise: float = 0.1  # grasp label flip probability
     seed: int = 0
@@ -125,7 +130,9 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 0.05
     momentum: float = 0.9  # sgd only
-    epochs: int = 15
+    epochs: int = 15  # the most epochs a run trains (fewer with train.patience)
+    patience: int | None = None  # stop after this many epochs without a better val accuracy
+    label_fraction: float = 1.0  # share of the training objects whose labels Stage 2 uses
     batch_size: int = 64
     warmup_epochs: float = 1.0
     schedule: str = "cosine"  # cosine | constant
@@ -146,6 +153,7 @@ class ProbeConfig:
     epochs: int | None = None  # null: the preset's
     lr: float | None = None  # null: the preset's
     batch_size: int = 256
+    trunk: str = "pretrained"  # pretrained | random: the control, the same probe on a random trunk
 
 
 @dataclass
@@ -340,6 +348,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "synthetic.confuser_prob": (0, 1, True, True),
     "synthetic.noise": (0, 1, True, True),
     "synthetic.label_noise": (0, 0.5, True, True),
+    "synthetic.probes": (1, 3, True, True),
+    "synthetic.single_probe_prob": (0, 1, True, True),
+    "synthetic.jitter": (0, 3, True, True),
     "model.cec_frames": (1, math.inf, True, True),
     "model.cec_image_size": (8, math.inf, True, True),
     "model.token_grid": (1, math.inf, True, True),
@@ -360,6 +371,8 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "train.momentum": (0, 1, True, False),
     "train.epochs": (0, math.inf, True, True),
     "train.batch_size": (1, math.inf, True, True),
+    "train.patience": (1, math.inf, True, True),
+    "train.label_fraction": (0, 1, False, True),
     "train.warmup_epochs": (0, math.inf, True, True),
     "train.grad_clip": (0, math.inf, False, True),
     "train.label_smoothing": (0, 1, True, False),
@@ -372,6 +385,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
 }
 CHOICES: dict[str, tuple[str, ...]] = {
     "data.task": TASKS,
+    "synthetic.world": ("procedural",),
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
     "model.cec_tokens": ("patch", "pooled"),
@@ -379,6 +393,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "train.schedule": ("cosine", "constant"),
     "probe.preset": ("mvitac", "touch_and_go"),
     "probe.features": ("concat", "touch", "vision"),
+    "probe.trunk": ("pretrained", "random"),
     "run.accelerator": ("auto", "cpu", "cuda", "gpu", "mps"),
     "run.strategy": ("auto", "ddp", "ddp_spawn", "fsdp"),
     "run.precision": (
@@ -410,6 +425,8 @@ def validate(cfg: Config) -> Config:
             ok = (value >= low if cl else value > low) and (value <= high if ch else value < high)
             if not ok or (isinstance(value, float) and math.isnan(value)):
                 problems.append(f"{key} must be {_describe(low, high, cl, ch)}, got {value!r}")
+        if key == "synthetic.version" and value not in (2, 3):
+            problems.append(f"synthetic.version must be 2 or 3, got {value!r}")
         if key in CHOICES and value not in CHOICES[key]:
             problems.append(f"{key} must be one of {', '.join(CHOICES[key])}; got {value!r}")
     if cfg.run.resume not in (None, "last") and not Path(str(cfg.run.resume)).is_file():

@@ -135,6 +135,7 @@ def test_tiny_model_learns_an_easy_setting_well_above_chance(tmp_path):
         tmp_path,
         **{
             "model.conditioning": "none",
+            "synthetic.version": 2,  # v2: roughness is felt (v3 makes it need both modalities)
             "data.task": "roughness",
             "synthetic.distractors": 0,
             "synthetic.num_objects": 64,

@@ -26,11 +26,11 @@ def _hand_check(out, variants, reference):
         m = sum(d) / len(d)
         sd = math.sqrt(sum((x - m) ** 2 for x in d) / (len(d) - 1))
         half = t_quantile_975(len(d) - 1) * sd / math.sqrt(len(d))
-        wins = sum(x > 0 for x in d)
+        wtl = f"{sum(x > 0 for x in d)}/{sum(x == 0 for x in d)}/{sum(x < 0 for x in d)}"
         line = next(
             line for line in md.splitlines() if line.startswith(f"| {v} | {len(d)} | {m:+.3f}")
         )
-        assert f"[{m - half:+.3f}, {m + half:+.3f}]" in line and f"{wins}/{len(d)}" in line
+        assert f"[{m - half:+.3f}, {m + half:+.3f}]" in line and f"| {wtl} |" in line
     return rows
 
 
@@ -44,7 +44,7 @@ def test_tiny_study_writes_files_and_statistics_match_a_hand_computation(tmp_pat
     assert len(rows) == 6
     assert all(float(r["val_accuracy"]) >= 0 for r in rows)
     # one Stage 1 per seed, shared by the variants that need it
-    assert len(list((tmp_path / "runs" / "seed0").glob("stage1-*"))) == 1
+    assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1
     # resumable: a rerun finds every cell done and trains nothing
     before = (tmp_path / "results.csv").read_text()
     again = run_study(cfg, variants, [0, 1], tmp_path, progress=False)
@@ -68,8 +68,37 @@ def test_paired_statistics_by_hand():
     m = sum(d) / 4
     sd = math.sqrt(sum((x - m) ** 2 for x in d) / 3)
     assert p.mean == pytest.approx(m) and p.std == pytest.approx(sd)
-    assert p.high - p.mean == pytest.approx(3.1824 * sd / 2)
-    assert (p.wins, p.ties, p.k) == (2, 1, 4)
+    assert p.high - p.mean == pytest.approx(3.1824 * sd / 2, rel=1e-4)  # the printed 4 digits
+    assert (p.wins, p.ties, p.losses, p.k) == (2, 1, 1, 4) and p.wtl == "2/1/1"
+    from scipy import stats
+
+    assert p.p == pytest.approx(
+        stats.ttest_rel([0.8, 0.9, 0.7, 0.75], [0.7, 0.85, 0.72, 0.75]).pvalue
+    )
+
+
+def test_t_quantiles_are_exact_at_any_degrees_of_freedom():
+    # two-sided 95% quantiles from printed tables (4 digits)
+    for df, q in (
+        (1, 12.7062),
+        (4, 2.7764),
+        (30, 2.0423),
+        (40, 2.0211),
+        (60, 2.0003),
+        (120, 1.9799),
+    ):
+        assert t_quantile_975(df) == pytest.approx(q, abs=1e-4)
+    assert t_quantile_975(10_000) == pytest.approx(1.9602, abs=1e-4)
+
+
+def test_holm_adjustment_by_hand():
+    from convitac.experiments.stats import holm
+
+    # sorted 0.01, 0.02, 0.04 -> 3 x 0.01, 2 x 0.02, max(1 x 0.04, previous)
+    assert holm([0.04, 0.01, 0.02]) == pytest.approx([0.04, 0.03, 0.04])
+    assert holm([0.5, float("nan"), 0.01])[2] == pytest.approx(0.02)
+    assert holm([0.9, 0.8]) == [1.0, 1.0]  # 2 x 0.8 capped at 1; monotone after it
+    assert holm([0.03, 0.2]) == pytest.approx([0.06, 0.2])
 
 
 @pytest.mark.slow
@@ -82,3 +111,64 @@ def test_demo_study_machinery_two_seeds_one_epoch(tmp_path):
     run_study(cfg, variants, [0, 1], tmp_path, progress=False)
     assert (tmp_path / "study.png").is_file()
     assert len(_hand_check(tmp_path, variants, "no_cec")) == 8
+
+
+def test_a_changed_configuration_recomputes_instead_of_mixing(tmp_path):
+    cfg = build_config(None, TINY)
+    run_study(cfg, ["no_cec"], [0], tmp_path, progress=False)
+    first = (tmp_path / "results.csv").read_text()
+    other = build_config(None, {**TINY, "train.lr": 0.003})
+    res = run_study(other, ["no_cec"], [0], tmp_path, progress=False)
+    assert len(res["rows"]) == 1 and (tmp_path / "results.csv").read_text() != first
+    cells = list((tmp_path / "cells").glob("*.json"))
+    assert len(cells) == 2  # one per configuration, never overwritten by the other
+    # and back: the first configuration's cell is found again, nothing retrained
+    again = run_study(cfg, ["no_cec"], [0], tmp_path, progress=False)
+    assert (tmp_path / "results.csv").read_text() == first and len(again["rows"]) == 1
+
+
+def test_stage1_keys_differ_across_data_settings():
+    from convitac.experiments.launch import stage1_key
+
+    base = build_config(None, TINY)
+    keys = {stage1_key(base)}
+    for key, value in (
+        ("synthetic.num_samples", 300),
+        ("synthetic.num_objects", 48),
+        ("synthetic.version", 2),
+        ("data.image_size", 48),
+        ("data.dataset", "touch_and_go"),
+        ("data.root", "/elsewhere"),
+        ("data.protocol", "objects"),
+        ("model.token_grid", 2),
+        ("contrastive.temperature", 0.3),
+    ):
+        c = build_config(None, {**TINY, key: value})
+        keys.add(stage1_key(c))
+    assert len(keys) == 10
+    # what Stage 1 does not depend on keeps the key: the task, Stage 2, the labelled share
+    for key, value in (("data.task", "grasp"), ("train.lr", 0.5), ("train.label_fraction", 0.1)):
+        assert stage1_key(build_config(None, {**TINY, key: value})) == stage1_key(base)
+
+
+def test_label_fractions_share_stage1_and_subset_objects_by_class(tmp_path):
+    from convitac.data import create_dataset
+    from convitac.data.tasks import labelled_subset
+
+    cfg = build_config(None, {**TINY, "synthetic.num_objects": 48, "synthetic.num_samples": 256})
+    train = create_dataset(cfg)["train"]
+    part = labelled_subset(train, "material", 0.25, 0)
+    objs = set(part.object_ids)
+    per_class = {}
+    for o, y in zip(part.object_ids, part.labels["material"], strict=True):
+        per_class.setdefault(int(y), set()).add(o)
+    assert set(per_class) == set(int(y) for y in train.labels["material"])  # every class kept
+    assert len(objs) < len(set(train.object_ids)) / 2
+    assert set(labelled_subset(train, "material", 0.25, 0).object_ids) == objs  # same subset
+    res = run_study(
+        cfg, ["no_cec", "cec"], [0], tmp_path, progress=False, label_fractions=[0.25, 1.0]
+    )
+    assert {r["label_fraction"] for r in res["rows"]} == {0.25, 1.0}
+    assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1  # one Stage 1 for both
+    assert (tmp_path / "label_efficiency.png").is_file()
+    assert "labels of 25% of the training objects" in (tmp_path / "results.md").read_text()

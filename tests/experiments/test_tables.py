@@ -65,16 +65,16 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
     out = tmp_path / "out"
     res = run_tables([str(path)], "synthetic", [0, 1], "smoke", out, FAST, progress=False)
     files = res["files"]["tiny"]
-    for f in (files["csv"], files["md"], files["png"], out / "README.md", out / "cells.jsonl"):
+    for f in (files["csv"], files["md"], files["png"], out / "README.md"):
         assert f.is_file() and f.stat().st_size > 0
+    assert len(list((out / "cells").glob("*.json"))) == 2 * 3 + 2  # cells + SSVTP pretraining
     rows = list(csv.DictReader(files["csv"].open()))
     assert len(rows) == 2 * 3  # seeds x rows x columns
     acc = {(r["row"], int(r["seed"])): float(r["test_accuracy"]) for r in rows}
     d = paired([acc["STAM", 0], acc["STAM", 1]], [acc["Concat", 0], acc["Concat", 1]])
     md = files["md"].read_text()
-    assert (
-        f"| STAM | {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wins}/2 |" in md
-    )
+    assert f"| STAM | {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wtl} " in md
+    assert all(r["epochs_run"] for r in rows)  # every cell records how far it trained
     assert "| STAM |" in md and "52.6" in md and "paper (their data: TaG)" in md
     ssl = [r for r in rows if r["row"] == "SSVTP"]
     assert (
@@ -89,6 +89,7 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
 
     monkeypatch.setattr("convitac.engine.train.train", boom)
     monkeypatch.setattr("convitac.engine.probe.probe", boom)
+    monkeypatch.setattr("convitac.engine.pretrain.pretrain", boom)
     again = run_tables([str(path)], "synthetic", [0, 1], "smoke", out, FAST, progress=False)
     assert again["files"]["tiny"]["md"].read_text() == md
 
@@ -102,8 +103,7 @@ def test_identical_cells_of_two_tables_run_once(tmp_path):
     )
     out = tmp_path / "out"
     run_tables([str(one), str(two)], "synthetic", [0], "smoke", out, FAST, progress=False)
-    lines = (out / "cells.jsonl").read_text().splitlines()
-    assert len(lines) == 2  # Concat (= Baseline) and STAM
+    assert len(list((out / "cells").glob("*.json"))) == 2  # Concat (= Baseline) and STAM
     two_rows = list(csv.DictReader((out / "table_two.csv").open()))
     one_rows = list(csv.DictReader((out / "table_one.csv").open()))
     assert (
@@ -201,3 +201,43 @@ def test_tables_run_on_a_prepared_real_dataset_cache(tmp_path):
         r["dataset"] == "touch_and_go" for r in rows
     )
     assert "data.protocol=default" in (tmp_path / "o" / "README.md").read_text()
+
+
+def test_parallel_jobs_give_the_sequential_tables(tmp_path):
+    from convitac.experiments.launch import Launch
+
+    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:2]))
+    outs = {}
+    for name, launch in (("seq", Launch(threads=1)), ("two", Launch(jobs=2, threads=1))):
+        res = run_tables([str(path)], "synthetic", [0, 1], "smoke", tmp_path / name, FAST,
+                         progress=False, launch=launch)  # fmt: skip
+        outs[name] = res["files"]["tiny"]["csv"].read_text()
+    strip = lambda text: [r for r in csv.DictReader(text.splitlines())]  # noqa: E731
+    a, b = strip(outs["seq"]), strip(outs["two"])
+    assert [{k: v for k, v in r.items() if k != "wall_s"} for r in a] == [
+        {k: v for k, v in r.items() if k != "wall_s"} for r in b
+    ]
+
+
+@pytest.mark.slow
+def test_all_tables_smoke_with_two_jobs_and_with_submitit_equal_the_sequential_run(tmp_path):
+    """The scale-out issue's check: `--jobs 2` and `--launcher submitit` (its local executor)
+    produce the sequential run's tables."""
+    texts = {}
+    for name, extra in (
+        ("seq", []),
+        ("jobs", ["--jobs", "2"]),
+        ("submitit", ["--launcher", "submitit", "--cluster", "local"]),
+    ):
+        out = tmp_path / name
+        args = ["tables", "--table", "all", "--data", "synthetic", "--budget", "smoke",
+                "--seeds", "0", "1", "--threads", "1", "--out", str(out), *extra]  # fmt: skip
+        assert main(args) == 0
+        texts[name] = {
+            t: [
+                {k: v for k, v in r.items() if k != "wall_s"}
+                for r in csv.DictReader((out / f"table_{t}.csv").open())
+            ]  # fmt: skip
+            for t in tables_mod.TABLE_IDS
+        }
+    assert texts["jobs"] == texts["seq"] and texts["submitit"] == texts["seq"]

@@ -43,18 +43,24 @@ def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
 
     world = world_from_config(cfg.data, cfg.synthetic)
     lim = world.limits(args.scenes, seed=args.seed)
+    version = getattr(world, "version", 2)
     print(
-        f"Best achievable accuracy on held-out objects ({args.scenes} Monte-Carlo scenes, "
-        f"{world.num_materials} materials, {world.distractors} distractors, "
-        f"confuser_prob {world.confuser_prob}):"
+        f"Best achievable accuracy on held-out objects, world v{version} ({args.scenes} "
+        f"Monte-Carlo scenes, {world.num_materials} materials, {world.distractors} distractors, "
+        f"confuser_prob {world.confuser_prob}); +/- is three standard errors of each column:"
     )
-    print("| task | vision only | touch only | both | +/- |\n|---|---|---|---|---|")
+    print("| task | vision only | touch only | both |\n|---|---|---|---|")
     for task, row in lim.items():
-        print(
-            f"| {task} | {row['vision']:.4f} | {row['touch']:.4f} | {row['both']:.4f} | "
-            f"{row['error']:.4f} |"
+        cells = " | ".join(
+            f"{row[m]:.4f} +/- {row[f'error_{m}']:.4f}" for m in ("vision", "touch", "both")
         )
-    print("| grasp | n/a | n/a | n/a | depends on continuous press depth and size |")
+        print(f"| {task} | {cells} |")
+    if "grasp" in lim:
+        print(
+            "grasp: press depth and size binned into 8 levels (the best binned rule: a lower "
+            f"bound of the optimum); label noise {world.label_noise} caps every column at "
+            f"{1 - world.label_noise:.2f}"
+        )
     return 0
 
 

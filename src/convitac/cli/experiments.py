@@ -5,7 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from convitac.cli.options import ALL, Commands, given_options
+from convitac.cli.options import (
+    ALL,
+    Commands,
+    add_launch_args,
+    command_line,
+    given_options,
+    launch_from_args,
+)
 from convitac.config import DEMO_QUICK, Config
 from convitac.errors import UserError
 
@@ -32,7 +39,17 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.experiments.study import run_study
 
     variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
-    res = run_study(cfg, variants, args.seeds, args.out, args.reference, cfg.run.progress)
+    res = run_study(
+        cfg,
+        variants,
+        args.seeds,
+        args.out,
+        args.reference,
+        cfg.run.progress,
+        args.label_fractions,
+        launch_from_args(args),
+        command_line(),
+    )
     print(res["files"]["md"].read_text())
     print("files: " + ", ".join(str(f) for f in res["files"].values()))
     return 0
@@ -51,18 +68,22 @@ def cmd_probe(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
-    import shlex
-    import sys
-
     from convitac.experiments.tables import TABLE_IDS, run_tables
 
     tables: list[int | str] = []
     for t in args.table:
         tables += list(TABLE_IDS) if t == "all" else [int(t) if t.isdigit() else t]
     overrides = {k: v for k, v in vars(args).items() if "." in k}
-    command = "convitac " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
     res = run_tables(
-        tables, args.data, args.seeds, args.budget, args.out, overrides, cfg.run.progress, command
+        tables,
+        args.data,
+        args.seeds,
+        args.budget,
+        args.out,
+        overrides,
+        cfg.run.progress,
+        command_line(),
+        launch_from_args(args),
     )
     for tid, f in res["files"].items():
         if tid != "readme":
@@ -129,6 +150,15 @@ def register(cmds: Commands) -> None:
         help="variant the others are paired against (default: the first)",
     )
     p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
+    p.add_argument(
+        "--label-fractions",
+        nargs="+",
+        type=float,
+        default=[1.0],
+        help="labelled shares of the training objects for Stage 2 (label efficiency), e.g. "
+        "0.02 0.05 0.1 0.25 1; Stage 1 always sees every training pair",
+    )
+    add_launch_args(p)
     p = command(
         "probe",
         "fit the frozen linear probe of a self-supervised baseline (vt_cmc, ssvtp, mvitac), "
@@ -160,3 +190,4 @@ def register(cmds: Commands) -> None:
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds")
     p.add_argument("--budget", default="smoke", help="smoke | demo | paper")
     p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")
+    add_launch_args(p)

@@ -31,6 +31,20 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.engine.saved import data_for_model, model_path
     from convitac.explain.report import explain, format_scores, label_of
 
+    if (Path(args.model) / "study.json").is_file():  # a study: its cells over the seeds
+        from convitac.explain.report import explain_study
+
+        res = explain_study(
+            args.model,
+            args.variants,
+            args.out,
+            args.split,
+            args.max_score,
+            args.contact_radius,
+            args.n,
+        )
+        print(res["files"][0].read_text())
+        return 0
     paths = [Path(args.model)] + ([Path(args.compare)] if args.compare else [])
     loaded = [load_model_and_spec(model_path(p)) for p in paths]
     for p, (_, spec) in zip(paths, loaded, strict=True):
@@ -127,8 +141,16 @@ def register(cmds: Commands) -> None:
         ("data", "synthetic"),
         None,
     )
-    p.add_argument("model", help="a run directory, best.ckpt or an export directory")
+    p.add_argument(
+        "model", help="a run directory, best.ckpt, an export directory, or a study directory"
+    )
     p.add_argument("--compare", default=None, help="a second model (e.g. the run without CEC)")
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["no_cec", "cec"],
+        help="with a study directory: the variants whose cells are scored over its seeds",
+    )
     p.add_argument("--split", default="test", help="which split to explain and score")
     p.add_argument("--n", type=positive_int, default=16, help="samples in the pictures")
     p.add_argument(

@@ -109,6 +109,64 @@ def positive_int(text: str) -> int:
     return value
 
 
+SLURM_OPTIONS = {
+    "partition": (str, "SLURM partition"),
+    "account": (str, "SLURM account"),
+    "qos": (str, "SLURM quality of service"),
+    "gpus_per_node": (int, "GPUs per job"),
+    "cpus_per_task": (int, "CPU cores per job"),
+    "mem_gb": (int, "memory per job, GB"),
+    "timeout_min": (int, "wall-clock limit per job, minutes"),
+}
+
+
+def add_launch_args(p: argparse.ArgumentParser) -> None:
+    """``--launcher``, ``--jobs``, ``--cluster`` and the ``--slurm.*`` job settings."""
+    g = p.add_argument_group("launch options")
+    g.add_argument(
+        "--launcher",
+        choices=["local", "submitit"],
+        default="local",
+        help="local processes, or one submitit job per cell (SLURM, or submitit's local/debug "
+        "executors)",
+    )
+    g.add_argument(
+        "--jobs",
+        type=positive_int,
+        default=1,
+        help="local worker processes (each gets its share of the threads)",
+    )
+    g.add_argument(
+        "--cluster",
+        default=None,
+        help="submitit executor: slurm, local or debug (default: slurm where sbatch exists)",
+    )
+    g.add_argument(
+        "--threads",
+        type=positive_int,
+        default=None,
+        help="CPU threads per job (default: the machine's cores divided by --jobs; fixed, it "
+        "makes results bitwise identical across launchers)",
+    )
+    for name, (tp, text) in SLURM_OPTIONS.items():
+        g.add_argument(f"--slurm.{name}", dest=f"slurm_{name}", type=tp, default=None, help=text)
+
+
+def launch_from_args(args: argparse.Namespace) -> Any:
+    from convitac.experiments.launch import Launch
+
+    slurm = {k: getattr(args, f"slurm_{k}") for k in SLURM_OPTIONS}
+    return Launch(args.launcher, args.jobs, args.cluster, slurm, args.threads)
+
+
+def command_line() -> str | None:
+    """The command as typed (for the reports that print it beside their numbers)."""
+    import shlex
+    import sys
+
+    return "convitac " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:] else None
+
+
 def given_options(args: argparse.Namespace, *sections: str) -> dict[str, Any]:
     """The dotted ``--section.key`` values given on the command line for ``sections``."""
     return {k: v for k, v in vars(args).items() if k.split(".")[0] in sections and "." in k}

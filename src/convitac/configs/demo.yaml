@@ -8,7 +8,7 @@ data:
   val_fraction: 0.2
 synthetic:
   num_samples: 3000
-  num_objects: 80
+  num_objects: 400  # world v3: at least 10 objects per material in val and in test
 model:
   name: convitac_micro
 contrastive:

@@ -27,7 +27,8 @@ __all__ = [
 
 
 def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> SyntheticWorld:
-    return SyntheticWorld(
+    """The synthetic world ``synthetic`` describes (``world``, ``version`` and its settings)."""
+    kwargs: dict[str, Any] = dict(
         num_materials=synthetic.num_materials,
         num_objects=synthetic.num_objects,
         image_size=data.image_size,
@@ -41,6 +42,16 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
         test_fraction=data.test_fraction,
         val_fraction=data.val_fraction,
         split_seed=data.split_seed,
+    )
+    if synthetic.version == 2:
+        return SyntheticWorld(**kwargs)
+    from convitac.data.worlds.probes import ProbeWorld
+
+    return ProbeWorld(
+        **kwargs,
+        probes=synthetic.probes,
+        single_probe_prob=synthetic.single_probe_prob,
+        jitter=synthetic.jitter,
     )
 
 

@@ -155,3 +155,28 @@ def remap_labels(ds: Any, task: str, lut: list[int]) -> Any:
         e.labels = {**e.labels, task: int(table[label]) if label >= 0 else label}
         out.entries.append(e)
     return out
+
+
+def labelled_subset(ds: Any, task: str, fraction: float, seed: int) -> Any:
+    """The samples of a class-stratified share ``fraction`` of the objects of ``ds``.
+
+    Per class (an object's most frequent label), ``round(fraction * objects)`` objects, at least
+    one, drawn by ``seed``: every variant of a seed gets the same subset. Label efficiency is
+    measured in objects because samples of one object are not independent.
+    """
+    if fraction >= 1.0:
+        return ds
+    y = task_labels(ds, task)
+    objects = np.asarray([str(o) for o in ds.object_ids])
+    names, inverse = np.unique(objects, return_inverse=True)
+    votes = np.zeros((len(names), int(y.max()) + 1), dtype=np.int64)
+    np.add.at(votes, (inverse, y), 1)
+    label_of = votes.argmax(1)
+    rng = np.random.default_rng(seed + 7_000_003)
+    keep: list[int] = []
+    for c in np.unique(label_of):
+        members = np.flatnonzero(label_of == c)
+        k = max(1, round(fraction * len(members)))
+        keep += rng.choice(members, size=k, replace=False).tolist()
+    chosen = np.isin(inverse, np.asarray(keep))
+    return ds.subset(np.flatnonzero(chosen))

@@ -435,6 +435,7 @@ def fit(
     resume: str | None = None,
     extra_state: Callable[[], dict[str, Any]] | None = None,
     on_epoch_end: Callable[[int], dict[str, float]] | None = None,
+    stop_early: Callable[[int], str | None] | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` for ``epochs``; returns the last epoch's summary.
 
@@ -442,6 +443,9 @@ def fit(
     may evaluate and return metrics (``val_*``) that are logged with the epoch row. Checkpoints
     ``last.ckpt`` (each epoch, and every ``ckpt_every`` steps) hold model, optimizer, schedule,
     ``(epoch, step_in_epoch)`` and RNG states; ``resume`` is ``"last"`` or a checkpoint path.
+    ``stop_early(epoch)`` (after ``on_epoch_end``) returns a reason to stop after that epoch, or
+    ``None``; a stopped run's checkpoint says so, so a resume of it trains no further. The summary
+    has ``epochs_run``.
     """
     steps_per_epoch = len(loader)
     total = steps_per_epoch * epochs
@@ -465,6 +469,8 @@ def fit(
             ckpt["global_step"],
         )
         set_rng_state(ckpt["rng"])
+        if ckpt.get("stopped"):  # it stopped early: nothing left to train
+            start_epoch, start_step = epochs, 0
         if start_step and "epoch_sums" in ckpt:
             sums.update(ckpt["epoch_sums"])
         if "start" in ckpt.get("epoch_sums", {}):  # the divergence check's reference
@@ -476,7 +482,7 @@ def fit(
             run_dir.metrics_file.write_text("".join(x + "\n" for x in kept))
         fabric.print(f"resumed {path} at epoch {start_epoch}, step {start_step}")
 
-    def save(name: str, epoch: int, step_in_epoch: int) -> None:
+    def save(name: str, epoch: int, step_in_epoch: int, stopped: bool = False) -> None:
         if fabric.is_global_zero:
             state = {
                 "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
@@ -488,6 +494,7 @@ def fit(
                 "stage": stage,
                 "rng": rng_state(),
                 "epoch_sums": dict(sums),
+                "stopped": stopped,
                 **(extra_state() if extra_state else {}),
             }
             atomic_save(state, run_dir.path / name)
@@ -576,13 +583,19 @@ def fit(
         check_divergence(summary, sums.get("start"), global_step, stage)
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
+        reason = stop_early(epoch) if stop_early is not None else None
+        summary["epochs_run"] = epoch + 1
         run_dir.log(summary)
-        save("last.ckpt", epoch + 1, 0)
+        save("last.ckpt", epoch + 1, 0, stopped=reason is not None)
         if rank0:
             elapsed = time.perf_counter() - run_t0
             done = max(global_step - run_step0, 1)
             line = epoch_line(summary, epochs, elapsed, elapsed / done * (total - global_step))
             tqdm.write(line, file=sys.stdout)  # above any open bar (a study's, a table's)
+            if reason:
+                tqdm.write(f"{stage}: stopped after epoch {epoch + 1}: {reason}", file=sys.stdout)
+        if reason:
+            break
     bar.close()
     run_dir.write_csv()
     if rank0 and run_dir.metrics_file.exists():

@@ -147,7 +147,9 @@ def probe(
         raise UserError(
             f"{source} lacks encoder tensors, e.g. {sorted(wanted - set(encoders))[:4]}"
         )
-    model.load_state_dict(encoders, strict=False)  # the head stays the probe's fresh init
+    if cfg.probe.trunk == "pretrained":
+        model.load_state_dict(encoders, strict=False)  # the head stays the probe's fresh init
+    # probe.trunk random: the control, the same probe on the architecture's random (seeded) init
     device = torch.device(
         "cuda" if torch.cuda.is_available() and cfg.run.accelerator != "cpu" else "cpu"
     )
@@ -197,7 +199,9 @@ def probe(
     assert best_state is not None
     head.load_state_dict(best_state)
     root = source.parent if source.name == "export" else source
-    out = root / f"probe-{task}-{s['features']}"
+    out = root / (
+        f"probe-{task}-{s['features']}" + ("-random-trunk" if cfg.probe.trunk == "random" else "")
+    )
     from convitac.data.tasks import class_names
     from convitac.engine.train import input_spec
 
@@ -215,7 +219,13 @@ def probe(
     model.eval()
     export_model(model, spec, out / "export")
     cfg.save(out / "config.yaml")  # what `convitac eval` of the export reads for its data
-    result: dict[str, Any] = {"run_dir": out, "best_epoch": selected, "val": None, "test": None}
+    result: dict[str, Any] = {
+        "run_dir": out,
+        "best_epoch": selected,
+        "epochs_run": int(s["epochs"]),  # every probe epoch runs; the best on val is kept
+        "val": None,
+        "test": None,
+    }
     for name in ("val", "test"):
         if name in splits:
             result[name] = score(model, splits[name], task, num_classes, device)

@@ -16,7 +16,13 @@ import torch.nn.functional as F
 
 from convitac.config import Config, validate
 from convitac.data import create_dataset
-from convitac.data.tasks import class_names, declared_names, select_task, warn_missing_classes
+from convitac.data.tasks import (
+    class_names,
+    declared_names,
+    labelled_subset,
+    select_task,
+    warn_missing_classes,
+)
 from convitac.data.transforms import light_augment, normalize, to_unit
 from convitac.engine.checkpoint import (
     atomic_save,
@@ -203,6 +209,14 @@ def train(
         len(declared.get(task, [])),
         fabric.print,
     )
+    if cfg.train.label_fraction < 1.0:  # Stage 2 sees the labels of a share of the objects
+        splits = {**splits, "train": labelled_subset(
+            splits["train"], task, cfg.train.label_fraction, cfg.run.seed
+        )}  # fmt: skip
+        fabric.print(
+            f"train.label_fraction {cfg.train.label_fraction}: {len(splits['train'])} labelled "
+            f"training samples of {len(set(splits['train'].object_ids))} objects"
+        )
     train_ds = splits["train"]
     record_inputs(cfg, train_ds[0], fabric.print)
     if "test" not in splits:
@@ -275,10 +289,11 @@ def train(
             loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
             return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
 
-        best = {"score": -1.0}
+        best = {"score": -1.0, "epoch": -1}
         best_path = run_dir.path / "best.ckpt"
         if cfg.run.resume and best_path.is_file():  # a resumed run keeps its best score and file
-            best["score"] = float(load_checkpoint(best_path).get("val_accuracy", -1.0))
+            kept = load_checkpoint(best_path)
+            best.update(score=float(kept.get("val_accuracy", -1.0)), epoch=int(kept["epoch"]))
 
         def on_epoch_end(epoch: int) -> dict[str, float]:
             if "val" not in splits:
@@ -286,20 +301,30 @@ def train(
             m = evaluate(
                 model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp
             )
-            if m["accuracy"] > best["score"] and fabric.is_global_zero:
-                best["score"] = m["accuracy"]
-                atomic_save(
-                    {
-                        "model": {k: v.cpu() for k, v in model.state_dict().items()},
-                        "spec": spec,
-                        "epoch": epoch,
-                        "val_accuracy": m["accuracy"],
-                    },
-                    best_path,
-                )
+            if m["accuracy"] > best["score"]:  # every rank keeps the score (and so stops alike)
+                best.update(score=m["accuracy"], epoch=epoch)
+                if fabric.is_global_zero:
+                    atomic_save(
+                        {
+                            "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                            "spec": spec,
+                            "epoch": epoch,
+                            "val_accuracy": m["accuracy"],
+                        },
+                        best_path,
+                    )
             return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
 
-        fit(
+        def stop_early(epoch: int) -> str | None:
+            """Early stopping on val: ``train.patience`` epochs without a better val accuracy."""
+            if t.patience is None or "val" not in splits or epoch - best["epoch"] < t.patience:
+                return None
+            return (
+                f"val accuracy has not improved for {t.patience} epochs (best "
+                f"{best['score']:.3f} at epoch {best['epoch'] + 1}; train.patience {t.patience})"
+            )
+
+        summary = fit(
             fabric,
             model,
             optimizer,
@@ -317,6 +342,7 @@ def train(
             resume=cfg.run.resume,
             extra_state=lambda: {"spec": spec},
             on_epoch_end=on_epoch_end,
+            stop_early=stop_early,
         )
         if (
             "val" not in splits and fabric.is_global_zero
@@ -337,6 +363,7 @@ def train(
             "trainable_mib": trainable_mib,
             "val": None,
             "test": None,
+            "epochs_run": int(summary.get("epochs_run", t.epochs)),
         }
         if fabric.is_global_zero:
             # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split

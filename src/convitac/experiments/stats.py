@@ -1,7 +1,10 @@
-"""Paired statistics over seeds: mean, standard deviation, a t interval, wins out of K.
+"""Paired statistics over seeds: mean, standard deviation, a t interval, a t test, W/T/L, Holm.
 
-No SciPy: the two-sided 95% Student-t quantiles are tabulated for 1-30 degrees of freedom (to
-four digits) and taken from the normal distribution beyond.
+A comparison of a variant against a reference is the per-seed difference ``variant - reference``
+over K seeds: its mean, a 95% Student-t interval (exact quantiles at any degrees of freedom), the
+two-sided paired t-test p-value, and wins / ties / losses. A table of several comparisons against
+one reference is a family: :func:`holm` adjusts its p-values (Holm's step-down, which controls the
+family-wise error rate without assuming the tests independent) and the reports print both.
 """
 
 from __future__ import annotations
@@ -10,18 +13,14 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-_T975 = (
-    12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281,
-    2.2010, 2.1788, 2.1604, 2.1448, 2.1314, 2.1199, 2.1098, 2.1009, 2.0930, 2.0860,
-    2.0796, 2.0739, 2.0687, 2.0639, 2.0595, 2.0555, 2.0518, 2.0484, 2.0452, 2.0423,
-)  # fmt: skip
+from scipy import stats as _scipy
 
 
 def t_quantile_975(df: int) -> float:
-    """The 0.975 quantile of Student's t with ``df`` degrees of freedom."""
+    """The 0.975 quantile of Student's t with ``df`` degrees of freedom (exact, any ``df``)."""
     if df < 1:
         raise ValueError(f"degrees of freedom must be >= 1, got {df}")
-    return _T975[df - 1] if df <= len(_T975) else 1.96
+    return float(_scipy.t.ppf(0.975, df))
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
@@ -46,16 +45,30 @@ class Paired:
     high: float
     wins: int  # seeds where the variant is ahead
     ties: int
+    losses: int
+    p: float  # two-sided paired t-test p-value (nan when k < 2; 1 when every difference is 0)
+
+    @property
+    def wtl(self) -> str:
+        """``W/T/L`` over the K seeds."""
+        return f"{self.wins}/{self.ties}/{self.losses}"
 
 
 def paired(variant: Sequence[float], reference: Sequence[float]) -> Paired:
-    """Per-seed differences ``variant - reference`` summarised with a 95% t interval."""
+    """Per-seed differences ``variant - reference`` summarised with a 95% t interval and test."""
     if len(variant) != len(reference) or not variant:
         raise ValueError("paired values need equal, non-zero lengths")
     diffs = [a - b for a, b in zip(variant, reference, strict=True)]
     m, s = mean_std(diffs)
     k = len(diffs)
-    half = t_quantile_975(k - 1) * s / math.sqrt(k) if k > 1 else float("nan")
+    if k < 2:
+        half, p = float("nan"), float("nan")
+    else:
+        half = t_quantile_975(k - 1) * s / math.sqrt(k)
+        if s == 0:
+            p = 1.0 if m == 0 else 0.0
+        else:
+            p = float(2 * _scipy.t.sf(abs(m) / (s / math.sqrt(k)), k - 1))
     return Paired(
         k=k,
         mean=m,
@@ -64,4 +77,22 @@ def paired(variant: Sequence[float], reference: Sequence[float]) -> Paired:
         high=m + half,
         wins=sum(d > 0 for d in diffs),
         ties=sum(d == 0 for d in diffs),
+        losses=sum(d < 0 for d in diffs),
+        p=p,
     )
+
+
+def holm(pvalues: Sequence[float]) -> list[float]:
+    """Holm-adjusted p-values, in the input order (nan stays nan and is not counted).
+
+    Sorted ascending, the i-th of m p-values (from 0) is multiplied by ``m - i``; the running
+    maximum keeps the adjusted values monotone; each is capped at 1.
+    """
+    valid = [(p, i) for i, p in enumerate(pvalues) if not math.isnan(p)]
+    m = len(valid)
+    out = [float("nan")] * len(pvalues)
+    running = 0.0
+    for rank, (p, i) in enumerate(sorted(valid)):
+        running = max(running, min(1.0, (m - rank) * p))
+        out[i] = running
+    return out

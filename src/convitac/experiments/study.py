@@ -1,25 +1,34 @@
-"""``convitac study``: variants x seeds, selected on val, tested once, compared in pairs.
+"""``convitac study``: variants x seeds (x labelled fractions), selected on val, tested once,
+compared in pairs.
 
 For each seed the world, its object split and every initialisation change with the seed
 (``synthetic.seed``, ``data.split_seed`` and ``run.seed`` are all set to it). Within a seed every
 variant sees the identical data, schedule and initial weights of its shared parts; Stage 1 is
-pretrained once per distinct ``contrastive`` setting and shared by the variants that use it. Each
-cell's ``best.ckpt`` is chosen on val and the test split is scored once, on it.
+pretrained once per distinct Stage-1 setting (:func:`~convitac.experiments.launch.stage1_key`:
+the data, the contrastive section, the seed) and shared by the variants that use it. Each cell's
+``best.ckpt`` is chosen on val and the test split is scored once, on it.
 
-Outputs in ``out``: ``results.csv`` (one row per cell), ``results.md`` (per variant mean ± std;
-per variant against the reference, the paired difference with its 95% t interval and wins/K),
-``study.png`` (test accuracy per variant, one line per seed) and ``runs/`` (every run directory).
-A rerun with the same ``out`` skips the cells already in ``results.csv``.
+Label efficiency (``label_fractions``): Stage 1 sees every training pair without labels; Stage 2
+sees the labels of a class-stratified share of the training objects (``train.label_fraction``),
+the same objects for every variant of a seed.
+
+Cells are keyed by the hash of their resolved configuration and kept in the results store
+(:mod:`~convitac.experiments.store`): a rerun skips what is there, and a rerun under another
+configuration computes new cells instead of mixing rows. Outputs in ``out``: ``results.csv``
+(one row per cell of this configuration), ``results.md`` (per variant mean ± std; against the
+reference, the paired difference with its 95% t interval, W/T/L and Holm-adjusted p), ``study.png``
+(test accuracy per variant, one line per seed), ``label_efficiency.png`` (with several fractions),
+``study.json`` (command, configuration, code version) and ``runs/`` (every run directory).
 """
 
 from __future__ import annotations
 
 import copy
 import csv
-import hashlib
 import json
-import time
+import math
 from collections.abc import Mapping, Sequence
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +36,8 @@ from tqdm import tqdm
 
 from convitac.config import Config, override, validate
 from convitac.errors import UserError
-from convitac.experiments.stats import mean_std, paired
+from convitac.experiments.launch import Launch, execute, jobs_for
+from convitac.experiments.stats import holm, mean_std, paired
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
 # the design notes of the README on val.
@@ -44,17 +54,19 @@ VARIANTS: dict[str, dict[str, Any]] = {
 COLUMNS = [
     "seed",
     "variant",
+    "label_fraction",
     "val_accuracy",
     "val_macro_f1",
     "test_accuracy",
     "test_macro_f1",
     "test_chance",
     "best_epoch",
-    "epochs",
+    "epochs_run",
     "params_mib",
     "trainable_mib",
     "wall_s",
     "stage1_s",
+    "cell",
 ]
 
 
@@ -101,48 +113,12 @@ def check_variant(cfg: Config, name: str, over: dict[str, Any]) -> None:
         raise UserError(f"variant {name!r}: {e}") from None
 
 
-def needs_stage1(cfg: Config) -> bool:
-    from convitac.models.baselines import base_name
-
-    return (
-        base_name(cfg.model.name) is None
-        and cfg.model.conditioning != "none"
-        and cfg.model.conditioning_source == "stage1"
-    )
-
-
-def stage1_encoder(
-    cfg: Config, splits: dict[str, Any], seed: int, done: dict[str, tuple[Path, float]]
-) -> tuple[Path, float]:
-    """The Stage-1 encoder for ``cfg``'s contrastive setting and seed, and the seconds it took.
-
-    Run once per setting (``done`` remembers them within a call) into ``seed{N}/stage1-KEY``; a
-    finished one on disk (a resumed study or table) is reused. Shared by the study and tables.
-    """
-    from convitac.engine.pretrain import pretrain
-
-    key = _stage1_key(cfg)
-    if key not in done:
-        p = copy.deepcopy(cfg)
-        p.run.name = f"seed{seed}/stage1-{key}"
-        file = Path(p.run.out_dir) / p.run.name / "contrastive_encoder.safetensors"
-        t0 = time.perf_counter()
-        if not file.is_file():
-            file = pretrain(p, splits)["encoder"]
-        done[key] = (file, time.perf_counter() - t0)
-    return done[key]
-
-
-def _stage1_key(cfg: Config) -> str:
-    blob = json.dumps(
-        {
-            "contrastive": cfg.contrastive.__dict__,
-            "seed": cfg.run.seed,
-            "precision": cfg.run.precision,
-        },
-        sort_keys=True,
-    )
-    return hashlib.sha1(blob.encode()).hexdigest()[:8]
+def seed_config(cfg: Config, seed: int) -> Config:
+    """``cfg`` for one seed: the world, its split and every initialisation follow the seed."""
+    c = copy.deepcopy(cfg)
+    for key in ("synthetic.seed", "data.split_seed", "run.seed"):
+        override(c, key, seed)
+    return c
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:
@@ -152,7 +128,7 @@ def read_results(path: Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(fh))
     for r in rows:
         r["seed"] = int(r["seed"])
-        for k in COLUMNS[2:]:
+        for k in COLUMNS[2:-1]:
             if r.get(k) not in (None, ""):
                 r[k] = float(r[k])
     return rows
@@ -161,9 +137,9 @@ def read_results(path: Path) -> list[dict[str, Any]]:
 def _write_results(path: Path, rows: list[dict[str, Any]]) -> None:
     tmp = path.with_suffix(".tmp")
     with tmp.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS)
+        w = csv.DictWriter(fh, fieldnames=COLUMNS, extrasaction="ignore")
         w.writeheader()
-        w.writerows(sorted(rows, key=lambda r: (r["seed"], str(r["variant"]))))
+        w.writerows(rows)
     tmp.replace(path)
 
 
@@ -174,11 +150,11 @@ def run_study(
     out: str | Path,
     reference: str | None = None,
     progress: bool = True,
+    label_fractions: Sequence[float] = (1.0,),
+    launch: Launch | None = None,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the study; returns ``{"rows", "summary", "files"}``."""
-    from convitac.data import create_dataset
-    from convitac.engine.train import train
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     parsed = dict(parse_variant(v) for v in variants)
@@ -188,6 +164,9 @@ def run_study(
     reference = reference or names[0]
     if reference not in parsed:
         raise UserError(f"reference {reference!r} is not one of the variants {names}")
+    fractions = sorted({float(f) for f in label_fractions}, reverse=True)
+    if not fractions or any(not 0 < f <= 1 for f in fractions):
+        raise UserError(f"--label-fractions must be in (0, 1], got {list(label_fractions)}")
     for name, over in parsed.items():
         bad = [k for k in over if k.split(".")[0] in ("data", "synthetic")]
         if bad:
@@ -197,89 +176,99 @@ def run_study(
             )
     for name, over in parsed.items():  # every variant is checked before any trains
         check_variant(cfg, name, over)
-    results_file = out / "results.csv"
-    rows = read_results(results_file)
-    done = {(r["seed"], r["variant"]) for r in rows}
-    todo = [(s, v) for s in seeds for v in names if (s, v) not in done]
-    (out / "study.json").write_text(
-        json.dumps(
-            {
-                "variants": parsed,
-                "seeds": list(seeds),
-                "reference": reference,
-                "config": cfg.to_dict(),
-            },
-            indent=2,
-            default=str,
-        )
-    )
-    bar = tqdm(
-        total=len(seeds) * len(names),
-        initial=len(seeds) * len(names) - len(todo),
-        desc="study",
-        unit="cell",
-        disable=not progress,
-    )
+    cells: list[tuple[int, float, str, str]] = []  # (seed, fraction, variant, cell key)
+    jobs = []
     for seed in seeds:
-        cells = [v for s, v in todo if s == seed]
-        if not cells:
-            continue
-        base = copy.deepcopy(cfg)
-        override(base, "synthetic.seed", seed)
-        override(base, "data.split_seed", seed)
-        override(base, "run.seed", seed)
-        base.run.out_dir = str(out / "runs")
-        base.run.resume = None
-        base.run.overwrite = True  # a cell interrupted earlier is rerun from the start
-        splits = create_dataset(base)
-        encoders: dict[str, tuple[Path, float]] = {}
-        for name in cells:
-            c = copy.deepcopy(base)
-            for key, value in parsed[name].items():
-                override(c, key, value)
-            encoder: Path | None = None
-            stage1_s = 0.0
-            if needs_stage1(c):
-                encoder, stage1_s = stage1_encoder(c, splits, seed, encoders)
-            c.run.name = f"seed{seed}/{name}"
-            bar.set_postfix_str(f"seed {seed} {name}")
-            t0 = time.perf_counter()
-            res = train(c, encoder, splits)
-            wall = time.perf_counter() - t0
-            model_params = res["params_mib"]
-            rows.append(
-                {
-                    "seed": seed,
-                    "variant": name,
-                    "val_accuracy": res["val"]["accuracy"] if res["val"] else float("nan"),
-                    "val_macro_f1": res["val"]["macro_f1"] if res["val"] else float("nan"),
-                    "test_accuracy": res["test"]["accuracy"],
-                    "test_macro_f1": res["test"]["macro_f1"],
-                    "test_chance": res["test"]["chance"],
-                    "best_epoch": res["best_epoch"],
-                    "epochs": c.train.epochs,
-                    "params_mib": model_params,
-                    "trainable_mib": res["trainable_mib"],
-                    "wall_s": wall,
-                    "stage1_s": stage1_s,
-                }
-            )
-            _write_results(results_file, rows)
-            bar.update()
+        for fraction in fractions:
+            for name in names:
+                c = seed_config(cfg, seed)
+                for key, value in parsed[name].items():
+                    override(c, key, value)
+                override(c, "train.label_fraction", fraction)
+                c.run.progress = False if not progress else c.run.progress
+                run = f"seed{seed}/{name}" + (f"@{fraction:g}" if fraction < 1 else "")
+                js = jobs_for(validate(c), run)
+                jobs += js
+                cells.append((seed, fraction, name, js[-1].key))
+    total = len({j.key for j in jobs})
+    bar = tqdm(total=total, desc="study", unit="job", disable=not progress)
+
+    def tick(done: int, _: int) -> None:
+        bar.n = done
+        bar.refresh()
+
+    store = execute(jobs, out, launch, tick)
     bar.close()
-    rows = read_results(results_file)
-    rows = [r for r in rows if r["variant"] in parsed and r["seed"] in set(seeds)]
-    summary = summarize(rows, names, reference)
-    (out / "results.md").write_text(format_summary(summary, rows, reference))
-    files = {"csv": results_file, "md": out / "results.md"}
-    files["png"] = plot_study(rows, names, out / "study.png")
-    return {"rows": rows, "summary": summary, "files": files}
+    rows = []
+    for seed, fraction, name, key in cells:
+        r = store.get(key)
+        assert r is not None, key  # execute() raised if any job is missing
+        rows.append({**r, "seed": seed, "variant": name, "label_fraction": fraction, "cell": key})
+    _write_results(out / "results.csv", rows)
+    summaries = {f: summarize([r for r in rows if r["label_fraction"] == f], names, reference)
+                 for f in fractions}  # fmt: skip
+    (out / "results.md").write_text(
+        "".join(
+            format_summary(
+                summaries[f],
+                [r for r in rows if r["label_fraction"] == f],
+                reference,
+                f if len(fractions) > 1 else None,
+            )
+            for f in fractions
+        )  # fmt: skip
+    )
+    _write_meta(out, cfg, parsed, seeds, fractions, reference, command, store.damaged())
+    full = [r for r in rows if r["label_fraction"] == fractions[0]]
+    files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
+    files["png"] = plot_study(full, names, out / "study.png")
+    if len(fractions) > 1:
+        files["label_efficiency"] = plot_label_efficiency(rows, names, out / "label_efficiency.png")
+    return {
+        "rows": rows,
+        "summary": summaries[fractions[0]],
+        "summaries": summaries,
+        "files": files,
+    }
+
+
+def _write_meta(
+    out: Path,
+    cfg: Config,
+    variants: dict[str, dict[str, Any]],
+    seeds: Sequence[int],
+    fractions: Sequence[float],
+    reference: str,
+    command: str | None,
+    damaged: dict[str, str],
+) -> None:
+    """``study.json``: what was run, by which command and code, when."""
+    import torch
+
+    from convitac.engine.loop import git_sha
+    from convitac.version import __version__
+
+    meta = {
+        "command": command,
+        "date": datetime.now().isoformat(timespec="seconds"),
+        "version": __version__,
+        "git_sha": git_sha(),
+        "torch": torch.__version__,
+        "variants": variants,
+        "seeds": list(seeds),
+        "label_fractions": list(fractions),
+        "reference": reference,
+        "config": cfg.to_dict(),
+        "damaged_cells": damaged,
+    }
+    (out / "study.json").write_text(json.dumps(meta, indent=2, default=str))
 
 
 def summarize(
     rows: Sequence[Mapping[str, Any]], variants: Sequence[str], reference: str
 ) -> dict[str, Any]:
-    """Per variant: mean/std of val and test metrics; paired test difference to ``reference``."""
+    """Per variant: mean/std of val and test metrics; the paired difference to ``reference`` on
+    test and val, with Holm-adjusted p-values over the family of comparisons to the reference."""
     by = {(int(r["seed"]), r["variant"]): r for r in rows}
     seeds = sorted({int(r["seed"]) for r in rows})
     out: dict[str, Any] = {}
@@ -288,8 +277,9 @@ def summarize(
         if not mine:
             continue
         entry: dict[str, Any] = {"k": len(mine)}
-        for metric in ("val_accuracy", "test_accuracy", "test_macro_f1", "wall_s"):
-            entry[metric] = mean_std([float(r[metric]) for r in mine])
+        for metric in ("val_accuracy", "test_accuracy", "test_macro_f1", "wall_s", "epochs_run"):
+            vals = [float(r[metric]) for r in mine if r.get(metric) is not None]
+            entry[metric] = mean_std(vals) if vals else (math.nan, math.nan)
         entry["params_mib"] = float(mine[0]["params_mib"])
         pair = [s for s in seeds if (s, v) in by and (s, reference) in by]
         if v != reference and pair:
@@ -300,50 +290,66 @@ def summarize(
                 for m in ("test_accuracy", "val_accuracy")
             }
         out[v] = entry
+    for metric in ("test_accuracy", "val_accuracy"):
+        family = [v for v in out if "vs_reference" in out[v]]
+        adjusted = holm([out[v]["vs_reference"][metric].p for v in family])
+        for v, p in zip(family, adjusted, strict=True):
+            out[v].setdefault("holm", {})[metric] = p
     return out
 
 
+def _p(p: float) -> str:
+    return "-" if math.isnan(p) else f"{p:.3f}" if p >= 0.001 else "<0.001"
+
+
 def format_summary(
-    summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]], reference: str
+    summary: Mapping[str, Any],
+    rows: Sequence[Mapping[str, Any]],
+    reference: str,
+    fraction: float | None = None,
 ) -> str:
     seeds = sorted({int(r["seed"]) for r in rows})
+    title = f" (labels of {100 * fraction:g}% of the training objects)" if fraction else ""
     lines = [
-        f"# Study: {len(summary)} variants x {len(seeds)} seeds ({', '.join(map(str, seeds))})",
+        f"# Study: {len(summary)} variants x {len(seeds)} seeds ({', '.join(map(str, seeds))}){title}",
         "",
         "Selected on val (best.ckpt), tested once. Mean ± std over seeds.",
         "",
-        "| variant | K | val acc | test acc | test macro-F1 | params MiB | train s/cell |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | K | val acc | test acc | test macro-F1 | epochs run | params MiB | train s/cell |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for v, e in summary.items():
         lines.append(
             f"| {v} | {e['k']} | {e['val_accuracy'][0]:.3f} ± {e['val_accuracy'][1]:.3f} | "
             f"{e['test_accuracy'][0]:.3f} ± {e['test_accuracy'][1]:.3f} | "
-            f"{e['test_macro_f1'][0]:.3f} ± {e['test_macro_f1'][1]:.3f} | {e['params_mib']:.2f} | "
-            f"{e['wall_s'][0]:.0f} |"
+            f"{e['test_macro_f1'][0]:.3f} ± {e['test_macro_f1'][1]:.3f} | "
+            f"{e['epochs_run'][0]:.1f} | {e['params_mib']:.2f} | {e['wall_s'][0]:.0f} |"
         )
     lines += [
         "",
         f"Paired against `{reference}` (per-seed difference, variant - {reference}; 95% t interval "
-        "over seeds; wins = seeds where the variant is ahead):",
+        "over seeds; W/T/L = seeds where the variant is ahead / level / behind; p: two-sided paired "
+        "t test, raw and Holm-adjusted over this table's comparisons):",
         "",
-        "| variant | K | test acc diff | 95% CI | wins/K | val acc diff | val 95% CI |",
-        "|---|---|---|---|---|---|---|",
+        "| variant | K | test acc diff | 95% CI | W/T/L | p | p (Holm) | val acc diff | val 95% CI | val W/T/L |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v, e in summary.items():
         if "vs_reference" not in e:
             continue
         t, va = e["vs_reference"]["test_accuracy"], e["vs_reference"]["val_accuracy"]
         lines.append(
-            f"| {v} | {t.k} | {t.mean:+.3f} | [{t.low:+.3f}, {t.high:+.3f}] | {t.wins}/{t.k} | "
-            f"{va.mean:+.3f} | [{va.low:+.3f}, {va.high:+.3f}] |"
+            f"| {v} | {t.k} | {t.mean:+.3f} | [{t.low:+.3f}, {t.high:+.3f}] | {t.wtl} | {_p(t.p)} | "
+            f"{_p(e['holm']['test_accuracy'])} | {va.mean:+.3f} | [{va.low:+.3f}, {va.high:+.3f}] | "
+            f"{va.wtl} |"
         )
     variants = list(summary)
     by = {(int(r["seed"]), r["variant"]): r for r in rows}
     if len(variants) > 2:
         lines += [
             "",
-            "Every pair (row - column), test accuracy: mean difference [95% t interval] wins/K:",
+            "Every pair (row - column), test accuracy: mean difference [95% t interval] W/T/L "
+            "(no multiplicity correction: read with the Holm column above):",
             "",
             "| row - column | " + " | ".join(variants[:-1]) + " |",
             "|---|" + "---|" * (len(variants) - 1),
@@ -359,7 +365,7 @@ def format_summary(
                     [float(by[s, a]["test_accuracy"]) for s in pair],
                     [float(by[s, b]["test_accuracy"]) for s in pair],
                 )
-                cells.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}] {d.wins}/{d.k}")
+                cells.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}] {d.wtl}")
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
     lines += ["", "Per seed, test accuracy:", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
@@ -369,7 +375,7 @@ def format_summary(
             f"{float(by[s, v]['test_accuracy']):.3f}" if (s, v) in by else "-" for v in variants
         ]
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n\n"
 
 
 def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path: Path) -> Path:
@@ -396,6 +402,49 @@ def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path:
     ax.set_title(f"{len(seeds)} seeds: a line joins one seed's variants")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def plot_label_efficiency(
+    rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path: Path
+) -> Path:
+    """Test accuracy against the labelled share of training objects, per variant: the mean over
+    seeds with its 95% t interval."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from convitac.experiments.stats import t_quantile_975
+
+    fractions = sorted({float(r["label_fraction"]) for r in rows})
+    fig, ax = plt.subplots(figsize=(5.4, 3.8), dpi=110)
+    for v in variants:
+        xs, ys, lo, hi = [], [], [], []
+        for f in fractions:
+            vals = [float(r["test_accuracy"]) for r in rows
+                    if r["variant"] == v and float(r["label_fraction"]) == f]  # fmt: skip
+            if not vals:
+                continue
+            m, s = mean_std(vals)
+            half = t_quantile_975(len(vals) - 1) * s / math.sqrt(len(vals)) if len(vals) > 1 else 0
+            xs.append(f)
+            ys.append(m)
+            lo.append(m - half)
+            hi.append(m + half)
+        ax.plot(xs, ys, "o-", label=v)
+        ax.fill_between(xs, lo, hi, alpha=0.15)
+    ax.set_xscale("log")
+    ax.set_xticks(fractions, [f"{100 * f:g}%" for f in fractions])
+    ax.set_xlabel("labelled share of the training objects (Stage 2)")
+    ax.set_ylabel("test accuracy (val-selected)")
+    k = len({int(r["seed"]) for r in rows})
+    ax.set_title(f"label efficiency: mean over {k} seeds, 95% t interval", fontsize=9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

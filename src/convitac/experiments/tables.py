@@ -17,16 +17,18 @@ How a cell runs (one seed, one row, one column), with the study runner's protoco
 - ``best.ckpt`` (or the probe's epoch) is chosen on val and test is scored once.
 
 Identical cells of different tables (Table I's ConViTac is Table III's DINO row) are run once:
-results are cached by the hash of the resolved config in ``DIR/cells.jsonl``; a rerun skips what
-is there. Output per table: ``table_N.csv`` (seed x row x column), ``table_N.md``, ``table_N.png``;
-and ``DIR/README.md`` with the command, versions, seeds and wall time.
+every cell and Stage 1 is a job keyed by the hash of its resolved config
+(:mod:`~convitac.experiments.launch`) whose result lands in the store ``DIR/cells/``
+(:mod:`~convitac.experiments.store`); a rerun computes only what is missing, and jobs may run in
+parallel processes or as cluster jobs. Every cell trains to convergence (the budget's
+``train.patience``: early stopping on val), and the epochs it ran are recorded. Output per table:
+``table_N.csv`` (seed x row x column), ``table_N.md``, ``table_N.png``; and ``DIR/README.md``
+with the command, versions, seeds and wall time.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
-import json
 import platform
 import sys
 import time
@@ -38,10 +40,11 @@ from typing import Any
 import yaml
 from tqdm import tqdm
 
-from convitac.config import Config, build_config, override
+from convitac.config import Config, build_config, override, validate
 from convitac.errors import UserError
-from convitac.experiments.stats import mean_std, paired
-from convitac.experiments.study import needs_stage1, stage1_encoder
+from convitac.experiments.launch import Launch, execute, jobs_for
+from convitac.experiments.stats import holm, mean_std, paired
+from convitac.experiments.store import ResultStore
 
 TABLE_IDS = (1, 2, 3, 4, 5)
 DATASETS = ("synthetic", "touch_and_go", "objectfolder_real", "feeling_of_success")
@@ -65,6 +68,7 @@ CSV_COLUMNS = [
     "test_chance",
     "best_test_over_epochs",
     "best_epoch",
+    "epochs_run",
     "wall_s",
     "cell",
 ]
@@ -133,49 +137,6 @@ def cell_config(
     return c
 
 
-def _key(cfg: Config, *parts: Any) -> str:
-    """The cell's identity: the config values that differ from the defaults (so a config key
-    added later, at its default, keeps every key), without where the cell is written."""
-    d, base = cfg.to_dict(), Config().to_dict()
-    placement = ("name", "out_dir", "progress", "resume", "overwrite")  # where, not what
-    d["run"] = {k: v for k, v in d["run"].items() if k not in placement}
-    d = {
-        section: {k: v for k, v in values.items() if base.get(section, {}).get(k) != v}
-        for section, values in d.items()
-        if isinstance(values, dict)
-    }
-    blob = json.dumps([d, *parts], sort_keys=True, default=str)
-    return hashlib.sha1(blob.encode()).hexdigest()[:12]
-
-
-def _kind(cfg: Config) -> str:
-    from convitac.models.baselines import SSL_BASELINES, base_name
-
-    b = base_name(cfg.model.name)
-    return "ssl" if b in SSL_BASELINES else "supervised" if b else "convitac"
-
-
-class CellCache:
-    """``cells.jsonl``: one JSON line per finished cell, keyed by its config hash."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.rows: dict[str, dict[str, Any]] = {}
-        if path.is_file():
-            for line in path.read_text().splitlines():
-                if line.strip():
-                    r = json.loads(line)
-                    self.rows[r["cell"]] = r
-
-    def __contains__(self, key: str) -> bool:
-        return key in self.rows
-
-    def add(self, row: dict[str, Any]) -> None:
-        self.rows[row["cell"]] = row
-        with self.path.open("a") as fh:
-            fh.write(json.dumps(row) + "\n")
-
-
 def run_tables(
     tables: Sequence[int | str],
     data: str,
@@ -185,13 +146,9 @@ def run_tables(
     overrides: dict[str, Any] | None = None,
     progress: bool = True,
     command: str | None = None,
+    launch: Launch | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``."""
-    from convitac.data import create_dataset
-    from convitac.engine.pretrain import pretrain
-    from convitac.engine.probe import probe
-    from convitac.engine.train import train
-
     if data not in DATASETS:
         raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
     out = Path(out)
@@ -212,80 +169,40 @@ def run_tables(
         over.update(budget.get("synthetic") or {})
     over.update(PROTOCOLS.get(data, {}))
     over.update(overrides or {})
-    over = {k: v for k, v in over.items() if v is not None or k.startswith("probe.")}
+    over = {k: v for k, v in over.items() if v is not None or k.startswith(("probe.", "train."))}
     base = build_config(preset, over)
-    base.run.out_dir = str(out / "runs")
-    base.run.resume = None
-    base.run.overwrite = True  # a cell interrupted earlier is rerun from the start
     base.run.progress = False
 
-    # Every cell, in order: (table spec, row, column, seed, config, cache key).
+    # Every cell, in order: (table spec, row, column, seed, cell key); and the jobs behind them.
     cells = []
+    jobs = []
     for s in runnable:
         for seed in seeds:
             for row in s["rows"]:
                 for col in s["columns"][data]:
-                    c = cell_config(base, row, col, budget, seed)
-                    cells.append((s, row, col, seed, c, _key(c)))
-    cache = CellCache(out / "cells.jsonl")
-    todo = {k: x for *x, k in cells if k not in cache}
+                    c = validate(cell_config(base, row, col, budget, seed))
+                    js = jobs_for(c, f"seed{seed}/{_slug(row['name'])}-{col['task']}")
+                    jobs += js
+                    cells.append((s, row, col, seed, js[-1].key))
     t_start = time.perf_counter()
-    bar = tqdm(total=len(todo), desc="tables", unit="cell", disable=not progress)
-    stage1: dict[str, tuple[Path, float]] = {}  # one Stage 1 per contrastive setting and seed
-    ssl: dict[str, Path] = {}
-    for seed in seeds:
-        mine = [(k, x) for k, x in todo.items() if x[3] == seed]
-        if not mine:
-            continue
-        splits = create_dataset(mine[0][1][4])  # every cell of a seed has the same data config
-        for key, (_spec, row, col, _, c) in mine:
-            if key in cache:
-                continue
-            bar.set_postfix_str(f"seed {seed} {row['name']} {col['task']}")
-            t0 = time.perf_counter()
-            c.run.name = f"seed{seed}/{key}"
-            kind = _kind(c)
-            best_over = None
-            if kind == "ssl":
-                pkey = _ssl_key(c)
-                if pkey not in ssl:
-                    p = copy.deepcopy(c)
-                    p.run.name = f"seed{seed}/ssl-{pkey}"
-                    export = Path(p.run.out_dir) / p.run.name / "export" / "config.json"
-                    ssl[pkey] = (
-                        export.parent.parent if export.is_file() else pretrain(p, splits)["run_dir"]
-                    )
-                res = probe(c, ssl[pkey], splits)
-                best_over = res["best_test_over_epochs"]
-            else:
-                encoder = stage1_encoder(c, splits, seed, stage1)[0] if needs_stage1(c) else None
-                res = train(c, encoder, splits)
-            cache.add(
-                {
-                    "cell": key,
-                    "seed": seed,
-                    "model": c.model.name,
-                    "task": col["task"],
-                    "val_accuracy": res["val"]["accuracy"] if res["val"] else None,
-                    "test_accuracy": res["test"]["accuracy"],
-                    "test_macro_f1": res["test"]["macro_f1"],
-                    "test_chance": res["test"]["chance"],
-                    "best_test_over_epochs": best_over,
-                    "best_epoch": res["best_epoch"],
-                    "wall_s": time.perf_counter() - t0,
-                }
-            )
-            bar.update()
+    bar = tqdm(total=len({j.key for j in jobs}), desc="tables", unit="job", disable=not progress)
+
+    def tick(done: int, _: int) -> None:
+        bar.n = done
+        bar.refresh()
+
+    store = execute(jobs, out, launch, tick)
     bar.close()
     wall = time.perf_counter() - t_start
     files: dict[str, Any] = {}
     summaries = {}
     for s in runnable:
         rows = []
-        for spec, row, col, seed, _, key in cells:
+        for spec, row, col, seed, key in cells:
             if spec is not s:
                 continue
-            r = cache.rows[key]
+            r = store.get(key)
+            assert r is not None, key  # execute() raised if a job is missing
             rows.append(
                 {
                     "table": s["id"],
@@ -293,7 +210,7 @@ def run_tables(
                     "row": row["name"],
                     "column": col["task"],
                     "dataset": data,
-                    **{k: r[k] for k in CSV_COLUMNS[5:] if k in r and k != "cell"},
+                    **{k: r.get(k) for k in CSV_COLUMNS[5:] if k != "cell"},
                     "task": col["task"],
                     "cell": key,
                 }
@@ -310,18 +227,14 @@ def run_tables(
         }
     readme = out / "README.md"
     readme.write_text(
-        _readme(runnable, data, seeds, budget_name, budget, over, wall, cache, command)
+        _readme(runnable, data, seeds, budget_name, budget, over, wall, store, command)
     )
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}
 
 
-def _ssl_key(cfg: Config) -> str:
-    """Pretraining of a self-supervised baseline does not depend on the task or the probe."""
-    c = copy.deepcopy(cfg)
-    c.data.task = "material"
-    c.probe = type(c.probe)()
-    return _key(c, "ssl")
+def _slug(name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in name).strip("_").lower()
 
 
 def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
@@ -367,7 +280,19 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
                     [float(by[ref, task, s]["test_accuracy"]) for s in pair],
                 )
             out["cells"][name, task] = entry
+        family = [
+            r["name"]
+            for r in spec["rows"]
+            if "vs_reference" in out["cells"].get((r["name"], task), {})
+        ]
+        adjusted = holm([out["cells"][n, task]["vs_reference"].p for n in family])
+        for n, p_adj in zip(family, adjusted, strict=True):
+            out["cells"][n, task]["holm"] = p_adj
     return out
+
+
+def _p(p: float) -> str:
+    return "-" if p != p else f"{p:.3f}" if p >= 0.001 else "<0.001"
 
 
 def _paper(spec: dict[str, Any], row: str, column: dict[str, Any]) -> str:
@@ -412,7 +337,8 @@ def format_table(
     lines += [
         "",
         f"Paired against **{ref}** (row - {ref}, test accuracy points; 95% t interval over seeds; "
-        "wins = seeds where the row is ahead):",
+        "W/T/L = seeds where the row is ahead / level / behind; p: paired t test, Holm-adjusted "
+        "over the rows of the column):",
         "",
         "| Method |" + "".join(f" {c['task']} |" for c in cols),
         "|---|" + "---|" * len(cols),
@@ -429,7 +355,10 @@ def format_table(
             elif d.k < 2:
                 cells += f" {100 * d.mean:+.1f} (K=1) |"
             else:
-                cells += f" {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wins}/{d.k} |"
+                cells += (
+                    f" {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wtl} "
+                    f"p(Holm) {_p(e.get('holm', float('nan')))} |"
+                )
         lines.append(f"| {row['name']} |" + cells)
     over = [
         (row["name"], c["task"], summary["cells"][row["name"], c["task"]]["best_test_over_epochs"])
@@ -504,7 +433,7 @@ def _readme(
     budget: dict[str, Any],
     over: dict[str, Any],
     wall: float,
-    cache: CellCache,
+    store: ResultStore,
     command: str | None,
 ) -> str:
     import torch
@@ -512,7 +441,8 @@ def _readme(
     from convitac.engine.loop import git_sha
     from convitac.version import __version__
 
-    cell_s = sum(float(r["wall_s"]) for r in cache.rows.values())
+    finished = store.rows()
+    cell_s = sum(float(r["wall_s"]) for r in finished.values())
     lines = [
         f"# Tables {', '.join(str(s['id']) for s in specs)} on `{data}` (budget `{budget_name}`)",
         "",
@@ -528,13 +458,13 @@ def _readme(
         f"- budget: {budget.get('description', '')}",
         f"- overrides applied to the `{'demo' if data == 'synthetic' else data}` preset: "
         + ", ".join(f"`{k}={v}`" for k, v in over.items()),
-        f"- wall time of this invocation: {wall:.0f} s; cells in cache: {len(cache.rows)}, "
-        f"{cell_s:.0f} s of cell time in all (a resumed run reuses finished cells)",
+        f"- wall time of this invocation: {wall:.0f} s; jobs in the store: {len(finished)}, "
+        f"{cell_s:.0f} s of job time in all (a resumed run reuses finished jobs)",
         f"- convitac {__version__} (git {git_sha()[:12]}), torch {torch.__version__}, "
         f"python {sys.version.split()[0]}, {platform.platform()}",
         "",
         "Files: "
         + ", ".join(f"`table_{s['id']}.md` / `.csv` / `.png`" for s in specs)
-        + "; `cells.jsonl` (every finished cell); `runs/` (every run directory).",
+        + "; `cells/` (every finished job, one JSON file each); `runs/` (every run directory).",
     ]
     return "\n".join(lines) + "\n"

@@ -6,7 +6,10 @@ contact over the whole split: vision's region is a disc around the sensor tip in
 frame (``meta["contact_px"]``, radius ``contact_radius`` x image size), touch's region is the
 contact mask of the last tactile frame (``meta["contact_mask"]``). Two numbers per map: the share
 of its mass inside the region (a uniform map scores the region's area share, printed beside it)
-and the pointing-game hit rate (is the maximum inside the region).
+and the pointing-game hit rate (is the maximum inside the region). Each beside two baselines a
+map must beat to say it finds *this sample's* contact: a centred prior (a Gaussian at the image
+centre, as spread out as the map) and the same model's map of another sample (shuffled).
+:func:`explain_study` scores the cells of a study over its seeds.
 """
 
 from __future__ import annotations
@@ -24,7 +27,13 @@ from convitac.data.transforms import prepare
 from convitac.explain.attention import cec_attention_maps
 from convitac.explain.gradcam import modality_cams
 from convitac.explain.pca import pca_2d
-from convitac.explain.scores import disc_mask, energy_share, pointing_hit
+from convitac.explain.scores import (
+    centred_prior,
+    derangement,
+    disc_mask,
+    energy_share,
+    pointing_hit,
+)
 
 MODALITIES = ("vision", "touch")
 SCORE_COLUMNS = [
@@ -36,6 +45,10 @@ SCORE_COLUMNS = [
     "energy_std",
     "pointing_hit_rate",
     "pointing_std",
+    "energy_prior",
+    "pointing_prior",
+    "energy_shuffled",
+    "pointing_shuffled",
     "region_area",
 ]
 
@@ -103,7 +116,8 @@ def explain(
     m_total = len(ds) if max_score is None else min(len(ds), max_score)
     show = np.linspace(0, len(ds) - 1, min(n, len(ds))).round().astype(int)
     pictures: dict[str, dict[str, np.ndarray]] = {}
-    sums: dict[tuple[str, str], list[tuple[float, bool]]] = {}
+    kept: dict[tuple[str, str], list[np.ndarray]] = {}  # every scored map, for the baselines
+    masks: dict[str, list[np.ndarray]] = {m: [] for m in MODALITIES}
     features: dict[str, list[np.ndarray]] = {}
     labels: list[np.ndarray] = []
     has_truth = has_contact_truth(ds)
@@ -119,6 +133,7 @@ def explain(
         regions = contact_regions(ds, idx, size, contact_radius * size)
         for m in regions:
             areas[m].extend(regions[m].mean((1, 2)).tolist())
+            masks[m].extend(regions[m])
         for name, model in entries:
             with torch.no_grad():
                 v, t = prepare(batch["vision"].to(dev)), prepare(batch["touch"].to(dev))
@@ -126,30 +141,10 @@ def explain(
             if not regions:
                 continue
             for key, maps in _maps(model, batch, dev).items():
-                modality = key.split("/")[1]
-                rows = sums.setdefault((name, key), [])
-                for cam, mask in zip(maps, regions[modality], strict=True):
-                    rows.append((energy_share(cam, mask), pointing_hit(cam, mask)))
+                kept.setdefault((name, key), []).extend(np.asarray(maps, np.float32))
     files = _figures(pictures, ds, show, out, contact_radius, size, has_truth)
     files.append(_pca_figure(features, np.concatenate(labels), out / "pca.png", class_names))
-    score_rows = []
-    for (name, key), vals in sums.items():
-        e = np.array([v[0] for v in vals])
-        p = np.array([v[1] for v in vals], dtype=float)
-        kind, modality = key.split("/")
-        score_rows.append(
-            {
-                "model": name,
-                "map": kind,
-                "modality": modality,
-                "n": len(vals),
-                "energy_in_contact": float(e.mean()),
-                "energy_std": float(e.std()),
-                "pointing_hit_rate": float(p.mean()),
-                "pointing_std": float(p.std()),
-                "region_area": float(np.mean(areas[modality])),
-            }
-        )
+    score_rows = [score_maps(name, key, maps, masks, areas) for (name, key), maps in kept.items()]
     if score_rows:
         with (out / "scores.csv").open("w", newline="") as fh:
             w = csv.DictWriter(fh, fieldnames=SCORE_COLUMNS)
@@ -159,16 +154,56 @@ def explain(
     return {"files": files, "scores": score_rows}
 
 
+def score_maps(
+    name: str,
+    key: str,
+    maps: Sequence[np.ndarray],
+    masks: dict[str, list[np.ndarray]],
+    areas: dict[str, list[float]],
+) -> dict[str, Any]:
+    """One model's map against the true regions, and its two baselines on the same regions."""
+    kind, modality = key.split("/")
+    regions = masks[modality]
+    shuffle = derangement(len(maps)) if len(maps) > 1 else np.zeros(1, dtype=np.int64)
+    own = [(energy_share(c, m), pointing_hit(c, m)) for c, m in zip(maps, regions, strict=True)]
+    prior = [
+        (energy_share(p, m), pointing_hit(p, m))
+        for p, m in ((centred_prior(c), m) for c, m in zip(maps, regions, strict=True))
+    ]
+    other = [
+        (energy_share(maps[j], m), pointing_hit(maps[j], m))
+        for j, m in zip(shuffle, regions, strict=True)
+    ]
+    e, p = np.array([v[0] for v in own]), np.array([v[1] for v in own], dtype=float)
+    return {
+        "model": name,
+        "map": kind,
+        "modality": modality,
+        "n": len(own),
+        "energy_in_contact": float(e.mean()),
+        "energy_std": float(e.std()),
+        "pointing_hit_rate": float(p.mean()),
+        "pointing_std": float(p.std()),
+        "energy_prior": float(np.mean([v[0] for v in prior])),
+        "pointing_prior": float(np.mean([v[1] for v in prior])),
+        "energy_shuffled": float(np.mean([v[0] for v in other])),
+        "pointing_shuffled": float(np.mean([v[1] for v in other])),
+        "region_area": float(np.mean(areas[modality])),
+    }
+
+
 def format_scores(rows: Sequence[dict[str, Any]]) -> str:
     lines = [
-        "| model | map | modality | n | energy in contact | pointing hit rate | region area (uniform map) |",
-        "|---|---|---|---|---|---|---|",
+        "| model | map | modality | n | energy in contact | centred prior | shuffled | "
+        "pointing hit rate | centred prior | shuffled | region area (uniform map) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         lines.append(
             f"| {r['model']} | {r['map']} | {r['modality']} | {r['n']} | "
-            f"{r['energy_in_contact']:.3f} ± {r['energy_std']:.3f} | "
-            f"{r['pointing_hit_rate']:.3f} ± {r['pointing_std']:.3f} | {r['region_area']:.3f} |"
+            f"{r['energy_in_contact']:.3f} ± {r['energy_std']:.3f} | {r['energy_prior']:.3f} | "
+            f"{r['energy_shuffled']:.3f} | {r['pointing_hit_rate']:.3f} ± {r['pointing_std']:.3f} | "
+            f"{r['pointing_prior']:.3f} | {r['pointing_shuffled']:.3f} | {r['region_area']:.3f} |"
         )
     return "\n".join(lines)
 
@@ -283,3 +318,104 @@ def _pca_figure(
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+def explain_study(
+    study: str | Path,
+    variants: Sequence[str],
+    out: str | Path,
+    split: str = "test",
+    max_score: int | None = None,
+    contact_radius: float = 0.12,
+    n: int = 8,
+) -> dict[str, Any]:
+    """Score the maps of a study's cells (labelled share 1) over its seeds, beside the baselines.
+
+    Per seed and variant: :func:`explain` on that cell's export and that seed's data. Then, over
+    the seeds, the mean and spread of each score and the paired difference of the map against
+    each baseline (95% t interval, W/T/L). Writes ``scores_over_seeds.csv`` and ``.md`` in
+    ``out`` (and each seed's pictures under ``out/seedN``).
+    """
+    from convitac.config import config_from_dict
+    from convitac.data import create_dataset
+    from convitac.engine.checkpoint import load_model_and_spec
+    from convitac.engine.saved import run_config
+    from convitac.errors import UserError
+    from convitac.experiments.stats import mean_std, paired
+    from convitac.experiments.study import read_results
+
+    study, out = Path(study), Path(out)
+    cells = [r for r in read_results(study / "results.csv") if float(r["label_fraction"]) == 1.0]
+    missing = [v for v in variants if v not in {r["variant"] for r in cells}]
+    if missing:
+        raise UserError(f"{study} has no cells of variant(s) {missing}")
+    per_seed: list[dict[str, Any]] = []
+    for r in sorted(cells, key=lambda r: (r["seed"], r["variant"])):
+        if r["variant"] not in variants:
+            continue
+        run = study / "runs" / f"seed{r['seed']}" / f"{r['variant']}-{r['cell'][:8]}"
+        model, spec = load_model_and_spec(run / "export")
+        cfg = config_from_dict(
+            {k: v for k, v in run_config(run).items() if k in ("data", "synthetic")}
+        )
+        cfg.data.task = spec["task"]
+        ds = create_dataset(cfg)[split]
+        res = explain(
+            [(r["variant"], model)],
+            ds,
+            out / f"seed{r['seed']}" / r["variant"],
+            n=n,
+            max_score=max_score,
+            contact_radius=contact_radius,
+            task=spec["task"],
+        )
+        per_seed += [{**row, "seed": r["seed"]} for row in res["scores"]]
+    keys = sorted({(x["model"], x["map"], x["modality"]) for x in per_seed})
+    summary = []
+    for key in keys:
+        mine = sorted((x for x in per_seed if (x["model"], x["map"], x["modality"]) == key),
+                      key=lambda x: x["seed"])  # fmt: skip
+        entry: dict[str, Any] = dict(zip(("model", "map", "modality"), key, strict=True))
+        entry["k"] = len(mine)
+        for metric in ("energy", "pointing"):
+            own = [
+                x["energy_in_contact" if metric == "energy" else "pointing_hit_rate"] for x in mine
+            ]
+            entry[metric] = mean_std(own)
+            for base in ("prior", "shuffled"):
+                other = [x[f"{metric}_{base}"] for x in mine]
+                entry[f"{metric}_{base}"] = mean_std(other)
+                entry[f"{metric}_vs_{base}"] = paired(own, other)
+        summary.append(entry)
+    out.mkdir(parents=True, exist_ok=True)
+    with (out / "scores_over_seeds.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["seed", *SCORE_COLUMNS])
+        w.writeheader()
+        w.writerows(per_seed)
+    lines = [
+        f"# Explanations scored over {len({x['seed'] for x in per_seed})} seeds ({split} split)",
+        "",
+        "Mean ± std over seeds; beside each score, the map minus a baseline: mean [95% t "
+        "interval] W/T/L over seeds (centred prior: a Gaussian at the centre as spread out as "
+        "the map; shuffled: the same model's map of another sample).",
+        "",
+        "| model | map | modality | K | energy in contact | - centred prior | - shuffled | "
+        "pointing hit rate | - centred prior | - shuffled |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e in summary:
+        cells_md = []
+        for metric in ("energy", "pointing"):
+            m, sd = e[metric]
+            cells_md.append(f"{m:.3f} ± {sd:.3f}")
+            for base in ("prior", "shuffled"):
+                d = e[f"{metric}_vs_{base}"]
+                ci = f" [{d.low:+.3f}, {d.high:+.3f}]" if d.k > 1 else ""
+                cells_md.append(f"{d.mean:+.3f}{ci} {d.wtl}")
+        lines.append(
+            f"| {e['model']} | {e['map']} | {e['modality']} | {e['k']} | "
+            + " | ".join(cells_md)
+            + " |"
+        )
+    (out / "scores_over_seeds.md").write_text("\n".join(lines) + "\n")
+    return {"summary": summary, "rows": per_seed, "files": [out / "scores_over_seeds.md"]}

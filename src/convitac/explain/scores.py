@@ -22,3 +22,28 @@ def disc_mask(center_xy: np.ndarray, size: int, radius: float) -> np.ndarray:
     """(size, size) bool disc of ``radius`` pixels around ``(x, y)``."""
     yy, xx = np.mgrid[0:size, 0:size]
     return (xx - center_xy[0]) ** 2 + (yy - center_xy[1]) ** 2 <= radius**2
+
+
+def centred_prior(cam: np.ndarray) -> np.ndarray:
+    """A Gaussian at the image centre as spread out as ``cam`` (its mass's standard deviation
+    about its own centroid): the score a map would get for knowing only "the contact is near the
+    middle", at the map's own concentration."""
+    cam = np.clip(np.asarray(cam, dtype=np.float64), 0, None)
+    h, w = cam.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    total = cam.sum()
+    if total <= 0:
+        return np.ones_like(cam)
+    cy, cx = (cam * yy).sum() / total, (cam * xx).sum() / total
+    var = max(float((cam * ((yy - cy) ** 2 + (xx - cx) ** 2)).sum() / total / 2), 0.25)
+    return np.exp(-(((yy - (h - 1) / 2) ** 2 + (xx - (w - 1) / 2) ** 2) / (2 * var)))
+
+
+def derangement(n: int, seed: int = 0) -> np.ndarray:
+    """A permutation of ``range(n)`` that moves every index (``n >= 2``): the shuffled baseline
+    scores sample ``i``'s region with another sample's map."""
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(n)
+    out = np.empty(n, dtype=np.int64)
+    out[order] = np.roll(order, 1)
+    return out

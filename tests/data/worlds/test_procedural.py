@@ -1,14 +1,8 @@
 import numpy as np
 import pytest
 
-from convitac.data.worlds.procedural import (
-    CHUNK,
-    SPLITS,
-    VALID_MATERIALS,
-    SyntheticWorld,
-    feel_alike,
-    look_alike,
-)
+from convitac.data.worlds.materials import VALID_MATERIALS, feel_alike, look_alike
+from convitac.data.worlds.procedural import CHUNK, SPLITS, SyntheticWorld
 
 
 def test_deterministic_for_a_seed_and_prefix_stable(tiny_world):
@@ -122,7 +116,7 @@ def test_scene_outside_the_touched_object_is_the_same_for_a_look_alike_pair():
 def test_limits_single_modality_at_most_half_everywhere():
     lim = SyntheticWorld().limits(400_000)
     m = lim["material"]
-    assert m["vision"] <= 0.5 + m["error"] and m["touch"] <= 0.5 + m["error"]
+    assert m["vision"] <= 0.5 + m["error_vision"] and m["touch"] <= 0.5 + m["error_touch"]
     assert m["both"] == 1.0
     assert lim["hardness"]["touch"] == 1.0 and lim["roughness"]["touch"] == 1.0
     for k in VALID_MATERIALS:
@@ -132,8 +126,8 @@ def test_limits_single_modality_at_most_half_everywhere():
                     num_materials=k, num_objects=3 * k, distractors=d, confuser_prob=p
                 )
                 m = w.limits(400_000)["material"]
-                assert m["vision"] <= 0.5 + m["error"], (k, d, p, m)
-                assert m["touch"] <= 0.5 + m["error"], (k, d, p, m)
+                assert m["vision"] <= 0.5 + m["error_vision"], (k, d, p, m)
+                assert m["touch"] <= 0.5 + m["error_touch"], (k, d, p, m)
 
 
 def test_limits_detect_a_leak():

@@ -14,6 +14,11 @@ rows:
   - {name: Calandra et al., model: calandra}
   - {name: VTFSA, model: vtfsa}
   - {name: ConViTac, model: convitac, encoder: dino}
+  - {name: "ConViTac, learned queries (ours)", model: convitac, overrides: {model.conditioning: both, model.conditioning_source: learned}}
+  - {name: "ConViTac, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.conditioning_source: random_frozen}}
+  - {name: "VT CMC, random frozen trunk (ours)", model: vt_cmc, overrides: {probe.trunk: random}}
+  - {name: "SSVTP, random frozen trunk (ours)", model: ssvtp, overrides: {probe.trunk: random}}
+  - {name: "MViTac, random frozen trunk (ours)", model: mvitac, overrides: {probe.trunk: random}}
 paper:
   Chance: {FoS: 50.8}
   VT CMC: {FoS: 56.3}
@@ -24,5 +29,6 @@ paper:
   VTFSA: {FoS: 78.1}
   ConViTac: {FoS: 84.3}
 notes:
+  - "Rows marked (ours) are controls the paper does not have (see Table I's note)."
   - "VT CMC 56.3, MViTac 60.3 and Calandra 73.1 equal MViTac's Table II (copied, not re-run); SSVTP 59.9 presumably too."
   - "MViTac's Feeling of Success split is 32 train / 8 test objects (its create_dataset.ipynb), not '40 objects'."

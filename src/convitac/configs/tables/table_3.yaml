@@ -15,10 +15,13 @@ rows:
   - {name: CNN, model: convitac, encoder: cnn}
   - {name: ViT, model: convitac, encoder: vit}
   - {name: DINO, model: convitac, encoder: dino}
+  - {name: "learned queries, no encoder (ours)", model: convitac, overrides: {model.conditioning: both, model.conditioning_source: learned}}
+  - {name: "DINO layout, random frozen (ours)", model: convitac, encoder: dino, overrides: {model.conditioning_source: random_frozen}}
 paper:
   Baseline: {TaG: 79.3, FoS: 77.0, OFR: 50.7}
   CNN: {TaG: 84.2, FoS: 84.1, OFR: 52.4}
   ViT: {TaG: 84.3, FoS: 83.9, OFR: 56.5}
   DINO: {TaG: 86.3, FoS: 84.3, OFR: 59.9}
 notes:
+  - "Rows marked (ours) are controls: the same attention with learned queries (no contrastive encoder), and the DINO-layout encoder randomly initialised and frozen (no Stage 1). A gain of the CNN/ViT/DINO rows over Baseline is credited to the contrastive encoder only where it also beats these."
   - "Offline, DINO means DINO self-distillation of the ViT on the training frames before SimCLR (contrastive.dino_epochs); with a published DINO ViT-S/16 file pass --contrastive.weights."

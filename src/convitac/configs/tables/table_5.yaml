@@ -13,10 +13,16 @@ columns:
 rows:
   - {name: Add, model: convitac, overrides: {model.fusion: add, model.conditioning: none}}
   - {name: Add-Con, model: convitac, encoder: dino, overrides: {model.fusion: add}}
+  - {name: "Add, learned queries (ours)", model: convitac, overrides: {model.fusion: add, model.conditioning: both, model.conditioning_source: learned}}
+  - {name: "Add, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.fusion: add, model.conditioning_source: random_frozen}}
   - {name: Concat, model: convitac, overrides: {model.fusion: concat, model.conditioning: none}}
   - {name: Concat-Con, model: convitac, encoder: dino, overrides: {model.fusion: concat}}
+  - {name: "Concat, learned queries (ours)", model: convitac, overrides: {model.fusion: concat, model.conditioning: both, model.conditioning_source: learned}}
+  - {name: "Concat, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.fusion: concat, model.conditioning_source: random_frozen}}
   - {name: SWS, model: convitac, overrides: {model.fusion: sws, model.conditioning: none}}
   - {name: SWS-Con, model: convitac, encoder: dino, overrides: {model.fusion: sws}}
+  - {name: "SWS, learned queries (ours)", model: convitac, overrides: {model.fusion: sws, model.conditioning: both, model.conditioning_source: learned}}
+  - {name: "SWS, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.fusion: sws, model.conditioning_source: random_frozen}}
 paper:
   Add: {TaG: 77.5, FoS: 77.4, OFR: 48.9}
   Add-Con: {TaG: 80.8, FoS: 82.5, OFR: 56.3}
@@ -24,3 +30,5 @@ paper:
   Concat-Con: {TaG: 86.3, FoS: 84.3, OFR: 59.9}
   SWS: {TaG: 78.2, FoS: 78.4, OFR: 48.3}
   SWS-Con: {TaG: 82.7, FoS: 81.9, OFR: 53.7}
+notes:
+  - "Rows marked (ours) are controls for each fusion's CEC row: learned queries (no contrastive encoder) and a random frozen encoder (no Stage 1)."

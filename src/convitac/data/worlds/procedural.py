@@ -38,54 +38,25 @@ with their own generators, so ``generate(n)`` returns a prefix of ``generate(m)`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 
 from convitac.data.sample import ArrayDataset
+from convitac.data.worlds.limits import cross_fitted
+from convitac.data.worlds.materials import (
+    COLOURS,
+    feel_alike,
+    look_alike,
+    material_table,
+    rendered_properties,
+)
 from convitac.errors import UserError
 
 CHUNK = 256  # samples per rendering chunk; part of the determinism contract
 
-# Appearance palette: (name, RGB in 0..1). Look-alike materials share one entry.
-_COLOURS = [
-    ("ochre", (0.80, 0.60, 0.25)),
-    ("teal", (0.20, 0.60, 0.60)),
-    ("crimson", (0.75, 0.20, 0.25)),
-    ("slate", (0.40, 0.45, 0.60)),
-    ("olive", (0.50, 0.55, 0.20)),
-    ("violet", (0.55, 0.35, 0.70)),
-    ("sand", (0.85, 0.78, 0.55)),
-    ("umber", (0.45, 0.30, 0.20)),
-]
-_FEELS = ["ridged", "pitted", "grooved", "pebbled", "combed", "dimpled", "ribbed", "knurled"]
-
-
 SPLITS = ("train", "val", "test")
-VALID_MATERIALS = (8, 12, 16)
-
-
-def look_alike(m: int, num_materials: int = 8) -> int:
-    """The material that looks exactly like ``m`` but feels different."""
-    return m ^ 1
-
-
-def feel_alike(m: int, num_materials: int = 8) -> int:
-    """The material that feels exactly like ``m`` but looks different."""
-    return m ^ 2
-
-
-@dataclass(frozen=True)
-class MaterialTable:
-    """Per-material properties, each a tensor indexed by material id."""
-
-    appearance: torch.Tensor  # (K,) appearance class
-    feel: torch.Tensor  # (K,) micro-geometry class
-    hardness: torch.Tensor  # (K,) 1 = hard, 0 = soft
-    roughness: torch.Tensor  # (K,) 1 = rough, 0 = smooth
-    names: tuple[str, ...]
 
 
 class SyntheticWorld:
@@ -124,10 +95,6 @@ class SyntheticWorld:
         val_fraction: float = 0.2,
         split_seed: int = 0,
     ) -> None:
-        if num_materials not in VALID_MATERIALS:
-            raise UserError(
-                f"num_materials must be one of {VALID_MATERIALS} (blocks of four), got {num_materials}"
-            )
         if num_objects < num_materials:
             raise UserError(
                 f"num_objects ({num_objects}) must be >= num_materials ({num_materials})"
@@ -152,30 +119,15 @@ class SyntheticWorld:
         self.seed = seed
 
         k = num_materials
-        m = torch.arange(k)
         n_classes = k // 2  # appearance classes, and feel classes
-        block, i, j = m // 4, (m // 2) % 2, m % 2
-        appearance = 2 * block + i
-        feel = 2 * block + j
         g = torch.Generator().manual_seed(seed * 7919 + 1)
         # Hardness and roughness are functions of the feel class f = 2b + j: rough = j, and
         # hard = j XOR (b odd), so within every appearance one material is hard and one soft, and
         # hardness differs from roughness and from its complement whenever there are two blocks.
-        f = torch.arange(n_classes)
-        rough_of_feel = f % 2
-        hard_of_feel = (f % 2) ^ ((f // 2) % 2)
-        names = tuple(
-            f"{_COLOURS[int(appearance[m_])][0]}-{_FEELS[int(feel[m_])]}" for m_ in range(k)
-        )
-        self.materials = MaterialTable(
-            appearance=appearance,
-            feel=feel,
-            hardness=hard_of_feel[feel],
-            roughness=rough_of_feel[feel],
-            names=names,
-        )
+        self.materials = material_table(k, "felt")
+        _, rough_of_feel = rendered_properties(n_classes)
         # Appearance classes: colour, pattern frequency (cycles per image), orientation, contrast.
-        self._colour = torch.tensor([c for _, c in _COLOURS[:n_classes]])  # (A, 3)
+        self._colour = torch.tensor([c for _, c in COLOURS[:n_classes]])  # (A, 3)
         self._pat_freq = torch.linspace(3.0, 7.0, n_classes)[torch.randperm(n_classes, generator=g)]
         self._pat_theta = torch.arange(n_classes) * (math.pi / n_classes)
         # Micro-geometry classes: grating frequency (cycles per sensor), orientation, amplitudes.
@@ -289,8 +241,8 @@ class SyntheticWorld:
         The estimate is cross-fitted, so it is not biased upwards the way the plug-in maximum is:
         the scenes are split in two halves, the best rule (the most frequent label of each
         observation) is read off one half and scored on the other, both ways, and averaged.
-        ``error`` is three binomial standard errors (a 99.7% half-width). Grasp depends on
-        continuous quantities (press depth, size) and is left out.
+        ``error_<column>`` is three binomial standard errors of that column (a 99.7% half-width).
+        Grasp depends on continuous quantities (press depth, size): see :meth:`_grasp_limits`.
         """
         g = torch.Generator().manual_seed(seed)
         mt = self.materials
@@ -301,24 +253,38 @@ class SyntheticWorld:
         for c in range(d_app.shape[1]):
             code = code * a + d_app[:, c]
         keys = {"vision": code, "touch": mt.feel[mat], "both": mat}
-        half = torch.arange(num_scenes) % 2 == 0
         out: dict[str, dict[str, float]] = {}
         for task, y in (
             ("material", mat),
             ("hardness", mt.hardness[mat]),
             ("roughness", mt.roughness[mat]),
         ):
-            row = {}
-            for name, key in keys.items():
-                hits = 0
-                for fit, score in ((half, ~half), (~half, half)):
-                    rule = _majority_rule(key[fit], y[fit], int(key.max()) + 1)
-                    hits += int((rule[key[score]] == y[score]).sum())
-                row[name] = hits / num_scenes
-            p = max(row["vision"], row["touch"])
-            row["error"] = 3 * math.sqrt(max(p * (1 - p), 0.25 / num_scenes) / num_scenes)
-            out[task] = row
+            out[task] = cross_fitted(keys, y)
+        out["grasp"] = self._grasp_limits(num_scenes, seed)
         return out
+
+    def _grasp_limits(self, num_scenes: int, seed: int) -> dict[str, float]:
+        """Grasp's caps: vision sees the touched object's appearance and size, touch its feel and
+        the press depth; both see all. Continuous quantities binned into 8 levels (the best binned
+        rule: a lower bound of the optimum, approaching it as bins refine)."""
+        from convitac.data.worlds.limits import binned, combine
+
+        g = torch.Generator().manual_seed(seed + 1)
+        obj = torch.randint(self.num_objects, (num_scenes,), generator=g)
+        depth = 0.55 + 0.45 * torch.rand(num_scenes, generator=g)
+        grasp = (self._grip_margin(obj, depth) > self._grasp_tau).long()
+        flip = torch.rand(num_scenes, generator=g) < self.label_noise
+        grasp = torch.where(flip, 1 - grasp, grasp)
+        mat = self.object_material[obj]
+        size = binned(self.object_radius[obj], 8, 0.13, 0.20)
+        depth_bin = binned(depth, 8, 0.55, 1.0)
+        mt = self.materials
+        keys = {
+            "vision": combine(mt.appearance[mat], size),
+            "touch": combine(mt.feel[mat], depth_bin),
+            "both": combine(mat, depth_bin, size),
+        }
+        return cross_fitted(keys, grasp)
 
     # ----------------------------------------------------------------------------------------
     def _grip_margin(self, obj: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
@@ -344,8 +310,9 @@ class SyntheticWorld:
             )
         lim = self.limits(50_000)["material"]
         rows.append(
-            f"Best possible material accuracy (Monte-Carlo over scenes, +/- {lim['error']:.3f}): "
-            f"vision only {lim['vision']:.3f}, touch only {lim['touch']:.3f}, both {lim['both']:.3f}"
+            "Best possible material accuracy (Monte-Carlo over scenes): vision only "
+            f"{lim['vision']:.3f} +/- {lim['error_vision']:.3f}, touch only {lim['touch']:.3f} "
+            f"+/- {lim['error_touch']:.3f}, both {lim['both']:.3f}"
         )
         return "\n".join(rows)
 
@@ -363,6 +330,7 @@ class SyntheticWorld:
         objects = np.empty(num_samples, np.int64)
         tips = np.empty((num_samples, self.vision_frames, 2), np.int64)
         masks = np.empty((num_samples, s, s), np.bool_)
+        extra: dict[str, list[Any]] = {}  # a world's own per-sample meta (chunk["meta"])
         end = start + num_samples
         for c0 in range((start // CHUNK) * CHUNK, end, CHUNK):
             chunk = self._render_chunk(c0 // CHUNK)
@@ -376,6 +344,8 @@ class SyntheticWorld:
             objects[dst] = chunk["object"][src]
             tips[dst] = chunk["tip_px"][src]
             masks[dst] = chunk["contact_mask"][src]
+            for key, values in chunk.get("meta", {}).items():
+                extra.setdefault(key, []).extend(values[src])
         meta: dict[str, list[Any]] = {
             "dataset": ["synthetic"] * num_samples,
             "object_id": [f"obj{o:03d}" for o in objects],
@@ -383,25 +353,16 @@ class SyntheticWorld:
             "frame": [0] * num_samples,
             "contact_px": [tips[i] for i in range(num_samples)],  # (Nv, 2) x, y per camera frame
             "contact_mask": [masks[i] for i in range(num_samples)],  # (H, W) last tactile frame
+            **extra,
         }
         return ArrayDataset(vision=vision, touch=touch, labels=labels, meta=meta)
 
     # ----------------------------------------------------------------------------------------
-    def _render_chunk(self, chunk_index: int) -> dict[str, np.ndarray]:
+    def _render_chunk(self, chunk_index: int) -> dict[str, Any]:
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + chunk_index * 7 + 11)
         b, s = CHUNK, self.image_size
         mt = self.materials
-        # Which object is touched: objects are visited in shuffled rounds, so counts stay balanced.
-        first = chunk_index * CHUNK
-        obj = torch.empty(b, dtype=torch.long)
-        for r in range(first // self.num_objects, (first + b - 1) // self.num_objects + 1):
-            perm = torch.randperm(
-                self.num_objects, generator=torch.Generator().manual_seed(self.seed * 31 + r)
-            )
-            for j in range(self.num_objects):
-                i = r * self.num_objects + j - first
-                if 0 <= i < b:
-                    obj[i] = perm[j]
+        obj = self._touched_objects(chunk_index)
         mat = self.object_material[obj]  # (B,)
 
         # Scene layout: slot 0 is the touched object; slots are jittered quadrant centres.
@@ -551,6 +512,21 @@ class SyntheticWorld:
             "contact_mask": (pen[:, -1] > 0).numpy(),  # (B, H, W), last tactile frame
         }
 
+    def _touched_objects(self, chunk_index: int) -> torch.Tensor:
+        """(CHUNK,) the touched object of each sample of a chunk: objects are visited in shuffled
+        rounds (one generator per round), so counts stay balanced."""
+        first, b = chunk_index * CHUNK, CHUNK
+        obj = torch.empty(b, dtype=torch.long)
+        for r in range(first // self.num_objects, (first + b - 1) // self.num_objects + 1):
+            perm = torch.randperm(
+                self.num_objects, generator=torch.Generator().manual_seed(self.seed * 31 + r)
+            )
+            for j in range(self.num_objects):
+                i = r * self.num_objects + j - first
+                if 0 <= i < b:
+                    obj[i] = perm[j]
+        return obj
+
     def _make_banks(self) -> dict[str, torch.Tensor]:
         """Fixed banks of noise fields, drawn once from the seed (indexing them beats randn)."""
         bg = torch.Generator().manual_seed(self.seed * 13 + 1)
@@ -575,17 +551,6 @@ class SyntheticWorld:
         out = bank[torch.randint(len(bank), (b * n * 3,), generator=g)].view(x.shape)
         return out.add_(x, alpha=255).clamp_(0, 255).to(torch.uint8).numpy()
 
-    def render_debug(self, chunk_index: int = 0) -> dict[str, np.ndarray]:
+    def render_debug(self, chunk_index: int = 0) -> dict[str, Any]:
         """One raw chunk with scene geometry (contact point, object centres); for tests."""
         return self._render_chunk(chunk_index)
-
-
-def _majority_rule(key: torch.Tensor, y: torch.Tensor, num_keys: int) -> torch.Tensor:
-    """(num_keys,) the most frequent label of each key (ties: the smaller label; unseen: -1)."""
-    num_labels = int(y.max()) + 1
-    counts = torch.zeros(num_keys * num_labels, dtype=torch.long)
-    counts.index_add_(0, key * num_labels + y, torch.ones_like(key))
-    counts = counts.view(num_keys, num_labels)
-    rule = counts.argmax(1)
-    rule[counts.sum(1) == 0] = -1
-    return rule

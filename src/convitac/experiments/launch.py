@@ -1,0 +1,308 @@
+"""Cells of an experiment as jobs: their keys, what each computes, and where they run.
+
+``study`` and ``tables`` both describe their work as :class:`Job` objects: a *Stage 1* (the
+contrastive encoder of a seed, or a self-supervised baseline's pretraining) and the *cells* that
+need it (one Stage-2 training or one linear probe each). A job's ``key`` hashes everything its
+result depends on, so a result computed under another configuration is never reused. Jobs run
+
+* ``launcher="local"``: in this process (``jobs=1``) or in ``jobs`` worker processes, each
+  limited to its share of the CPU threads;
+* ``launcher="submitit"``: one submitit job each (SLURM on a cluster; its ``local`` and ``debug``
+  executors elsewhere), Stage 1 first, then the cells that depend on it.
+
+Every job writes its result to the :class:`~convitac.experiments.store.ResultStore` of ``out``
+after claiming it, so concurrent workers compute each job once, and a rerun after a crash or a
+killed job computes only what is missing.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import os
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from convitac.config import Config, config_from_dict
+from convitac.errors import UserError
+from convitac.experiments.store import ResultStore
+
+# Keys of a run's config that say where and how it is written, not what it computes.
+PLACEMENT = ("name", "out_dir", "progress", "resume", "overwrite")
+LAUNCHERS = ("local", "submitit")
+
+
+def config_key(cfg: Config, *parts: Any) -> str:
+    """The hash of the config values that differ from the defaults (so a key added later at its
+    default keeps every hash) and of ``parts``, without where the run is written."""
+    d, base = cfg.to_dict(), Config().to_dict()
+    d["run"] = {k: v for k, v in d["run"].items() if k not in PLACEMENT}
+    d = {
+        section: {k: v for k, v in values.items() if base.get(section, {}).get(k) != v}
+        for section, values in d.items()
+        if isinstance(values, dict)
+    }
+    blob = json.dumps([d, *parts], sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def stage1_key(cfg: Config) -> str:
+    """What a ConViTac Stage 1 depends on: every data and synthetic setting (the pairs it sees),
+    the contrastive section, the token grid, the seed and the precision. Not the task, the
+    Stage-2 schedule or the labelled fraction: Stage 1 uses no labels."""
+    c = copy.deepcopy(cfg)
+    keep = {
+        "data": {k: v for k, v in vars(c.data).items() if k not in ("task", "num_workers")},
+        "synthetic": vars(c.synthetic),
+        "contrastive": vars(c.contrastive),
+        "token_grid": c.model.token_grid,
+        "seed": c.run.seed,
+        "precision": c.run.precision,
+    }
+    blob = json.dumps(keep, sort_keys=True, default=str)
+    return "s1-" + hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def ssl_key(cfg: Config) -> str:
+    """A self-supervised baseline's pretraining does not depend on the task or the probe."""
+    c = copy.deepcopy(cfg)
+    c.data.task = "material"
+    c.probe = type(c.probe)()
+    c.train.label_fraction = 1.0
+    return "ssl-" + config_key(c, "ssl")
+
+
+@dataclass
+class Job:
+    """One unit of work. ``kind``: ``stage1`` | ``ssl`` | ``train`` | ``probe``; ``needs``: the
+    key of the Stage 1 it depends on; ``config`` is ``Config.to_dict()`` (plain, picklable)."""
+
+    key: str
+    kind: str
+    config: dict[str, Any]
+    needs: str | None = None
+    name: str = ""  # run directory under out/runs
+
+
+def needs_stage1(cfg: Config) -> bool:
+    """Whether a cell conditions on a Stage-1 encoder (ConViTac with CEC from Stage 1)."""
+    from convitac.models.baselines import base_name
+
+    return (
+        base_name(cfg.model.name) is None
+        and cfg.model.conditioning != "none"
+        and cfg.model.conditioning_source == "stage1"
+    )
+
+
+def kind_of(cfg: Config) -> str:
+    from convitac.models.baselines import SSL_BASELINES, base_name
+
+    return "probe" if base_name(cfg.model.name) in SSL_BASELINES else "train"
+
+
+def jobs_for(cfg: Config, name: str) -> list[Job]:
+    """The job of one cell and the Stage 1 it needs (if any), in that order reversed: Stage 1
+    first. Duplicates across cells are removed by :func:`execute` (same key, one job)."""
+    key = config_key(cfg)
+    out: list[Job] = []
+    needs = None
+    kind = kind_of(cfg)
+    seed = cfg.run.seed
+    if kind == "probe":
+        needs = ssl_key(cfg)
+        out.append(Job(needs, "ssl", cfg.to_dict(), name=f"seed{seed}/{needs}"))
+    elif needs_stage1(cfg):
+        needs = stage1_key(cfg)
+        out.append(Job(needs, "stage1", cfg.to_dict(), name=f"seed{seed}/{needs}"))
+    out.append(Job(key, kind, cfg.to_dict(), needs, f"{name}-{key[:8]}"))
+    return out
+
+
+# ---- computing one job ------------------------------------------------------------------------
+_SPLITS: dict[str, Any] = {}  # the data of the last seed in this process (built once per seed)
+
+
+def _splits(cfg: Config) -> dict[str, Any]:
+    from convitac.data import create_dataset
+
+    key = json.dumps([vars(cfg.data), vars(cfg.synthetic)], sort_keys=True, default=str)
+    if key not in _SPLITS:
+        _SPLITS.clear()
+        _SPLITS[key] = create_dataset(cfg)
+    return _SPLITS[key]
+
+
+def _metrics(res: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "val_accuracy": res["val"]["accuracy"] if res.get("val") else None,
+        "val_macro_f1": res["val"]["macro_f1"] if res.get("val") else None,
+        "test_accuracy": res["test"]["accuracy"] if res.get("test") else None,
+        "test_macro_f1": res["test"]["macro_f1"] if res.get("test") else None,
+        "test_chance": res["test"]["chance"] if res.get("test") else None,
+        "best_epoch": res.get("best_epoch"),
+        "epochs_run": res.get("epochs_run"),
+        "params_mib": res.get("params_mib"),
+        "trainable_mib": res.get("trainable_mib"),
+        "best_test_over_epochs": res.get("best_test_over_epochs"),
+    }
+
+
+def compute(job: Job, out: Path) -> dict[str, Any]:
+    """Run ``job`` (its Stage 1 must be in the store) and return its result row."""
+    from convitac.engine.pretrain import pretrain
+    from convitac.engine.probe import probe
+    from convitac.engine.train import train
+
+    cfg = config_from_dict(job.config)
+    cfg.run.out_dir = str(out / "runs")
+    cfg.run.name = job.name
+    cfg.run.resume = None
+    cfg.run.overwrite = True  # a cell interrupted earlier is rerun from the start
+    splits = _splits(cfg)
+    t0 = time.perf_counter()
+    store = ResultStore(out)
+    needed = store.get(job.needs) if job.needs else None
+    if job.needs and needed is None:
+        raise RuntimeError(f"job {job.key} needs {job.needs}, which is not in {out} yet")
+    row: dict[str, Any] = {"kind": job.kind, "model": cfg.model.name, "task": cfg.data.task}
+    if job.kind == "stage1":
+        row["path"] = str(pretrain(cfg, splits)["encoder"])
+    elif job.kind == "ssl":
+        row["path"] = str(pretrain(cfg, splits)["run_dir"])
+    elif job.kind == "probe":
+        assert needed is not None
+        row |= _metrics(probe(cfg, needed["path"], splits))
+    else:
+        encoder = needed["path"] if needed else None
+        row |= _metrics(train(cfg, encoder, splits))
+        row["stage1_s"] = float(needed["wall_s"]) if needed else 0.0
+    row["wall_s"] = time.perf_counter() - t0
+    row["seed"] = cfg.run.seed
+    return row
+
+
+def run_one(job: Job, out: str | Path, threads: int | None = None) -> str:
+    """Claim, compute and store ``job`` (a worker's entry point); returns what happened.
+
+    ``threads`` sets torch's CPU threads for the job (results are bitwise reproducible for a
+    given thread count, whichever launcher runs the job)."""
+    out = Path(out)
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+    store = ResultStore(out)
+    if job.key in store:
+        return "done"
+    with store.claimed(job.key) as mine:
+        if not mine:
+            return "claimed"  # another worker computes it
+        if job.key in store:  # finished between the check and the claim
+            return "done"
+        store.put(job.key, compute(job, out))
+    return "computed"
+
+
+# ---- running many -------------------------------------------------------------------------------
+@dataclass
+class Launch:
+    """Where the jobs run: ``launcher`` local or submitit, ``jobs`` local worker processes, and
+    the submitit executor's settings (``cluster``: None for auto-detect, ``local``, ``debug``)."""
+
+    launcher: str = "local"
+    jobs: int = 1
+    cluster: str | None = None
+    slurm: dict[str, Any] = field(default_factory=dict)
+    threads: int | None = None  # CPU threads per job (default: this machine's share per worker)
+
+
+def execute(
+    jobs: Sequence[Job],
+    out: str | Path,
+    launch: Launch | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> ResultStore:
+    """Run every job not yet in the store: all Stage 1 jobs, then every cell. Returns the store."""
+    launch = launch or Launch()
+    if launch.launcher not in LAUNCHERS:
+        raise UserError(f"--launcher must be one of {LAUNCHERS}, got {launch.launcher!r}")
+    if launch.jobs < 1:
+        raise UserError(f"--jobs must be >= 1, got {launch.jobs}")
+    out = Path(out)
+    store = ResultStore(out)
+    unique: dict[str, Job] = {}
+    for j in jobs:
+        unique.setdefault(j.key, j)
+    first = [j for j in unique.values() if j.kind in ("stage1", "ssl")]
+    rest = [j for j in unique.values() if j.kind not in ("stage1", "ssl")]
+    total = len(unique)
+    done = [sum(j.key in store for j in unique.values())]
+    if progress:
+        progress(done[0], total)
+    for phase in (first, rest):
+        todo = [j for j in phase if j.key not in store]
+        if not todo:
+            continue
+        if launch.launcher == "submitit":
+            _run_submitit(todo, out, launch)
+        elif launch.jobs == 1:
+            for j in todo:
+                run_one(j, out, launch.threads)
+                done[0] += 1
+                if progress:
+                    progress(done[0], total)
+        else:
+            _run_processes(todo, out, launch, lambda: _tick(done, total, progress))
+        missing = [j.key for j in phase if j.key not in store]
+        if missing:
+            raise UserError(
+                f"{len(missing)} job(s) did not finish (e.g. {missing[0]}); rerun the same command "
+                "to compute only what is missing"
+            )
+        done[0] = sum(j.key in store for j in unique.values())
+        if progress:
+            progress(done[0], total)
+    return store
+
+
+def _tick(done: list[int], total: int, progress: Callable[[int, int], None] | None) -> None:
+    done[0] += 1
+    if progress:
+        progress(done[0], total)
+
+
+def _run_processes(todo: list[Job], out: Path, launch: Launch, tick: Callable[[], None]) -> None:
+    """``launch.jobs`` spawned processes, each with an equal share of this machine's threads."""
+    import concurrent.futures
+    import multiprocessing
+
+    workers = launch.jobs
+    threads = launch.threads or max(1, (os.cpu_count() or workers) // workers)
+    ctx = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        futures = [pool.submit(run_one, j, str(out), threads) for j in todo]
+        for f in concurrent.futures.as_completed(futures):
+            f.result()  # a failed job fails the run (its error, its traceback)
+            tick()
+
+
+def _run_submitit(todo: list[Job], out: Path, launch: Launch) -> None:
+    """One submitit job per job; waits for all (the next phase depends on this one)."""
+    from convitac.data.decode import optional_module
+
+    submitit = optional_module("submitit", "cluster", "--launcher submitit")
+    executor = submitit.AutoExecutor(folder=str(out / "submitit" / "%j"), cluster=launch.cluster)
+    params = {k: v for k, v in launch.slurm.items() if v is not None}
+    timeout = params.pop("timeout_min", None)
+    extra = {f"slurm_{k}": v for k, v in params.items()}
+    executor.update_parameters(name="convitac", **({"timeout_min": timeout} if timeout else {}))
+    if executor.cluster == "slurm":
+        executor.update_parameters(**extra)
+    handles = [executor.submit(run_one, j, str(out), launch.threads) for j in todo]
+    for h in handles:
+        h.result()

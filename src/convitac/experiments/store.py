@@ -1,0 +1,142 @@
+"""The results store of ``study`` and ``tables``: one file per finished cell, claims before work.
+
+Layout under the experiment's ``--out``::
+
+    cells/<key>.json     one finished cell (its result row), written to a temporary file and
+                         renamed into place, so a reader sees a whole file or none
+    claims/<key>.claim   who is computing the cell: host, pid, start time (created exclusively)
+
+Why files and not SQLite in WAL mode: WAL needs shared memory between the writers, which network
+filesystems (where a cluster's ``--out`` usually lives) do not provide, and SQLite's own
+documentation warns against its locking there; a rename within one directory and an exclusive
+create are atomic on local and network filesystems alike. A cell's key is the hash of everything
+its result depends on, so two configurations never share a cell.
+
+A claim older than ``stale_after`` seconds, or one whose owner process is gone (same host), is
+taken over: a worker killed mid-cell leaves its cell to the next. A damaged cell file (a partial
+copy, a disk error) is reported by :meth:`ResultStore.damaged` and treated as missing, so the
+cell is computed again instead of crashing the reader.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+STALE_AFTER_S = 6 * 3600.0  # a claim this old is abandoned, whoever holds it
+
+
+class ResultStore:
+    """Cells of one experiment directory (see the module docstring)."""
+
+    def __init__(self, root: str | Path, stale_after: float = STALE_AFTER_S) -> None:
+        self.root = Path(root)
+        self.cells = self.root / "cells"
+        self.claims = self.root / "claims"
+        self.cells.mkdir(parents=True, exist_ok=True)
+        self.claims.mkdir(parents=True, exist_ok=True)
+        self.stale_after = stale_after
+        self._damaged: dict[str, str] = {}
+
+    # ---- reading ----------------------------------------------------------------------------
+    def get(self, key: str) -> dict[str, Any] | None:
+        """The finished cell ``key``, or ``None`` (absent or damaged: it will be recomputed)."""
+        path = self.cells / f"{key}.json"
+        try:
+            row = json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (json.JSONDecodeError, UnicodeDecodeError, OSError) as e:
+            self._damaged[key] = f"{path}: {type(e).__name__}: {e}"
+            return None
+        if not isinstance(row, dict) or row.get("cell") != key:
+            self._damaged[key] = f"{path}: not a result of cell {key}"
+            return None
+        self._damaged.pop(key, None)  # repaired since (recomputed by another worker)
+        return row
+
+    def __contains__(self, key: str) -> bool:
+        return self.get(key) is not None
+
+    def rows(self) -> dict[str, dict[str, Any]]:
+        """Every readable cell, by key (damaged ones are left out and listed by :meth:`damaged`)."""
+        out = {}
+        for path in sorted(self.cells.glob("*.json")):
+            row = self.get(path.stem)
+            if row is not None:
+                out[path.stem] = row
+        return out
+
+    def damaged(self) -> dict[str, str]:
+        """Cells whose file could not be read, with why (found by the reads so far)."""
+        return dict(self._damaged)
+
+    # ---- writing ----------------------------------------------------------------------------
+    def put(self, key: str, row: dict[str, Any]) -> Path:
+        """Write cell ``key`` atomically (temporary file in the same folder, then rename)."""
+        row = {**row, "cell": key}
+        path = self.cells / f"{key}.json"
+        tmp = self.cells / f".{key}.{socket.gethostname()}.{os.getpid()}.tmp"
+        with tmp.open("w") as fh:
+            fh.write(json.dumps(row, indent=1, default=str))
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        self._damaged.pop(key, None)
+        return path
+
+    # ---- claims -----------------------------------------------------------------------------
+    def _claim_file(self, key: str) -> Path:
+        return self.claims / f"{key}.claim"
+
+    def _stale(self, path: Path) -> bool:
+        try:
+            owner = json.loads(path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError, OSError):
+            return True  # half-written or vanished: nobody holds it
+        if time.time() - float(owner.get("time", 0)) > self.stale_after:
+            return True
+        if owner.get("host") == socket.gethostname():
+            try:
+                os.kill(int(owner["pid"]), 0)  # signal 0: does the process exist?
+            except ProcessLookupError:
+                return True
+            except (PermissionError, KeyError, ValueError):
+                return False
+        return False
+
+    def try_claim(self, key: str) -> bool:
+        """Claim ``key`` for this process; False when another live process holds it."""
+        path = self._claim_file(key)
+        owner = json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "time": time.time()})
+        for _ in range(2):
+            try:
+                fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+            except FileExistsError:
+                if not self._stale(path):
+                    return False
+                path.unlink(missing_ok=True)  # taken over: its owner is gone or too old
+                continue
+            with os.fdopen(fd, "w") as fh:
+                fh.write(owner)
+            return True
+        return False
+
+    def release(self, key: str) -> None:
+        self._claim_file(key).unlink(missing_ok=True)
+
+    @contextmanager
+    def claimed(self, key: str) -> Iterator[bool]:
+        """``with store.claimed(key) as mine:`` compute the cell if ``mine``; released after."""
+        mine = self.try_claim(key)
+        try:
+            yield mine
+        finally:
+            if mine:
+                self.release(key)
