@@ -152,7 +152,7 @@ def test_help_under_a_preset_shows_its_values_and_config_help_is_not_doubled(cap
     with pytest.raises(SystemExit):
         main(["train", "--config", "demo", "--help"])
     out = capsys.readouterr().out
-    assert "(default: 12, from --config demo)" in " ".join(out.split())
+    assert "(default: 20, from --config demo)" in " ".join(out.split())
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = " ".join(capsys.readouterr().out.split())

@@ -64,7 +64,7 @@ class DataConfig:
 class SyntheticConfig:
     """The synthetic visual-tactile worlds (see :mod:`convitac.data.worlds`)."""
 
-    world: str = "procedural"  # procedural (drawn in numpy/torch)
+    world: str = "procedural"  # procedural (drawn in numpy/torch) | sim (pybullet + Taxim, extra)
     version: int = 3  # procedural world: 3 (several probes, needs correspondence) or 2 (one probe)
     num_samples: int = 3000
     num_objects: int = 400  # distinct physical objects; splits are by object
@@ -72,8 +72,12 @@ class SyntheticConfig:
     distractors: int = 2  # other objects in the camera view (0-3)
     confuser_prob: float = 0.9  # chance a distractor shows the touched block's other appearance
     probes: int = 2  # v3: probes pressing objects in multi-probe scenes (the touch is one's)
-    single_probe_prob: float = 0.5  # v3: share of scenes with one probe (set on val, README)
-    jitter: float = 1.0  # v3: within-class variability (tint, stripe/grating frequency, rotation)
+    single_probe_prob: float = 0.7  # v3: share of scenes with one probe (set on val, README)
+    jitter: float = 0.25  # v3: within-class variability (tint, stripe/grating frequency, rotation)
+    nuisance: float = 1.0  # sim: scale of the per-sample nuisances (viewpoint, light, sensor, ...)
+    urdf_share: float = 0.25  # sim: share of objects that are pybullet_data random_urdfs meshes
+    cache: str | None = None  # sim: chunk cache directory (null: ~/.cache/convitac/sim/<hash>)
+    workers: int = 1  # sim: processes rendering missing chunks
     noise: float = 0.03  # pixel noise std (0..1 scale)
     label_noise: float = 0.1  # grasp label flip probability
     seed: int = 0
@@ -351,6 +355,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "synthetic.probes": (1, 3, True, True),
     "synthetic.single_probe_prob": (0, 1, True, True),
     "synthetic.jitter": (0, 3, True, True),
+    "synthetic.nuisance": (0, 2, True, True),
+    "synthetic.urdf_share": (0, 1, True, True),
+    "synthetic.workers": (1, math.inf, True, True),
     "model.cec_frames": (1, math.inf, True, True),
     "model.cec_image_size": (8, math.inf, True, True),
     "model.token_grid": (1, math.inf, True, True),
@@ -385,7 +392,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
 }
 CHOICES: dict[str, tuple[str, ...]] = {
     "data.task": TASKS,
-    "synthetic.world": ("procedural",),
+    "synthetic.world": ("procedural", "sim"),
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
     "model.cec_tokens": ("patch", "pooled"),

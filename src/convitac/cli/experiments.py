@@ -128,7 +128,7 @@ def register(cmds: Commands) -> None:
         "compare in pairs (results.csv, results.md, study.png; resumable)",
         cmd_study,
         ALL,
-        "demo",
+        "study",
     )
     p.add_argument(
         "--variants",

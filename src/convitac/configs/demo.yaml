@@ -1,4 +1,4 @@
-description: The demo on the synthetic world, sized for a 2-core CPU (about five minutes).
+description: The demo on the synthetic world (v3), sized for a 2-core CPU (about five minutes).
 data:
   dataset: synthetic
   image_size: 64
@@ -19,7 +19,8 @@ contrastive:
   temperature: 0.2
   augment: false  # the cross-modal pair is the view; SimCLR's augmentations stalled Stage 1 here
 train:
-  epochs: 12  # re-decided on val over 3 seeds for both sides: 6 left most runs still improving
+  epochs: 20
+  patience: 5  # early stopping on val: the demo stops where val stops improving
   batch_size: 64
   lr: 0.001
 run:

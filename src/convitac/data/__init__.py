@@ -43,6 +43,16 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
         val_fraction=data.val_fraction,
         split_seed=data.split_seed,
     )
+    if synthetic.world == "sim":
+        from convitac.data.worlds.sim.world import SimWorld
+
+        return SimWorld(
+            **kwargs,
+            nuisance=synthetic.nuisance,
+            urdf_share=synthetic.urdf_share,
+            cache=synthetic.cache,
+            workers=synthetic.workers,
+        )
     if synthetic.version == 2:
         return SyntheticWorld(**kwargs)
     from convitac.data.worlds.probes import ProbeWorld

@@ -46,6 +46,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "learned": {"model.conditioning": "both", "model.conditioning_source": "learned"},
     "random_frozen": {"model.conditioning": "both", "model.conditioning_source": "random_frozen"},
     "cec": {"model.conditioning": "both", "model.conditioning_source": "stage1"},
+    # CEC's cheap setting (the fast-by-default issue): E^c on the last frame only, at half size
+    "cec_cheap": {"model.conditioning": "both", "model.cec_frames": 1, "model.cec_image_size": 32},
+    "cec_full": {
+        "model.conditioning": "both",
+        "model.cec_frames": None,
+        "model.cec_image_size": None,
+    },
     "cec_residual": {"model.conditioning": "both", "model.cec_residual": True},
     "cec_per_modality_proj": {"model.conditioning": "both", "model.cec_shared_proj": False},
     "cec_stage1_aug": {"model.conditioning": "both", "contrastive.augment": True},
@@ -176,6 +183,9 @@ def run_study(
             )
     for name, over in parsed.items():  # every variant is checked before any trains
         check_variant(cfg, name, over)
+    from convitac.engine.loop import git_sha
+
+    started = (datetime.now().isoformat(timespec="seconds"), git_sha())  # the code that runs
     cells: list[tuple[int, float, str, str]] = []  # (seed, fraction, variant, cell key)
     jobs = []
     for seed in seeds:
@@ -218,7 +228,7 @@ def run_study(
             for f in fractions
         )  # fmt: skip
     )
-    _write_meta(out, cfg, parsed, seeds, fractions, reference, command, store.damaged())
+    _write_meta(out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started)
     full = [r for r in rows if r["label_fraction"] == fractions[0]]
     files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
     files["png"] = plot_study(full, names, out / "study.png")
@@ -241,18 +251,19 @@ def _write_meta(
     reference: str,
     command: str | None,
     damaged: dict[str, str],
+    started: tuple[str, str],
 ) -> None:
     """``study.json``: what was run, by which command and code, when."""
     import torch
 
-    from convitac.engine.loop import git_sha
     from convitac.version import __version__
 
     meta = {
         "command": command,
-        "date": datetime.now().isoformat(timespec="seconds"),
+        "started": started[0],
+        "finished": datetime.now().isoformat(timespec="seconds"),
         "version": __version__,
-        "git_sha": git_sha(),
+        "git_sha": started[1],
         "torch": torch.__version__,
         "variants": variants,
         "seeds": list(seeds),

@@ -45,7 +45,7 @@ def test_the_touch_starts_at_the_active_probes_onset_and_the_tip_reaches_the_obj
     for i in range(len(sc.obj)):
         on = sc.onset[i][sc.probed[i]].tolist()
         assert len(set(on)) == len(on)
-    assert 0.4 < sc.probed[:, 1].float().mean() < 0.6  # single_probe_prob 0.5
+    assert 0.2 < sc.probed[:, 1].float().mean() < 0.4  # single_probe_prob 0.7
 
 
 def test_swapping_feel_keeps_the_camera_and_swapping_appearance_keeps_the_touch(world):

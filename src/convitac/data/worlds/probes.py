@@ -21,10 +21,10 @@ separable (appearance at the tip + feel). Here:
   needs both modalities too (the gel is rendered with the feel's stiffness and micro-roughness,
   so no pixel gives a single modality the label). Grasp success depends on the felt stiffness and
   micro-roughness, the press depth and the object's size, with ``label_noise`` flipped.
-* **Variability within a class**: every object has its own tint, stripe frequency and
-  orientation, and grating frequency, jittered by ``jitter`` so neighbouring classes overlap in
-  each single attribute; the sensor is rotated a little per touch; presses are shallower than in
-  v2; pixel noise as before.
+* **Variability within a class**: every object has its own stripe and grating frequency,
+  spread past the neighbouring classes' (no single attribute names a class), and its own tint and
+  stripe orientation (scaled by ``jitter``); the sensor is rotated a little per touch; presses are
+  shallower than in v2; pixel noise as before.
 * **Limits.** A single modality is capped: touch knows the feel (block, one bit), never the
   appearance; vision knows the appearance under each probe but not which probe is active.
   :meth:`ProbeWorld.limits` computes every task's caps from the scene sampler itself.
@@ -94,8 +94,8 @@ class ProbeWorld(SyntheticWorld):
             ``1 + distractors`` and at most the frame count, so onsets are distinct).
         single_probe_prob: share of scenes with one probe only (vision then locates the contact);
             the difficulty knob, set on val (README).
-        jitter: scale of the within-class variability (0: every object of a class looks and
-            feels the same).
+        jitter: scale of the within-class variability of orientation, tint and sensor rotation
+            (the frequencies always overlap neighbouring classes').
     """
 
     version = 3
@@ -104,8 +104,8 @@ class ProbeWorld(SyntheticWorld):
         self,
         *args: Any,
         probes: int = 2,
-        single_probe_prob: float = 0.5,
-        jitter: float = 1.0,
+        single_probe_prob: float = 0.7,
+        jitter: float = 0.25,
         **kwargs: Any,
     ) -> None:
         super().__init__(*args, **kwargs)
@@ -129,13 +129,15 @@ class ProbeWorld(SyntheticWorld):
         self._hard_of_feel, self._rough_of_feel = rendered_properties(n_classes)
         self._bump_amp = 0.15 + 0.55 * self._rough_of_feel.float()
         self._noise_amp = 0.05 + 0.35 * self._rough_of_feel.float()
-        # Per-object variability: relative jitter of the stripe and grating frequencies (about
-        # one class spacing at jitter 1), of the stripe orientation and of the tint.
+        # Per-object variability: the stripe and grating frequencies, the stripe orientation and
+        # the tint (the last two scaled by ``jitter``).
         og = torch.Generator().manual_seed(self.seed * 7919 + 3)
         n = self.num_objects
-        self.object_pat_scale = torch.exp(0.18 * jitter * torch.randn(n, generator=og))
+        # The frequencies always spread past the neighbouring classes' (about one class spacing):
+        # no single attribute names a class; colour and orientation still do together.
+        self.object_pat_scale = torch.exp(0.25 * torch.randn(n, generator=og))
         self.object_pat_dtheta = 0.25 * jitter * torch.randn(n, generator=og)
-        self.object_grat_scale = torch.exp(0.15 * jitter * torch.randn(n, generator=og))
+        self.object_grat_scale = torch.exp(0.2 * torch.randn(n, generator=og))
         self.object_tint = (1 + 0.12 * jitter * torch.randn(n, 3, generator=og)).clamp(0.6, 1.4)
         self.object_tint = self.object_tint * (0.9 + 0.2 * torch.rand(n, 1, generator=og))
         ref = torch.Generator().manual_seed(12345)

@@ -62,6 +62,9 @@ SPLITS = ("train", "val", "test")
 class SyntheticWorld:
     """Generator of visual-tactile samples. See the module docstring for what it models.
 
+    Subclasses (world v3, the sim world) keep the materials, object splits, pools, scene sampler
+    and chunked, prefix-stable generation, and render differently (``_render_chunk``).
+
     Args:
         num_materials: 8, 12 or 16 (blocks of four; with 4 materials hardness would have to equal
             roughness or its complement, since both may depend on the feel only).
@@ -78,6 +81,9 @@ class SyntheticWorld:
             validation (at least one object each when the fraction is above zero).
         split_seed: seeds the object split.
     """
+
+    chunk = CHUNK  # samples per rendering chunk (a subclass may render smaller ones)
+    depth_range = (0.55, 1.0)  # press depth of the last tactile frame (world units)
 
     def __init__(
         self,
@@ -271,13 +277,14 @@ class SyntheticWorld:
 
         g = torch.Generator().manual_seed(seed + 1)
         obj = torch.randint(self.num_objects, (num_scenes,), generator=g)
-        depth = 0.55 + 0.45 * torch.rand(num_scenes, generator=g)
+        lo, hi = self.depth_range
+        depth = lo + (hi - lo) * torch.rand(num_scenes, generator=g)
         grasp = (self._grip_margin(obj, depth) > self._grasp_tau).long()
         flip = torch.rand(num_scenes, generator=g) < self.label_noise
         grasp = torch.where(flip, 1 - grasp, grasp)
         mat = self.object_material[obj]
         size = binned(self.object_radius[obj], 8, 0.13, 0.20)
-        depth_bin = binned(depth, 8, 0.55, 1.0)
+        depth_bin = binned(depth, 8, lo, hi)
         mt = self.materials
         keys = {
             "vision": combine(mt.appearance[mat], size),
@@ -331,10 +338,10 @@ class SyntheticWorld:
         tips = np.empty((num_samples, self.vision_frames, 2), np.int64)
         masks = np.empty((num_samples, s, s), np.bool_)
         extra: dict[str, list[Any]] = {}  # a world's own per-sample meta (chunk["meta"])
-        end = start + num_samples
-        for c0 in range((start // CHUNK) * CHUNK, end, CHUNK):
-            chunk = self._render_chunk(c0 // CHUNK)
-            lo, hi = max(c0, start), min(c0 + CHUNK, end)
+        end, size = start + num_samples, self.chunk
+        for c0 in range((start // size) * size, end, size):
+            chunk = self._render_chunk(c0 // size)
+            lo, hi = max(c0, start), min(c0 + size, end)
             src = slice(lo - c0, hi - c0)
             dst = slice(lo - start, hi - start)
             vision[dst] = chunk["vision"][src]
@@ -515,7 +522,7 @@ class SyntheticWorld:
     def _touched_objects(self, chunk_index: int) -> torch.Tensor:
         """(CHUNK,) the touched object of each sample of a chunk: objects are visited in shuffled
         rounds (one generator per round), so counts stay balanced."""
-        first, b = chunk_index * CHUNK, CHUNK
+        first, b = chunk_index * self.chunk, self.chunk
         obj = torch.empty(b, dtype=torch.long)
         for r in range(first // self.num_objects, (first + b - 1) // self.num_objects + 1):
             perm = torch.randperm(
