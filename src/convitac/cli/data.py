@@ -21,6 +21,8 @@ def cmd_data_synth(args: argparse.Namespace, cfg: Config) -> int:
             "or choose another --out)"
         )
 
+    if args.workers:
+        cfg.synthetic.workers = args.workers
     world = world_from_config(cfg.data, cfg.synthetic)
     print(world.summary())
     ds = world.generate(cfg.synthetic.num_samples)
@@ -155,6 +157,12 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument("--video-split", default="test", help="the split the videos show")
     p.add_argument("--overwrite", action="store_true", help="replace a dataset already at --out")
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=None,
+        help="processes rendering the sim world's chunks (same as --synthetic.workers)",
+    )
     p = cmds.add(
         "limits",
         "best achievable accuracy per task from vision only, touch only and both (synthetic world)",

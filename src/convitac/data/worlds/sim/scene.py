@@ -55,26 +55,33 @@ class SceneSpec:
 class SimScene:
     """A pybullet client, a Taxim instance per calibration and the objects built so far."""
 
-    def __init__(self, specs: list[assets.ObjectSpec], image_size: int) -> None:
+    def __init__(
+        self,
+        specs: list[assets.ObjectSpec],
+        image_size: int,
+        textures: list[tuple[int, int]] | None = None,
+    ) -> None:
         import pybullet as p
 
         self.p = p
-        self.cid = p.connect(p.DIRECT)
+        self.cid = p.connect(p.DIRECT)  # the camera's world: the scene's visual bodies
+        # The sensor's world: one persistent collision body per object, moved into place. (Bodies
+        # removed from a client can still answer its ray tests, so rays never see a removed one.)
+        self.rays = p.connect(p.DIRECT)
+        self.colliders: dict[int, int] = {}
         self.specs = specs
         self.size = image_size
         self.bodies: dict[int, int] = {}  # object -> body, for the objects of the current scene
-        self.shapes: dict[int, tuple[int, int]] = {}  # object -> (visual, collision) shape
+        self.visuals: dict[int, dict[str, Any]] = {}  # object -> camera mesh arrays
+        self.placed: list[int] = []
         self.meshes: dict[tuple[int, bool], tuple[np.ndarray, np.ndarray]] = {}
-        self.textures: dict[tuple[int, int], int] = {}
+        self.textures: dict[tuple[int, int], Path] = {}
         self._tmp = tempfile.TemporaryDirectory(prefix="convitac-sim-")
-        ground = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002], rgbaColor=[0.56, 0.55, 0.52, 1],
-            physicsClientId=self.cid,
-        )  # fmt: skip
-        p.createMultiBody(0, -1, ground, basePosition=[0, 0, -0.002], physicsClientId=self.cid)
-        self.sensor = self._sensor_body()
+        self.sensor = -1  # the housing's body in the camera's world (rebuilt per scene)
         self._taxim: dict[str, Any] = {}
-        self._bare: dict[tuple[str, tuple[int, int]], np.ndarray] = {}
+        for obj, app in textures or []:  # texture files up front (cheap, in a fixed order)
+            self._texture(obj, app)
+        self._gel: dict[tuple[str, tuple[int, ...]], np.ndarray] = {}
 
     # ---- objects --------------------------------------------------------------------------
     def _mesh(self, obj: int, fine: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -83,65 +90,104 @@ class SimScene:
             self.meshes[key] = assets.object_mesh(self.specs[obj], fine)
         return self.meshes[key]
 
-    def _shapes(self, obj: int) -> tuple[int, int]:
-        """The object's visual and collision shapes, built once per process."""
-        if obj not in self.shapes:
+    def _shapes(self, obj: int) -> int:
+        """The object's collision body in the sensor's world, built once per process (its camera
+        mesh is cached too; the camera's world is rebuilt per scene, see :meth:`place`)."""
+        if obj not in self.colliders:
             p = self.p
-            v, f = self._mesh(obj)
-            uv = assets.spherical_uv(v)
-            import trimesh
-
-            normals = trimesh.Trimesh(v, f, process=False).vertex_normals
-            vis = p.createVisualShape(
-                p.GEOM_MESH, vertices=v.tolist(), indices=f.flatten().tolist(),
-                uvs=uv.tolist(), normals=np.asarray(normals).tolist(), physicsClientId=self.cid,
-            )  # fmt: skip
+            self._visual_arrays(obj)
             vf, ff = self._mesh(obj, fine=True)  # what the sensor's rays hit
             col = p.createCollisionShape(
                 p.GEOM_MESH, vertices=vf.tolist(), indices=ff.flatten().tolist(),
-                flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=self.cid,
+                flags=p.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=self.rays,
             )  # fmt: skip
-            self.shapes[obj] = (vis, col)
-        return self.shapes[obj]
+            self.colliders[obj] = p.createMultiBody(
+                0, col, -1, basePosition=self._parked(obj), physicsClientId=self.rays
+            )
+        return self.colliders[obj]
 
-    def _texture(self, obj: int, appearance: int) -> int:
+    def _visual_arrays(self, obj: int) -> dict[str, Any]:
+        """The camera mesh as pybullet wants it: vertices, indices, uvs, normals (lists)."""
+        if obj not in self.visuals:
+            import trimesh
+
+            v, f = self._mesh(obj)
+            normals = trimesh.Trimesh(v, f, process=False).vertex_normals
+            self.visuals[obj] = {
+                "vertices": v.tolist(),
+                "indices": f.flatten().tolist(),
+                "uvs": assets.spherical_uv(v).tolist(),
+                "normals": np.asarray(normals).tolist(),
+            }
+        return self.visuals[obj]
+
+    @staticmethod
+    def _parked(obj: int) -> list[float]:
+        return [10.0 + 0.5 * (obj % 40), 10.0 + 0.5 * (obj // 40), 0.0]
+
+    def _texture(self, obj: int, appearance: int) -> Path:
+        """The texture file of an object in an appearance (written once per process)."""
         key = (obj, appearance)
         if key not in self.textures:
             path = Path(self._tmp.name) / f"t{obj}_{appearance}.png"
             Image.fromarray(assets.texture(appearance, self.specs[obj])).save(path)
-            self.textures[key] = self.p.loadTexture(str(path), physicsClientId=self.cid)
+            self.textures[key] = path
         return self.textures[key]
 
-    def _sensor_body(self) -> int:
-        p = self.p
-        half = [0.012, 0.0095, 0.016]  # a GelSight-sized housing, gel face at -z
-        vis = p.createVisualShape(
-            p.GEOM_BOX, halfExtents=half, rgbaColor=[0.18, 0.18, 0.2, 1], physicsClientId=self.cid
+    def _camera_world(self, spec: SceneSpec) -> None:
+        """Rebuild the camera's world from nothing for this scene: the CPU renderer keeps drawing
+        bodies that were removed, so only a reset world renders the same bytes every time."""
+        p, cid = self.p, self.cid
+        p.resetSimulation(physicsClientId=cid)
+        ground = p.createVisualShape(
+            p.GEOM_BOX, halfExtents=[0.6, 0.6, 0.002], rgbaColor=[0.56, 0.55, 0.52, 1],
+            physicsClientId=cid,
+        )  # fmt: skip
+        p.createMultiBody(0, -1, ground, basePosition=[0, 0, -0.002], physicsClientId=cid)
+        housing = p.createVisualShape(  # a GelSight-sized housing, gel face at -z
+            p.GEOM_BOX, halfExtents=[0.012, 0.0095, 0.016], rgbaColor=[0.18, 0.18, 0.2, 1],
+            physicsClientId=cid,
+        )  # fmt: skip
+        self.sensor = p.createMultiBody(
+            0, -1, housing, basePosition=[-5, -5, 0], physicsClientId=cid
         )
-        return p.createMultiBody(0, -1, vis, basePosition=[-5, -5, 0], physicsClientId=self.cid)
-
-    def place(self, spec: SceneSpec) -> None:
-        """Put the scene's objects on the table; the previous scene's bodies are removed (the
-        CPU renderer draws every body, seen or not)."""
-        p = self.p
-        for body in self.bodies.values():
-            p.removeBody(body, physicsClientId=self.cid)
         self.bodies = {}
         for obj, app, (x, y), yaw in zip(
             spec.objects, spec.appearances, spec.positions, spec.yaws, strict=True
         ):
-            vis, col = self._shapes(obj)
+            vis = p.createVisualShape(p.GEOM_MESH, **self._visual_arrays(obj), physicsClientId=cid)
             v, _ = self._mesh(obj)
             q = p.getQuaternionFromEuler([0, 0, yaw])
             body = p.createMultiBody(
-                0, col, vis, basePosition=[x, y, -float(v[:, 2].min())], baseOrientation=q,
-                physicsClientId=self.cid,
+                0, -1, vis, basePosition=[x, y, -float(v[:, 2].min())], baseOrientation=q,
+                physicsClientId=cid,
             )  # fmt: skip
+            tex = p.loadTexture(str(self._texture(obj, app)), physicsClientId=cid)
             p.changeVisualShape(
-                body, -1, textureUniqueId=self._texture(obj, app), rgbaColor=[1, 1, 1, 1],
-                physicsClientId=self.cid,
-            )  # fmt: skip
+                body, -1, textureUniqueId=tex, rgbaColor=[1, 1, 1, 1], physicsClientId=cid
+            )
             self.bodies[obj] = body
+
+    def place(self, spec: SceneSpec) -> None:
+        """Put the scene's objects on the table: the camera's world rebuilt for it, the collision
+        bodies moved in the sensor's world (every other one parked far away)."""
+        p = self.p
+        self._camera_world(spec)
+        for obj in self.placed:
+            p.resetBasePositionAndOrientation(
+                self.colliders[obj], self._parked(obj), [0, 0, 0, 1], physicsClientId=self.rays
+            )
+        self.placed = list(spec.objects)
+        for obj, (x, y), yaw in zip(spec.objects, spec.positions, spec.yaws, strict=True):
+            self._shapes(obj)
+            v, _ = self._mesh(obj)
+            q = p.getQuaternionFromEuler([0, 0, yaw])
+            p.resetBasePositionAndOrientation(
+                self.colliders[obj], [x, y, -float(v[:, 2].min())], q, physicsClientId=self.rays
+            )
+        p.performCollisionDetection(
+            physicsClientId=self.rays
+        )  # moved bodies: fresh bounds for rays
 
     # ---- contact ---------------------------------------------------------------------------
     def contact(self, spec: SceneSpec) -> tuple[np.ndarray, np.ndarray]:
@@ -153,15 +199,16 @@ class SimScene:
         x, y = spec.positions[0]
         d = np.asarray(spec.approach)
         aim = np.array([x + spec.offset[0] * size, y + spec.offset[1] * size, size])
+        target = self.colliders[obj]
         start, end = aim - 0.2 * d, aim + 0.2 * d
-        hit = p.rayTest(start.tolist(), end.tolist(), physicsClientId=self.cid)[0]
-        if hit[0] != self.bodies[obj]:  # missed (a thin edge): aim at the centre instead
+        hit = p.rayTest(start.tolist(), end.tolist(), physicsClientId=self.rays)[0]
+        if hit[0] != target:  # missed (a thin edge): aim at the centre instead
             aim[:2] = (x, y)
             start, end = aim - 0.2 * d, aim + 0.2 * d
-            hit = p.rayTest(start.tolist(), end.tolist(), physicsClientId=self.cid)[0]
+            hit = p.rayTest(start.tolist(), end.tolist(), physicsClientId=self.rays)[0]
         point = np.asarray(hit[3])
         normal = np.asarray(hit[4])
-        if hit[0] != self.bodies[obj] or np.linalg.norm(normal) < 0.5:  # still missed: the top
+        if hit[0] != target or np.linalg.norm(normal) < 0.5:  # still missed: the top
             v, _ = self._mesh(obj)
             point = np.array([x, y, float(v[:, 2].max() - v[:, 2].min())])
             normal = np.array([0.0, 0.0, 1.0])
@@ -193,8 +240,8 @@ class SimScene:
         origin = point + normal * RAY_START_M
         starts = origin + (U.reshape(-1, 1) * cols + V.reshape(-1, 1) * rows) / 1000
         ends = starts - normal * (2 * RAY_START_M)
-        body = self.bodies[spec.objects[0]]
-        hits = p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.cid)
+        body = self.colliders[spec.objects[0]]
+        hits = p.rayTestBatch(starts.tolist(), ends.tolist(), physicsClientId=self.rays)
         dist = np.full(h * w, np.inf)
         pts = np.zeros((h * w, 3))
         for i, r in enumerate(hits):
@@ -205,7 +252,7 @@ class SimScene:
         heights = np.full(h * w, 10.0)
         if found.any():
             heights[found] = dist[found] - dist[found].min()
-        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.cid)
+        pos, orn = p.getBasePositionAndOrientation(body, physicsClientId=self.rays)
         inv_pos, inv_orn = p.invertTransform(pos, orn)
         rot = np.asarray(p.getMatrixFromQuaternion(inv_orn)).reshape(3, 3)
         local = (pts @ rot.T + np.asarray(inv_pos)) * 1000
@@ -217,6 +264,18 @@ class SimScene:
     ) -> tuple[np.ndarray, tuple[int, int]]:
         """(S, S, 3) uint8 camera frame with the sensor ``gap_mm`` from the contact (negative:
         pressed in), and the contact point's pixel (x, y)."""
+        img, _, px = self._camera(spec, point, normal, gap_mm)
+        return img, px
+
+    def segmentation(
+        self, spec: SceneSpec, point: np.ndarray, normal: np.ndarray, gap_mm: float
+    ) -> np.ndarray:
+        """(S, S) body id per pixel of the same camera frame (for tests)."""
+        return self._camera(spec, point, normal, gap_mm)[1]
+
+    def _camera(
+        self, spec: SceneSpec, point: np.ndarray, normal: np.ndarray, gap_mm: float
+    ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
         p = self.p
         cols, rows = self.gel_frame(normal, spec.sensor_roll)
         centre = point + normal * (gap_mm / 1000 + 0.016)  # housing centre; gel face at the gap
@@ -232,21 +291,34 @@ class SimScene:
         view = p.computeViewMatrix(eye.tolist(), target.tolist(), [0, 0, 1])
         proj = p.computeProjectionMatrixFOV(32, 1.0, 0.05, 2.0)
         s = self.size
-        _, _, rgb, _, _ = p.getCameraImage(
+        _, _, rgb, _, seg = p.getCameraImage(
             s, s, view, proj, renderer=p.ER_TINY_RENDERER, lightDirection=list(spec.light),
             shadow=0, physicsClientId=self.cid,
         )  # fmt: skip
         img = np.asarray(rgb, dtype=np.uint8).reshape(s, s, 4)[..., :3]
-        return img, _project(point, view, proj, s)
+        seg = np.asarray(seg).reshape(s, s) & ((1 << 24) - 1)  # the body id (low 24 bits)
+        return img, seg, _project(point, view, proj, s)
 
     # ---- optics ----------------------------------------------------------------------------
-    def bare_gel(self, calibration: str, shape: tuple[int, int]) -> np.ndarray:
-        """The sensor's image with nothing touching it (for the contact mask)."""
-        key = (calibration, shape)
-        if key not in self._bare:
-            far = np.full(shape, 50.0)  # 50 mm beyond the gel: no contact anywhere
-            self._bare[key] = np.asarray(self.taxim(calibration).render(far, with_shadow=False))
-        return self._bare[key]
+    def contact_mask(self, calibration: str, heights: np.ndarray, press_mm: float) -> np.ndarray:
+        """Where the gel touches the object at ``press_mm``, by Taxim's own rule: the object
+        (shifted so its closest point is ``press_mm`` beyond the gel's top) reaches past the domed
+        gel surface by more than 0.4 of the press (its ``contact_scale``)."""
+        import taxim
+
+        key = (calibration, heights.shape)
+        if key not in self._gel:
+            folder = (
+                taxim.CALIB_GELSIGHT if calibration == "gelsight" else taxim.CALIB_GELSIGHT_MINI
+            )
+            gel = np.load(folder / "gelmap.npy").astype(np.float32) * 0.0295  # mm
+            img = Image.fromarray(gel - gel.max()).resize(
+                heights.shape[::-1], Image.Resampling.BILINEAR
+            )
+            self._gel[key] = np.asarray(img, dtype=np.float64)
+        gel = self._gel[key]
+        shifted = heights - heights.min() - press_mm
+        return ((np.minimum(shifted, gel) - gel) < -0.4 * press_mm) & (shifted < 0)
 
     def taxim(self, calibration: str) -> Any:
         if calibration not in self._taxim:

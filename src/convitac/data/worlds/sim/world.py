@@ -104,7 +104,7 @@ class SimWorld(SyntheticWorld):
         self._grasp_tau = float(self._grip_margin(o, travel).median())
         self.cache = Path(cache) if cache else default_cache() / self.key()
 
-    depth_range = (1.0, 2.6)  # press travel (mm) at the last tactile frame
+    depth_range = (1.4, 2.8)  # press travel (mm) at the last tactile frame (past the gel's dome)
 
     # ---- identity and cache ---------------------------------------------------------------
     def settings(self) -> dict[str, Any]:
@@ -151,7 +151,18 @@ class SimWorld(SyntheticWorld):
         d_mat = self.sample_scene_materials(g, mat)
         split = self.object_split[obj][:, None].expand_as(d_mat)
         size = self._pool_size[split, d_mat]
-        other = self._pool[split, d_mat, (torch.rand(d_mat.shape, generator=g) * size).long()]
+        pick = (torch.rand(d_mat.shape, generator=g) * size).long()
+        other = self._pool[split, d_mat, pick]
+        for i in range(len(obj)):  # one physical object is in one place: no object twice
+            used = {int(obj[i])}
+            for j in range(other.shape[1]):
+                s_, m_ = int(split[i, j]), int(d_mat[i, j])
+                for step in range(int(size[i, j])):
+                    candidate = int(self._pool[s_, m_, (int(pick[i, j]) + step) % int(size[i, j])])
+                    if candidate not in used:
+                        other[i, j] = candidate
+                        break
+                used.add(int(other[i, j]))
         lo, hi = self.depth_range
         travel = lo + (hi - lo) * torch.rand(len(obj), generator=g)
         grasp = (self._grip_margin(obj, travel) > self._grasp_tau).long()
@@ -338,7 +349,9 @@ def _scene_for(world: SimWorld) -> Any:
     key = world.key()
     if key not in _SCENES:
         _SCENES.clear()
-        _SCENES[key] = SimScene(world.specs, world.image_size)
+        apps = world.materials.appearance[world.object_material].tolist()
+        textures = [(o, a ^ swap) for o, a in enumerate(apps) for swap in (0, 1)]
+        _SCENES[key] = SimScene(world.specs, world.image_size, textures)
     return _SCENES[key]
 
 
@@ -362,7 +375,7 @@ def render_sample(scene: Any, spec: Any, nv: int, nt: int) -> dict[str, Any]:
     # --- camera: the housing approaches over the frames and presses in the last one
     vision, tips = [], []
     for t in range(nv):
-        gap = 30.0 * (1 - t / max(nv - 1, 1)) if t < nv - 1 else -0.5
+        gap = 60.0 * (1 - t / max(nv - 1, 1)) if t < nv - 1 else -0.5
         img, px = scene.camera_frame(spec, point, normal, gap)
         x = img.astype(np.float64) / 255 * np.asarray(spec.colour[:3]) + spec.colour[3]
         x = x + rng_v.normal(0, spec.noise, x.shape)
@@ -372,14 +385,14 @@ def render_sample(scene: Any, spec: Any, nv: int, nt: int) -> dict[str, Any]:
     h, w = max(s * 3 // 4, 8), s
     heights, local = scene.height_map(spec, point, normal, (h, w))
     family, hard = assets.feel_family(spec.feel)
-    give = 1.0 if hard else 0.6  # a soft object yields: shallower and smoother for the travel
+    give = 1.0 if hard else 0.7  # a soft object yields: shallower and smoother for the travel
     micro = assets.micro_geometry(spec.feel, scene.specs[spec.objects[0]], local).reshape(h, w)
     hm = heights - give * micro * (heights < 9)
     hm = hm - hm.min()
     sensor = scene.taxim(spec.calibration)
     touch, depths = [], []
     for t in range(nt):
-        depth = give * spec.travel_mm * (t + 1) / nt
+        depth = give * spec.travel_mm * ((t + 1) / nt) ** 2  # a light first touch, then deeper
         img = np.asarray(sensor.render(hm, with_shadow=False, press_depth=float(depth)))
         img = np.asarray(
             Image.fromarray((img * 255).astype(np.uint8)).resize((s, s), Image.Resampling.BILINEAR)
@@ -387,12 +400,11 @@ def render_sample(scene: Any, spec: Any, nv: int, nt: int) -> dict[str, Any]:
         x = img.astype(np.float64) / 255 + rng_t.normal(0, spec.noise, img.shape)
         touch.append((np.clip(x, 0, 1) * 255).round().astype(np.uint8).transpose(2, 0, 1))
         depths.append(depth)
-    # the contact region as the sensor shows it: where the last frame differs from the bare gel
-    bare = scene.bare_gel(spec.calibration, (h, w))
-    last = np.asarray(sensor.render(hm, with_shadow=False, press_depth=float(depths[-1])))
-    mask = Image.fromarray(((np.abs(last - bare).mean(-1) > 0.04) * 255).astype(np.uint8))
-    mask = mask.resize((s, s))
-    pos, orn = scene.p.getBasePositionAndOrientation(scene.bodies[spec.objects[0]])
+    contact = scene.contact_mask(spec.calibration, hm, depths[-1])  # the last frame's contact
+    mask = Image.fromarray((contact * 255).astype(np.uint8)).resize((s, s))
+    pos, orn = scene.p.getBasePositionAndOrientation(
+        scene.colliders[spec.objects[0]], physicsClientId=scene.rays
+    )
     inv_pos, inv_orn = scene.p.invertTransform(pos, orn)
     rot = np.asarray(scene.p.getMatrixFromQuaternion(inv_orn)).reshape(3, 3)
     return {
