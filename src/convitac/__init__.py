@@ -28,6 +28,7 @@ __all__ = [
     "list_encoders",
     "list_models",
     "load_model",
+    "load_touch_encoder",
 ]
 
 
@@ -79,6 +80,14 @@ def load_model(path: str | os.PathLike[str]) -> Any:
     from convitac.engine.checkpoint import load_model as _load
 
     return _load(path)
+
+
+def load_touch_encoder(path: str | os.PathLike[str], format: str = "auto") -> Any:
+    """A tactile foundation encoder (Sparsh, T3, TVL, timm) from a local file, loaded strictly;
+    its ``forward`` takes the layout's own input and returns its own output."""
+    from convitac.models.tactile import load_touch_encoder as _load
+
+    return _load(path, format)
 
 
 def __getattr__(name: str) -> Any:

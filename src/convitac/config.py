@@ -104,6 +104,9 @@ class ModelConfig:
     drop_rate: float | None = None  # dropout before the classifier (preset default when null)
     vision_weights: str | None = None  # local file for the vision encoder (timm/DINO ViT, ResNet)
     touch_weights: str | None = None  # local file for the touch encoder; nothing is downloaded
+    touch_format: str = "auto"  # auto | sparsh | t3 | tvl | timm: the touch_weights file's layout
+    freeze_touch: bool = False  # keep the touch encoder frozen (the foundation encoders' protocol)
+    touch_offset: int = 5  # Sparsh: frame t is stacked with frame t - offset (the window's first)
     kwargs: dict[str, Any] = field(default_factory=dict)  # more factory arguments, e.g. baselines'
 
 
@@ -396,6 +399,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
     "model.cec_tokens": ("patch", "pooled"),
+    "model.touch_format": ("auto", "sparsh", "t3", "tvl", "timm"),
     "train.optimizer": ("adamw", "adam", "sgd"),
     "train.schedule": ("cosine", "constant"),
     "probe.preset": ("mvitac", "touch_and_go"),

@@ -67,6 +67,7 @@ CONVITAC_KEYS = (
     "depth",
 )
 WEIGHT_KEYS = ("vision_weights", "touch_weights")
+TOUCH_KEYS = ("freeze_touch", "touch_offset")  # the touch encoder's options, for every family
 
 
 def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[str, Any]:
@@ -90,6 +91,17 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     for key in WEIGHT_KEYS:  # every model family takes local weight files for its encoders
         if getattr(m, key) is not None:
             kw[key] = getattr(m, key)
+    if m.touch_weights is not None and not baseline:
+        from convitac.models.tactile import describe, detect_layout, read_layout_file
+
+        state = read_layout_file(m.touch_weights)
+        layout = detect_layout(state) if m.touch_format == "auto" else m.touch_format
+        if layout != "timm":  # a foundation encoder's architecture travels with the model
+            kw["touch_layout"] = describe(layout, state)
+    elif m.touch_format not in ("auto", "timm"):
+        raise UserError(f"--model.touch_format {m.touch_format} needs --model.touch_weights FILE")
+    if not baseline:
+        kw.update(freeze_touch=m.freeze_touch, touch_offset=m.touch_offset)
     for key in (*CONVITAC_KEYS, "drop_rate"):
         value = getattr(m, key)
         if baseline and key in CONVITAC_KEYS:

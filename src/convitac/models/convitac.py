@@ -163,6 +163,9 @@ def create_convitac(
     touch_weights: str | None = None,
     cec_frames: int | None = None,
     cec_image_size: int | None = None,
+    touch_layout: dict[str, Any] | None = None,
+    freeze_touch: bool = False,
+    touch_offset: int = 5,
 ) -> ConViTac:
     """Build ConViTac from keyword hyperparameters (timm style).
 
@@ -174,7 +177,10 @@ def create_convitac(
     ``vision_weights`` / ``touch_weights`` initialise each modality's ViT from a local file (see
     :func:`~convitac.models.weights.load_backbone_weights`). ``cec_frames`` and ``cec_image_size``
     make ``E^c`` cheap (the last k frames only; frames resized for it): see
-    :class:`~convitac.models.cec.ContrastiveEmbeddingConditioning`.
+    :class:`~convitac.models.cec.ContrastiveEmbeddingConditioning`. ``touch_layout`` (a
+    :func:`~convitac.models.tactile.describe` dict) makes the touch encoder a tactile foundation
+    encoder (Sparsh, T3, TVL) of that architecture, loaded from ``touch_weights`` when given and
+    frozen with ``freeze_touch``; ``touch_offset`` is Sparsh's frame offset.
     """
     if conditioning not in CONDITIONING:
         raise UserError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
@@ -210,7 +216,29 @@ def create_convitac(
         return SequenceEncoder(frames, n)
 
     vision_encoder = seeded(0, lambda: encoder(vision_frames, vision_weights))
-    touch_encoder = seeded(1, lambda: encoder(touch_frames, touch_weights))
+    if touch_layout is not None and touch_layout.get("layout") != "timm":
+
+        def foundation() -> SequenceEncoder:
+            from convitac.models.tactile import (
+                FoundationFrameEncoder,
+                TactileEncoder,
+                load_touch_encoder,
+            )
+
+            if touch_weights is not None:
+                enc = load_touch_encoder(
+                    touch_weights, touch_layout["layout"], int(touch_layout["img_size"])
+                )
+            else:  # an export being rebuilt: its weights come with the model
+                enc = TactileEncoder(touch_layout)
+            frames = FoundationFrameEncoder(enc, token_grid, embed_dim, freeze_touch, touch_offset)
+            return SequenceEncoder(frames, touch_frames)  # type: ignore[arg-type]
+
+        touch_encoder = seeded(1, foundation)
+    else:
+        touch_encoder = seeded(1, lambda: encoder(touch_frames, touch_weights))
+        if freeze_touch:
+            touch_encoder.frames.requires_grad_(False)
     fuse = seeded(2, lambda: create_fusion(fusion, embed_dim))
     cec = None
     if conditioning != "none":
