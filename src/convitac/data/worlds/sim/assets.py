@@ -147,7 +147,7 @@ def _smooth(mesh: object, iterations: int) -> object:
     for attempt in range(2):
         try:
             return mesh.subdivide_loop(iterations=iterations)  # type: ignore[attr-defined]
-        except ValueError:  # an edge shared by more than two faces
+        except (ValueError, AssertionError, IndexError):  # not a clean 2-manifold
             if attempt:
                 break
             mesh.update_faces(mesh.nondegenerate_faces())  # type: ignore[attr-defined]
