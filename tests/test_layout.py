@@ -19,6 +19,7 @@ LAYERS = [
         "convitac.data.decode",
         "convitac.data.splits",
         "convitac.data.transforms",
+        "convitac.data.preprocess",
         "convitac.data.loader",
         "convitac.losses",
         "convitac.viz",

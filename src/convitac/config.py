@@ -49,6 +49,13 @@ class DataConfig:
     vision_frames: int = 3  # Nv
     touch_frames: int = 3  # Nt
     frame_stride: int = 1  # step between frames of one sequence (real video data)
+    window_stride: int = 1  # lerobot: camera frames between consecutive windows' last frames
+    vision_key: str | None = None  # lerobot: the camera feature, e.g. observation.images.cam
+    touch_key: str | None = None  # lerobot: the tactile camera feature(s), two as KEY1,KEY2
+    labels: str = "task"  # lerobot: task (episode task string) | feature:NAME | a per-episode CSV
+    label_map: str | None = None  # lerobot: JSON/YAML {task string or value: class name}
+    background: str = "none"  # touch background subtraction: none | first (frame) | IMAGE path
+    normalize: str = "imagenet"  # imagenet | dataset: per-modality statistics of the train split
     test_fraction: float = 0.2  # share of objects held out for test (random protocols, synthetic)
     val_fraction: float = 0.2  # share for validation (synthetic: of all objects; real: of train's)
     split_seed: int = 0
@@ -173,7 +180,8 @@ class RunConfig:
     accelerator: str = "auto"  # auto | cpu | cuda | mps
     devices: str = "1"  # count, list or "auto"
     num_nodes: int = 1
-    strategy: str = "auto"  # auto | ddp | fsdp
+    strategy: str = "auto"  # auto | ddp | ddp_spawn (fsdp is refused: docs, "Running on a cluster")
+    sync_batchnorm: bool = False  # DDP: BatchNorm statistics over every rank's batch (GPU only)
     precision: str = "auto"  # auto | 32-true | bf16-mixed | 16-mixed
     attention: str = "auto"  # auto | sdpa | math: attention kernel (auto: per device, dtype, phase)
     compile: bool = False  # torch.compile the model in place (README: measured, off by default)
@@ -347,6 +355,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "data.vision_frames": (1, math.inf, True, True),
     "data.touch_frames": (1, math.inf, True, True),
     "data.frame_stride": (1, math.inf, True, True),
+    "data.window_stride": (1, math.inf, True, True),
     "data.test_fraction": (0, 1, True, False),
     "data.val_fraction": (0, 1, True, False),
     "data.num_workers": (0, math.inf, True, True),
@@ -396,6 +405,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "data.task": TASKS,
     "synthetic.world": ("procedural", "sim"),
+    "data.normalize": ("imagenet", "dataset"),
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
     "model.cec_tokens": ("patch", "pooled"),

@@ -20,7 +20,7 @@ def _batch(b=4, n=2, size=32, seed=0):
     )
 
 
-def _view(x):
+def _view(x, modality):
     return (x - 0.5) / 0.25
 
 

@@ -4,7 +4,8 @@
 directory; everything it needs (task, class names, image size, frame counts, normalisation)
 comes from the model's ``config.json``. Frames go through the same conversion as training
 (:func:`convitac.data.decode.image_to_frame`: any mode to RGB, bilinear resize), then the same
-scaling and normalisation (:func:`convitac.data.transforms.prepare`).
+scaling, background subtraction and normalisation the model was trained with
+(:func:`convitac.data.preprocess.model_inputs`).
 
 ``predictor.stream()`` returns a :class:`StreamPredictor`: ``push(vision_frame, touch_frame)``
 keeps the last ``Nv`` / ``Nt`` frames and returns a prediction once the window is full (every
@@ -27,7 +28,7 @@ import torch
 from PIL import Image
 
 from convitac.data.decode import image_to_frame, read_image
-from convitac.data.transforms import prepare
+from convitac.data.preprocess import model_inputs
 from convitac.errors import DataError, UserError
 
 
@@ -123,8 +124,12 @@ class Predictor:
         self, vision: np.ndarray, touch: np.ndarray, top_k: int = 3
     ) -> list[Prediction]:
         """(B, Nv, 3, S, S), (B, Nt, 3, S, S) uint8 -> one :class:`Prediction` per sample."""
-        v = prepare(torch.from_numpy(np.ascontiguousarray(vision)).to(self.device))
-        t = prepare(torch.from_numpy(np.ascontiguousarray(touch)).to(self.device))
+        v = model_inputs(
+            self.model, torch.from_numpy(np.ascontiguousarray(vision)).to(self.device), "vision"
+        )
+        t = model_inputs(
+            self.model, torch.from_numpy(np.ascontiguousarray(touch)).to(self.device), "touch"
+        )
         probs = torch.softmax(self.model(v, t).float(), dim=1).cpu()
         return self.to_predictions(probs, top_k)
 
@@ -171,7 +176,14 @@ class StreamPredictor:
         self.vision: collections.deque[np.ndarray] = collections.deque(maxlen=nv)
         self.touch: collections.deque[np.ndarray] = collections.deque(maxlen=nt)
         model = predictor.model
-        self.cached = cache and hasattr(model, "features_from_frame_tokens")
+        pre = getattr(model, "preprocess", None)
+        first = getattr(pre, "background", "none") == "first"  # each window's own first frame
+        if first and cache:
+            print(
+                "note: this model subtracts each window's first tactile frame, so a stream "
+                "recomputes every window (per-frame tokens cannot be reused)"
+            )
+        self.cached = cache and not first and hasattr(model, "features_from_frame_tokens")
         cec = getattr(model, "cec", None)
         self._cec = cec if cec is not None and cec.cacheable else None
         k = getattr(self._cec, "frames", None) if self._cec is not None else None
@@ -192,7 +204,9 @@ class StreamPredictor:
             ("vision", vision, model.vision_encoder),
             ("touch", touch, model.touch_encoder),
         ):
-            x = prepare(torch.from_numpy(np.ascontiguousarray(frame[None, None])).to(dev))
+            x = model_inputs(
+                model, torch.from_numpy(np.ascontiguousarray(frame[None, None])).to(dev), mod
+            )
             self.tokens[mod].append(enc.frames(x)[:, 0])  # (1, P, D)
             if self._cec is not None and mod in self._cec.modalities:
                 self.tokens[f"cec_{mod}"].append(self._cec.encode_frames(x[:, 0]))  # (1, p, Dc)

@@ -209,7 +209,13 @@ def build_from_spec(spec: dict[str, Any]) -> nn.Module:
     if spec.get("contrastive"):
         c = dict(spec["contrastive"])
         kwargs["contrastive_encoder"] = ContrastiveEncoder(c.pop("arch"), c.pop("timm_name"), **c)
-    return create_model(spec["name"], **kwargs)
+    model = create_model(spec["name"], **kwargs)
+    pre = (spec.get("input") or {}).get("preprocess")
+    if pre:  # the sensor preprocessing it was trained with (its buffers are in the weights)
+        from convitac.data.preprocess import Preprocess
+
+        model.preprocess = Preprocess.from_description(pre)
+    return model
 
 
 def load_model(path: str | os.PathLike[str]) -> nn.Module:

@@ -16,7 +16,7 @@ from torchmetrics.classification import (
 )
 
 from convitac.data.loader import BatchLoader
-from convitac.data.transforms import prepare
+from convitac.data.preprocess import model_inputs
 
 
 @torch.no_grad()
@@ -51,8 +51,8 @@ def evaluate(
     model_time, n = 0.0, 0
     for batch in BatchLoader(dataset, batch_size):
         y = batch["labels"][task]
-        v = prepare(batch["vision"].to(device))
-        t = prepare(batch["touch"].to(device))
+        v = model_inputs(model, batch["vision"].to(device), "vision")
+        t = model_inputs(model, batch["touch"].to(device), "touch")
         tok = tokens[batch["index"]].to(device) if tokens is not None else None
         t0 = time.perf_counter()
         with torch.autocast(
@@ -107,7 +107,10 @@ def cache_tokens(
     chunks = []
     store = autocast_dtype or torch.float32
     for batch in BatchLoader(ds, batch_size):
-        v, t = prepare(batch["vision"].to(device)), prepare(batch["touch"].to(device))
+        v, t = (
+            model_inputs(model, batch["vision"].to(device), "vision"),
+            model_inputs(model, batch["touch"].to(device), "touch"),
+        )
         with torch.autocast(
             device.type, dtype=autocast_dtype or torch.float32, enabled=autocast_dtype is not None
         ):

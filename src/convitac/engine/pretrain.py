@@ -26,7 +26,8 @@ from torch import nn
 
 from convitac.config import Config, validate
 from convitac.data import create_dataset
-from convitac.data.transforms import normalize, simclr_augment, to_unit
+from convitac.data.preprocess import from_config
+from convitac.data.transforms import simclr_augment
 from convitac.engine.checkpoint import save_encoder
 from convitac.engine.loop import (
     RunDir,
@@ -46,16 +47,32 @@ from convitac.models import create_contrastive_encoder
 ENCODER_FILE = "contrastive_encoder.safetensors"
 
 
-def paired_frames(vision: torch.Tensor, touch: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def paired_frames(
+    vision: torch.Tensor, touch: torch.Tensor, keep_first: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """One random frame per sample from each sequence, at the same relative time.
 
-    (B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, 3, H, W), (B, 3, H, W).
+    (B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, 3, H, W), (B, 3, H, W); with ``keep_first`` the
+    touch frame comes with its sequence's first frame, (B, 2, 3, H, W) (for a background
+    subtracted against it: :class:`~convitac.data.preprocess.Preprocess` reads frame 0).
     """
     b, nv, nt = vision.shape[0], vision.shape[1], touch.shape[1]
     jv = torch.randint(nv, (b,))
     jt = (jv * nt) // nv
     rows = torch.arange(b)
+    if keep_first:
+        return vision[rows, jv], torch.stack([touch[:, 0], touch[rows, jt]], 1)
     return vision[rows, jv], touch[rows, jt]
+
+
+def unit_pair(pre: Any, fabric: Any, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`paired_frames` of a batch on the device, as [0, 1] floats through ``pre``'s
+    :meth:`~convitac.data.preprocess.Preprocess.unit` (the touch frame background-subtracted
+    against its sequence's first frame when ``data.background`` is ``first``)."""
+    v, t = paired_frames(batch["vision"], batch["touch"], pre.background == "first")
+    v = pre.unit(fabric.to_device(v), "vision")
+    t = pre.unit(fabric.to_device(t), "touch")
+    return v, (t[:, -1] if t.ndim == 5 else t)
 
 
 def _fit_stage1(
@@ -129,16 +146,17 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         encoder, optimizer = fabric.setup(encoder, optimizer)
         loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-        def views(x: torch.Tensor) -> torch.Tensor:
-            x = to_unit(fabric.to_device(x))
-            return normalize(simclr_augment(x) if c.augment else x)
+        pre = from_config(cfg.data, train)  # E^c sees what Stage 2 will give it
+
+        def views(x: torch.Tensor, modality: str) -> torch.Tensor:
+            return pre.norm(simclr_augment(x) if c.augment else x, modality)
 
         def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-            v, t = paired_frames(batch["vision"], batch["touch"])
+            v, t = unit_pair(pre, fabric, batch)
             b = v.shape[0]
             if c.intra_modal:
-                zv, zv2 = encoder(torch.cat([views(v), views(v)])).split(b)  # (B, proj) each
-                zt, zt2 = encoder(torch.cat([views(t), views(t)])).split(b)
+                zv, zv2 = encoder(torch.cat([views(v, "vision"), views(v, "vision")])).split(b)
+                zt, zt2 = encoder(torch.cat([views(t, "touch"), views(t, "touch")])).split(b)
                 cross = loss_fn(zv, zt)
                 intra = 0.5 * (loss_fn(zv, zv2) + loss_fn(zt, zt2))
                 return cross + intra, {
@@ -148,7 +166,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             # One pass per modality, so the projector's BatchNorm normalises each modality with its
             # own batch statistics; a joint pass leaves a constant vision/touch offset that stalled
             # learning on the synthetic world (see the README's notes on Stage 1).
-            return loss_fn(encoder(views(v)), encoder(views(t))), {}
+            return loss_fn(encoder(views(v, "vision")), encoder(views(t, "touch"))), {}
 
         summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir)
         path = run_dir.path / ENCODER_FILE
@@ -195,17 +213,20 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
         raw: Any = model.module if hasattr(model, "module") else model
         loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-        def view(x: torch.Tensor) -> torch.Tensor:
+        pre = from_config(
+            cfg.data, train
+        )  # the baseline's encoders see what fine-tuning gives them
+
+        def view(x: torch.Tensor, modality: str) -> torch.Tensor:
             if not raw.augment:
-                return normalize(x)
+                return pre.norm(x, modality)
             aug = simclr_augment(
                 x, crop_scale=(0.2, 1.0), jitter_prob=0.0, gray_prob=gray, blur_prob=0.0
             )
-            return normalize(aug)
+            return pre.norm(aug, modality)
 
         def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-            v, t = paired_frames(batch["vision"], batch["touch"])
-            v, t = to_unit(fabric.to_device(v)), to_unit(fabric.to_device(t))
+            v, t = unit_pair(pre, fabric, batch)
             index = fabric.to_device(torch.as_tensor(batch["index"]))
             return raw.ssl_loss(v, t, index, view)
 
@@ -293,6 +314,7 @@ def dino_pretrain(
     ``dino_momentum`` to 1 on a cosine. No local crops (small images). Logged as stage ``dino``.
     """
     c = cfg.contrastive
+    pre = from_config(cfg.data, train)
     dino = _DINO(encoder, c.dino_out_dim)
     loss_fn = DINOLoss(c.dino_out_dim).to(fabric.device)
     params = [p for p in dino.parameters() if p.requires_grad]
@@ -309,9 +331,12 @@ def dino_pretrain(
         if state["step"]:
             raw.update_teacher(m)
         state["step"] += 1
-        v, t = paired_frames(batch["vision"], batch["touch"])
-        x = to_unit(fabric.to_device(torch.cat([v, t])))
-        views = [normalize(simclr_augment(x, crop_scale=(0.4, 1.0))) for _ in range(2)]
+        v, t = unit_pair(pre, fabric, batch)
+        b = v.shape[0]
+        views = []
+        for _ in range(2):
+            y = simclr_augment(torch.cat([v, t]), crop_scale=(0.4, 1.0))
+            views.append(torch.cat([pre.norm(y[:b], "vision"), pre.norm(y[b:], "touch")]))
         student = [raw.head(raw.pooled(raw.backbone, y)) for y in views]
         with torch.no_grad():
             teacher = [raw.teacher_head(raw.pooled(raw.teacher_backbone, y)) for y in views]

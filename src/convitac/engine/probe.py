@@ -32,8 +32,8 @@ import torch.nn.functional as F
 from convitac.config import Config, validate
 from convitac.data import create_dataset
 from convitac.data.loader import BatchLoader
+from convitac.data.preprocess import model_inputs
 from convitac.data.tasks import declared_names, select_task, task_labels
-from convitac.data.transforms import prepare
 from convitac.engine.checkpoint import export_model, load_model_and_spec
 from convitac.engine.evaluate import format_confusion, score
 from convitac.errors import MissingFileError, UserError
@@ -80,7 +80,10 @@ def frozen_features(
     model.eval()
     out = []
     for batch in BatchLoader(ds, batch_size):
-        v, t = prepare(batch["vision"].to(device)), prepare(batch["touch"].to(device))
+        v, t = (
+            model_inputs(model, batch["vision"].to(device), "vision"),
+            model_inputs(model, batch["touch"].to(device), "touch"),
+        )
         out.append(model.forward_features(v, t).float().cpu())
     return torch.cat(out)
 

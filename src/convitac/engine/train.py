@@ -16,6 +16,7 @@ import torch.nn.functional as F
 
 from convitac.config import Config, validate
 from convitac.data import create_dataset
+from convitac.data.preprocess import from_config, is_default
 from convitac.data.tasks import (
     class_names,
     declared_names,
@@ -23,7 +24,7 @@ from convitac.data.tasks import (
     select_task,
     warn_missing_classes,
 )
-from convitac.data.transforms import light_augment, normalize, to_unit
+from convitac.data.transforms import light_augment
 from convitac.engine.checkpoint import (
     atomic_save,
     export_model,
@@ -117,11 +118,14 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     return kw
 
 
-def input_spec(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """What a model's inputs must be, recorded in its export (``convitac predict`` reads it)."""
+def input_spec(kwargs: dict[str, Any], pre: Any = None) -> dict[str, Any]:
+    """What a model's inputs must be, recorded in its export (``convitac predict`` reads it); with
+    a sensor preprocessing (:class:`~convitac.data.preprocess.Preprocess`), its description."""
     from convitac.data.transforms import MEAN, STD
 
+    extra = {"preprocess": pre.describe()} if pre is not None else {}
     return {
+        **extra,
         "image_size": int(kwargs["img_size"]),
         "vision_frames": int(kwargs["vision_frames"]),
         "touch_frames": int(kwargs["touch_frames"]),
@@ -255,6 +259,9 @@ def train(
     encoder = None if baseline else contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
     extra = {} if baseline else {"contrastive_encoder": encoder}
     model: Any = create_model(cfg.model.name, **kwargs, **extra)
+    pre = from_config(cfg.data, train_ds)  # the sensor preprocessing; it travels with the model
+    if not is_default(cfg.data):
+        model.preprocess = pre
     # Everything is validated (config, data, model, encoder): only now is the run directory touched.
     run_dir = RunDir(cfg, "train", fabric)
     with replacing(run_dir):
@@ -267,7 +274,7 @@ def train(
             "task": task,
             "num_classes": num_classes,
             "class_names": names,
-            "input": input_spec(kwargs),
+            "input": input_spec(kwargs, None if is_default(cfg.data) else pre),
             "precision": str(getattr(fabric._precision, "precision", "32-true")),
         }
         params_mib = param_mib(model.parameters())
@@ -291,12 +298,12 @@ def train(
         loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 
         def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-            v = to_unit(fabric.to_device(batch["vision"]))
-            tt = to_unit(fabric.to_device(batch["touch"]))
+            v = pre.unit(fabric.to_device(batch["vision"]), "vision")
+            tt = pre.unit(fabric.to_device(batch["touch"]), "touch")
             if t.augment:
                 v, tt = light_augment(v), light_augment(tt)
             tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
-            logits = model(normalize(v), normalize(tt), tokens)
+            logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
             y = fabric.to_device(batch["labels"][task])
             loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
             return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from convitac.data.transforms import prepare
+from convitac.data.preprocess import model_inputs
 from convitac.explain.attention import cec_attention_maps
 from convitac.explain.gradcam import modality_cams
 from convitac.explain.pca import pca_2d
@@ -78,8 +78,8 @@ def contact_regions(ds: Any, idx: np.ndarray, size: int, radius: float) -> dict[
 
 
 def _maps(model: nn.Module, batch: dict[str, Any], device: torch.device) -> dict[str, np.ndarray]:
-    v = prepare(batch["vision"].to(device))
-    t = prepare(batch["touch"].to(device))
+    v = model_inputs(model, batch["vision"].to(device), "vision")
+    t = model_inputs(model, batch["touch"].to(device), "touch")
     cams = modality_cams(model, v, t)
     maps = {f"gradcam/{m}": cams[m][:, -1] for m in MODALITIES}  # last frame of each modality
     att = cec_attention_maps(model, v, t)
@@ -136,7 +136,10 @@ def explain(
             masks[m].extend(regions[m])
         for name, model in entries:
             with torch.no_grad():
-                v, t = prepare(batch["vision"].to(dev)), prepare(batch["touch"].to(dev))
+                v, t = (
+                    model_inputs(model, batch["vision"].to(dev), "vision"),
+                    model_inputs(model, batch["touch"].to(dev), "touch"),
+                )
                 features[name].append(model.forward_features(v, t).float().cpu().numpy())  # type: ignore[operator]
             if not regions:
                 continue

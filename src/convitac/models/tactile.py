@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 from pathlib import Path
 from typing import Any
 
@@ -308,7 +309,7 @@ class TactileEncoder(nn.Module):
 
 
 def load_touch_encoder(
-    path: str | Path, format: str = "auto", img_size: int = 224
+    path: str | os.PathLike[str], format: str = "auto", img_size: int = 224
 ) -> TactileEncoder:
     """A tactile encoder from a local file in a published layout (``format``: auto, sparsh, t3,
     tvl, timm), loaded strictly; ``.weights_report`` names the file and its SHA-256."""
@@ -316,6 +317,7 @@ def load_touch_encoder(
 
     if format not in LAYOUTS:
         raise UserError(f"--model.touch_format must be one of {LAYOUTS}, got {format!r}")
+    path = Path(path)
     state = read_layout_file(path)
     layout = detect_layout(state) if format == "auto" else format
     enc = TactileEncoder(describe(layout, state, img_size))

@@ -7,6 +7,7 @@ Layout of a cache directory::
     vision.npy    (M, Nv, 3, S, S) uint8, memory-mapped
     touch.npy     (M, Nt, 3, S, S) uint8, memory-mapped
     done.json     decode units already written (a second run skips them)
+    stats.json    channel statistics of the published train split (``--data.normalize dataset``)
 
 A cache whose recorded source or parameters differ from what is asked is rejected.
 """
@@ -26,6 +27,7 @@ from tqdm import tqdm
 
 from convitac.data.decode import optional_module, read_image
 from convitac.data.formats.index import Entry, Frame, group_units, labels_array
+from convitac.data.preprocess import STATS_FILE, write_cache_stats
 from convitac.data.sample import ArrayDataset
 from convitac.errors import DataError
 
@@ -166,6 +168,7 @@ def prepare_cache(
         out / "touch.npy", mode=mode, dtype=np.uint8, shape=shape_t if mode == "w+" else None
     )
     if mode == "w+":
+        (out / STATS_FILE).unlink(missing_ok=True)  # measured again when this build finishes
         _write_json(out / "cache.json", header)
         index = {
             "labels": {k: v.tolist() for k, v in labels_array(entries).items()},
@@ -179,21 +182,59 @@ def prepare_cache(
     todo = [u for u in units if u not in done]
     bar = tqdm(todo, desc=f"prepare {dataset}", unit="unit", disable=not progress)
     for unit in bar:
-        rows = units[unit]
-        frames = [f for i in rows for f in entries[i].vision + entries[i].touch]
-        decoded = iter(decode_frames(frames, image_size))
-        for i in rows:
-            vision[i] = np.stack([next(decoded) for _ in range(nv)])
-            touch[i] = np.stack([next(decoded) for _ in range(nt)])
+        decode_unit(entries, units[unit], image_size, vision, touch)
         vision.flush()
         touch.flush()
         done.add(unit)
         _write_json(out / "done.json", sorted(done))
+    if not (out / STATS_FILE).is_file():
+        ds, split = load_cache(out)
+        write_cache_stats(out, ds, split)
     if progress:
         print(
             f"prepared {len(entries)} samples ({len(todo)} units decoded, {len(units) - len(todo)} already done) in {out}"
         )
     return out
+
+
+def decode_unit(
+    entries: Sequence[Entry], rows: Sequence[int], size: int, vision: Any, touch: Any
+) -> None:
+    """Decode the entries ``rows`` (one unit: their videos or files opened once) into rows of the
+    ``vision`` and ``touch`` arrays."""
+    nv, nt = len(entries[rows[0]].vision), len(entries[rows[0]].touch)
+    frames = [f for i in rows for f in entries[i].vision + entries[i].touch]
+    decoded = iter(decode_frames(frames, size))
+    for i in rows:
+        vision[i] = np.stack([next(decoded) for _ in range(nv)])
+        touch[i] = np.stack([next(decoded) for _ in range(nt)])
+
+
+MEMORY_LIMIT = 2 << 30  # bytes a dataset may take decoded in memory without a prepared cache
+
+
+def decode_in_memory(
+    entries: list[Entry], image_size: int, dataset: str, root: str | Path
+) -> ArrayDataset:
+    """Every entry decoded into memory (frames inside videos or HDF5 files, no cache), as
+    ``data prepare`` would; larger than :data:`MEMORY_LIMIT` is an error that says to prepare."""
+    nv, nt = len(entries[0].vision), len(entries[0].touch)
+    nbytes = len(entries) * (nv + nt) * 3 * image_size * image_size
+    if nbytes > MEMORY_LIMIT:
+        raise DataError(
+            f"{dataset} at {root}: {len(entries)} samples would take {nbytes / 2**30:.1f} GiB "
+            f"decoded; decode them once with `convitac data prepare --dataset {dataset} --root "
+            f"{root} --out CACHE`, then train with --data.cache CACHE"
+        )
+    vision = np.zeros((len(entries), nv, 3, image_size, image_size), dtype=np.uint8)
+    touch = np.zeros((len(entries), nt, 3, image_size, image_size), dtype=np.uint8)
+    for rows in group_units(entries).values():
+        decode_unit(entries, rows, image_size, vision, touch)
+    meta = {
+        k: [e.meta.get(k, "") for e in entries]
+        for k in ("dataset", "object_id", "sequence_id", "frame")
+    }
+    return ArrayDataset(vision=vision, touch=touch, labels=labels_array(entries), meta=meta)
 
 
 def load_cache(

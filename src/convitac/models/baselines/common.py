@@ -223,11 +223,11 @@ class DualEncoder(Baseline):
         self,
         vision: torch.Tensor,
         touch: torch.Tensor,
-        view: Callable[[torch.Tensor], torch.Tensor],
+        view: Callable[[torch.Tensor, str], torch.Tensor],
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """One augmented view of each paired frame, encoded and projected: (B, E), (B, E)."""
-        zv = self.proj_v(self.encode_frames(view(vision), "vision"))
-        zt = self.proj_t(self.encode_frames(view(touch), "touch"))
+        zv = self.proj_v(self.encode_frames(view(vision, "vision"), "vision"))
+        zt = self.proj_t(self.encode_frames(view(touch, "touch"), "touch"))
         return zv, zt
 
     @abc.abstractmethod
@@ -236,7 +236,7 @@ class DualEncoder(Baseline):
         vision: torch.Tensor,
         touch: torch.Tensor,
         index: torch.Tensor,
-        view: Callable[[torch.Tensor], torch.Tensor],
+        view: Callable[[torch.Tensor, str], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
         """Pretraining loss on paired frames (B, 3, H, W) in [0, 1]; ``view`` augments+normalises."""
 

@@ -83,10 +83,11 @@ class MViTac(DualEncoder):
         vision: torch.Tensor,
         touch: torch.Tensor,
         index: torch.Tensor,
-        view: Callable[[torch.Tensor], torch.Tensor],
+        view: Callable[[torch.Tensor, str], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
         self.momentum_update()  # the EMA follows the previous optimizer step
-        v1, v2, t1, t2 = view(vision), view(vision), view(touch), view(touch)
+        v1, v2 = view(vision, "vision"), view(vision, "vision")
+        t1, t2 = view(touch, "touch"), view(touch, "touch")
         q = self._embed((self.vision_trunk, self.touch_trunk), self.heads, v1, t1)
         with torch.no_grad():
             k = self._embed((self.key["vision"], self.key["touch"]), self.key["heads"], v2, t2)

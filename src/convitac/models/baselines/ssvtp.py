@@ -38,7 +38,7 @@ class SSVTP(DualEncoder):
         vision: torch.Tensor,
         touch: torch.Tensor,
         index: torch.Tensor,
-        view: Callable[[torch.Tensor], torch.Tensor],
+        view: Callable[[torch.Tensor, str], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
         return symmetric_info_nce(*self.project(vision, touch, view), self.temperature), {}
 

@@ -55,7 +55,7 @@ class VTCMC(DualEncoder):
         vision: torch.Tensor,
         touch: torch.Tensor,
         index: torch.Tensor,
-        view: Callable[[torch.Tensor], torch.Tensor],
+        view: Callable[[torch.Tensor, str], torch.Tensor],
     ) -> tuple[torch.Tensor, dict[str, float]]:
         return self.bank(*self.project(vision, touch, view), index)
 
