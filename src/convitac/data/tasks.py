@@ -45,6 +45,8 @@ def declared_names(cfg: Config) -> dict[str, list[str]]:
     loader = LOADERS.get(cfg.data.dataset)
     if loader is None:
         return {}
+    if hasattr(loader, "class_names"):  # the loader's labels declare them (LeRobot)
+        return dict(loader.class_names(cfg.data))
     counts = dict(loader.num_classes())
     names: dict[str, list[str]] = {}
     for t, n in counts.items():
@@ -61,6 +63,14 @@ def declared_names(cfg: Config) -> dict[str, list[str]]:
         if len(names[t]) != n:
             names[t] = [f"{t}_{i}" for i in range(n)]
     return names
+
+
+def touch_streams(data: Any) -> int:
+    """How many tactile streams a sample's touch sequence concatenates (``data.touch_frames``
+    each): two for a LeRobot dataset read with two ``data.touch_key`` keys, else one."""
+    if data.dataset == "lerobot" and data.touch_key:
+        return max(1, len([k for k in str(data.touch_key).split(",") if k.strip()]))
+    return 1
 
 
 def class_names(declared: dict[str, list[str]], task: str, num_classes: int) -> list[str]:

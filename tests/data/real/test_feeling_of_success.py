@@ -18,13 +18,14 @@ def test_index_reads_attributes_and_prepare_decodes_the_during_stage(tmp_path):
     root = make_feeling_of_success(tmp_path / "fos")
     entries, problems = verify("feeling_of_success", _cfg(root).data)
     assert problems == [] and len(entries) == 12
-    with pytest.raises(DataError, match="convitac data prepare"):
-        create_dataset(_cfg(root))  # never decoded per item
     cfg = _cfg(root, **{"data.test_fraction": 0.34})
+    in_memory = create_dataset(cfg)  # no cache: the HDF5 arrays are decoded once, in memory
     cfg.data.cache = str(
         prepare("feeling_of_success", cfg.data, tmp_path / "cache", progress=False)
     )
     s = create_dataset(cfg)
+    for split, ds in s.items():  # the same samples either way
+        assert (ds.frames("touch") == in_memory[split].frames("touch")).all()
     assert sum(len(v) for v in s.values()) == 12
     assert not set(s["train"].object_ids) & set(s["test"].object_ids)
     ds = s["train"]

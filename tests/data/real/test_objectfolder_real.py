@@ -84,10 +84,11 @@ def test_raw_layout_with_camera_videos_prepares_and_loads(tmp_path):
     cfg = _cfg(root, **{"data.properties_csv": str(csv), "data.test_fraction": 0.25})
     entries, problems = verify("objectfolder_real", cfg.data)
     assert problems == [] and len(entries) == 8
-    with pytest.raises(DataError, match="convitac data prepare"):
-        create_dataset(cfg)
+    in_memory = create_dataset(cfg)  # no cache: the videos are decoded once, in memory
     cfg.data.cache = str(prepare("objectfolder_real", cfg.data, tmp_path / "cache", progress=False))
     s = create_dataset(cfg)
+    for split, ds in s.items():  # the same samples either way
+        assert (ds.frames("vision") == in_memory[split].frames("vision")).all()
     assert sum(len(v) for v in s.values()) == 8 and not set(s["train"].object_ids) & set(
         s["test"].object_ids
     )

@@ -61,9 +61,17 @@ def test_window_stays_inside_the_run():
     assert window(12, (1, 12), 3, 2) == [8, 10, 12]
 
 
-def test_extracted_frames_read_directly_and_videos_need_prepare(tag):
-    with pytest.raises(DataError, match="convitac data prepare"):
-        create_dataset(_cfg(tag))  # run 2 is videos only
+def test_extracted_frames_read_directly_and_videos_decode_in_memory_or_need_prepare(
+    tag, monkeypatch
+):
+    from convitac.data.formats import cache
+
+    s = create_dataset(_cfg(tag))  # run 2 is videos only: decoded once, in memory
+    assert sum(len(v) for v in s.values()) > 12
+    monkeypatch.setattr(cache, "MEMORY_LIMIT", 1000)  # a dataset too large for memory
+    with pytest.raises(DataError, match="would take .* GiB decoded.*convitac data prepare"):
+        create_dataset(_cfg(tag))
+    monkeypatch.undo()
     shutil.rmtree(tag / "dataset" / TAG_RUNS[2])
     with pytest.raises(DataError, match="missing_folder"):
         create_dataset(_cfg(tag))

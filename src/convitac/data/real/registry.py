@@ -1,8 +1,11 @@
-"""The three real datasets behind one registry entry each: index, verify, split protocols, cache.
+"""The real datasets and LeRobot datasets behind one registry entry each: index, verify, split
+protocols, cache.
 
 Every loader module (:mod:`~convitac.data.real.touch_and_go`,
-:mod:`~convitac.data.real.objectfolder_real`, :mod:`~convitac.data.real.feeling_of_success`) provides ``index(data, verify_images)`` and
-``PROTOCOLS``; this module turns them into splits, the same way for all three.
+:mod:`~convitac.data.real.objectfolder_real`, :mod:`~convitac.data.real.feeling_of_success`,
+:mod:`~convitac.data.formats.lerobot`) provides ``index(data, verify_images)`` and ``PROTOCOLS``
+(optionally ``CACHE_KEYS``, the config fields a cache must match, and ``class_names(data)``); this
+module turns them into splits, the same way for all of them.
 """
 
 from __future__ import annotations
@@ -13,7 +16,8 @@ from typing import Any
 
 from convitac.config import DataConfig, SyntheticConfig
 from convitac.data.decode import optional_module
-from convitac.data.formats.cache import load_cache, prepare_cache
+from convitac.data.formats import lerobot
+from convitac.data.formats.cache import decode_in_memory, load_cache, prepare_cache
 from convitac.data.formats.index import (
     Entry,
     IndexedDataset,
@@ -30,6 +34,7 @@ LOADERS: dict[str, ModuleType] = {
     "touch_and_go": touch_and_go,
     "objectfolder_real": objectfolder_real,
     "feeling_of_success": feeling_of_success,
+    "lerobot": lerobot,
 }
 
 
@@ -43,6 +48,8 @@ def cache_expectations(name: str, data: DataConfig) -> dict[str, Any]:
     expect: dict[str, Any] = {"image_size": data.image_size, "frame_stride": data.frame_stride}
     if getattr(_loader(name), "USES_FRAME_COUNTS", False):
         expect["asked_frames"] = [data.vision_frames, data.touch_frames]  # (Nv, Nt) from the config
+    for key in getattr(_loader(name), "CACHE_KEYS", ()):  # what else decides a loader's samples
+        expect[key] = getattr(data, key)
     return expect
 
 
@@ -99,7 +106,10 @@ def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
         entries = drop_problematic(entries, problems, name, data.root or "", data.skip_missing)
         if not entries:
             raise DataError(f"{name} at {data.root}: no samples")
-        ds = IndexedDataset(entries, data.image_size, name)
+        if all(f.kind == "file" for e in entries for f in e.vision + e.touch):
+            ds = IndexedDataset(entries, data.image_size, name)
+        else:  # frames inside videos or HDF5 files: decoded once, here, when they fit in memory
+            ds = decode_in_memory(entries, data.image_size, name, data.root or "")
         published = [e.meta.get("split", "") for e in entries]
     kind = loader.PROTOCOLS[data.protocol][0]
     idx: dict[str, Any]
