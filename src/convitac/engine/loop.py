@@ -19,7 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from datetime import datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from lightning.fabric import Fabric
@@ -67,8 +67,8 @@ def _devices(text: str) -> int | str | list[int]:
 
 
 def speed_options(model: torch.nn.Module, run: RunConfig, fabric: Fabric) -> str:
-    """Apply ``run.attention`` (per device, dtype and phase) and ``run.compile`` to a model about
-    to be trained; returns the attention kernel chosen."""
+    """Apply ``run.attention`` (per device, dtype and phase), ``run.sync_batchnorm`` (under DDP)
+    and ``run.compile`` to a model about to be trained; returns the attention kernel chosen."""
     from convitac.models.speed import (
         attention_kernel,
         maybe_compile,
@@ -80,6 +80,8 @@ def speed_options(model: torch.nn.Module, run: RunConfig, fabric: Fabric) -> str
     set_attention(model, kernel, include_cec=run.attention != "auto")
     if fabric.device.type == "cpu":  # measured faster there (benchmarks/bench_paper_scale.py)
         set_patch_embed(model, "matmul")
+    if run.sync_batchnorm and fabric.world_size > 1:  # in place: the top module is never a BN
+        torch.nn.SyncBatchNorm.convert_sync_batchnorm(model)
     maybe_compile(model, run.compile)
     return kernel
 
@@ -98,6 +100,18 @@ def setup_fabric(run: RunConfig) -> Fabric:
         raise UserError(
             "--accelerator mps: Apple's Metal backend is not available on this machine (use "
             "--accelerator cpu or auto)"
+        )
+    if run.strategy == "fsdp":
+        raise UserError(
+            "--run.strategy fsdp is refused: convitac writes checkpoints and exports from rank 0's "
+            "full state dict, and FSDP shards the parameters (a state dict becomes a collective "
+            "of every rank); every model here fits one device (ConViTac-S/16 trains in well "
+            "under 1 GiB of weights and optimizer state), so use --run.strategy ddp"
+        )
+    if run.sync_batchnorm and accelerator == "cpu":
+        raise UserError(
+            "--run.sync_batchnorm true needs GPUs: torch's SyncBatchNorm runs on CUDA/XPU only; on "
+            "CPU each rank's BatchNorm uses its own batch (the default, as in PyTorch DDP)"
         )
     fabric = Fabric(
         accelerator=accelerator,
@@ -215,9 +229,12 @@ def check_run_dir(cfg: Config, path: Path) -> None:
 def record_inputs(cfg: Config, sample: dict[str, Any], say: Callable[[str], None] = print) -> None:
     """Make ``cfg`` say what the data gives: a folder's rows fix their own frame counts, so a
     ``data.vision_frames`` that does not apply is replaced (with a note) before it is recorded."""
+    from convitac.data.tasks import touch_streams
+
+    streams = touch_streams(cfg.data)  # tactile sensors whose frames one sample concatenates
     got = {
         "vision_frames": int(sample["vision"].shape[0]),
-        "touch_frames": int(sample["touch"].shape[0]),
+        "touch_frames": int(sample["touch"].shape[0]) // streams,
     }
     for key, value in got.items():
         if getattr(cfg.data, key) != value:
@@ -460,6 +477,16 @@ def fit(
     if resume:
         path = run_dir.path / "last.ckpt" if resume == "last" else Path(resume)
         ckpt = load_checkpoint(path)
+        saved_world = int(ckpt.get("world_size", 1))
+        left = ckpt["epoch"] < epochs and not ckpt.get("stopped")  # training left to do
+        if saved_world != fabric.world_size and left:
+            raise UserError(
+                f"{path} was written by a run of {saved_world} process(es), this one has "
+                f"{fabric.world_size}: the steps per epoch, the learning-rate schedule and each "
+                "rank's data order follow the world size, so a resume under another one is "
+                f"refused; resume with {saved_world} process(es) (--run.devices, --run.num_nodes), "
+                "or start a new run"
+            )
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         scheduler.load_state_dict(ckpt["scheduler"])
@@ -495,6 +522,7 @@ def fit(
                 "rng": rng_state(),
                 "epoch_sums": dict(sums),
                 "stopped": stopped,
+                "world_size": fabric.world_size,
                 **(extra_state() if extra_state else {}),
             }
             atomic_save(state, run_dir.path / name)
@@ -538,7 +566,13 @@ def fit(
             step_in_epoch += 1
             n = batch["vision"].shape[0]
             seen += n
-            loss_value = float(loss.detach())
+            # the loss of the global batch (every rank's mean of equal-size batches)
+            reduced: Any = (
+                fabric.all_reduce(loss.detach(), reduce_op="mean")
+                if fabric.world_size > 1
+                else loss.detach()
+            )
+            loss_value = float(reduced)
             if not math.isfinite(loss_value):
                 raise UserError(
                     f"{stage}: the loss diverged to {loss_value} at epoch {epoch + 1}, step "
@@ -572,13 +606,20 @@ def fit(
                 )
             if ckpt_every and global_step % ckpt_every == 0:
                 save("last.ckpt", epoch, step_in_epoch)
+        local_seen = seen
+        if fabric.world_size > 1:  # the epoch's metrics over every rank's samples
+            keys = sorted(metric_sums)
+            t = torch.tensor([seen, *[metric_sums[k] for k in keys]], dtype=torch.float64)
+            t = cast(torch.Tensor, fabric.all_reduce(t.to(fabric.device), reduce_op="sum")).cpu()
+            seen = int(t[0])
+            metric_sums = {k: float(t[i + 1]) for i, k in enumerate(keys)}
         summary = {
             "stage": stage,
             "epoch": epoch,
             "step": global_step,
             "train_loss": sums["loss"] / max(sums["seen"], 1),
             **{k: v / max(seen, 1) for k, v in metric_sums.items()},
-            "samples_per_s": seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
+            "samples_per_s": local_seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
         check_divergence(summary, sums.get("start"), global_step, stage)
         if on_epoch_end is not None:
