@@ -1,87 +1,139 @@
-"""Batch-1 latency of a trained model in PyTorch and in ONNX Runtime, same process, same input.
+"""Latency and accuracy of a trained model under each runtime and precision, in one process.
 
-    python benchmarks/bench_predict.py MODEL_DIR [MODEL_DIR ...]
+    python benchmarks/bench_predict.py RUN_DIR [RUN_DIR ...] [--batches 1 8 32] [--repeats 100]
 
-MODEL_DIR is a run or export directory (e.g. the demo's runs/demo/train-material-cec). For each:
-median and interquartile range of the model call at batch 1 (normalised float inputs; decoding
-excluded) over interleaved repeats, PyTorch eager fp32 against ONNX Runtime's CPU provider, and
-the ratio; also the Predictor's end-to-end call on uint8 frames (conversion included).
+RUN_DIR is a run directory (its export and its config name the data). For each model, the
+options a user can pick with ``convitac predict --runtime --precision`` (torch fp32 / bf16 / int8,
+ONNX Runtime fp32 / int8): median and interquartile range of the model call (normalised float
+inputs, the same batch for every option; decoding excluded) over interleaved repeats, the ratio
+to torch fp32 at each batch size, the largest logit difference from torch fp32, and the
+accuracy on the run's val split with its difference from torch fp32 (the cost of the option).
+The ONNX graph is written into a temporary copy of the export.
 """
 
 from __future__ import annotations
 
+import argparse
+import shutil
 import statistics
-import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-from convitac.deploy.onnx import export_onnx, onnx_parity
+from convitac.config import build_config
+from convitac.data.preprocess import model_inputs
+from convitac.deploy.onnx import export_onnx
 from convitac.deploy.predict import Predictor
+from convitac.engine.saved import data_for_model, model_path
+
+OPTIONS = [
+    ("torch", "fp32"),
+    ("torch", "bf16"),
+    ("torch", "int8"),
+    ("onnxruntime", "fp32"),
+    ("onnxruntime", "int8"),
+]
 
 
-def _quartiles(xs: list[float]) -> tuple[float, float, float]:
+def _median_iqr(xs: list[float]) -> tuple[float, float]:
     q = statistics.quantiles(xs, n=4)
-    return q[0], statistics.median(xs), q[2]
+    return statistics.median(xs), q[2] - q[0]
 
 
-def bench(path: str, repeats: int = 200) -> dict[str, float]:
-    import onnxruntime as ort
+def val_inputs(run: Path, ref: Predictor) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """The run's val split as normalised model inputs and labels."""
+    cfg = build_config(None, {})
+    splits = data_for_model(run, cfg, ref.task, "val", {}, False, ref.spec)
+    ds = splits["val"]
+    idx = range(len(ds))
+    v = torch.stack([torch.as_tensor(ds[i]["vision"]) for i in idx])
+    t = torch.stack([torch.as_tensor(ds[i]["touch"]) for i in idx])
+    y = np.array([int(ds[i]["labels"][ref.task]) for i in idx])
+    return model_inputs(ref.model, v, "vision"), model_inputs(ref.model, t, "touch"), y
 
-    pred = Predictor.from_pretrained(path)
-    model, spec = pred.model, pred.spec
-    s, nv, nt = pred.image_size, pred.vision_frames, pred.touch_frames
+
+@torch.no_grad()
+def accuracy(p: Predictor, v: torch.Tensor, t: torch.Tensor, y: np.ndarray) -> float:
+    pred = torch.cat([p.logits(v[i : i + 64], t[i : i + 64]) for i in range(0, len(v), 64)])
+    return float((pred.argmax(1).numpy() == y).mean())
+
+
+@torch.no_grad()
+def bench(run: str, batches: list[int], repeats: int) -> list[dict[str, Any]]:
     with tempfile.TemporaryDirectory() as tmp:
-        onnx_path = export_onnx(model, spec, Path(tmp) / "model.onnx")
-        diff = onnx_parity(model, onnx_path, batch=1)
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads = torch.get_num_threads()
-        sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
-    v, t = torch.randn(1, nv, 3, s, s), torch.randn(1, nt, 3, s, s)
-    feeds = {"vision": v.numpy(), "touch": t.numpy()}
-    frames_v = np.random.default_rng(0).integers(0, 255, (nv, s, s, 3), dtype=np.uint8)
-    frames_t = np.random.default_rng(1).integers(0, 255, (nt, s, s, 3), dtype=np.uint8)
-    times: dict[str, list[float]] = {"torch": [], "onnxruntime": [], "predictor": []}
-    with torch.no_grad():
-        for _ in range(10):  # warm-up
-            model(v, t)
-            sess.run(None, feeds)
-        for _ in range(repeats):  # interleaved, so drift on a shared machine hits both alike
-            t0 = time.perf_counter()
-            model(v, t)
-            t1 = time.perf_counter()
-            sess.run(None, feeds)
-            t2 = time.perf_counter()
-            pred(frames_v, frames_t)
-            t3 = time.perf_counter()
-            times["torch"].append(t1 - t0)
-            times["onnxruntime"].append(t2 - t1)
-            times["predictor"].append(t3 - t2)
-    out = {"max_abs_diff": diff}
-    for k, xs in times.items():
-        lo, med, hi = _quartiles(xs)
-        out[k] = med * 1e3
-        out[f"{k}_iqr"] = (hi - lo) * 1e3
-    return out
+        export = Path(tmp) / "export"
+        shutil.copytree(model_path(Path(run)), export)
+        ref = Predictor.from_pretrained(export, runtime="torch")
+        export_onnx(ref.model, ref.spec, export / "model.onnx")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # torch's int8 kernels warn of their deprecation
+            preds = {
+                o: Predictor.from_pretrained(export, runtime=o[0], precision=o[1]) for o in OPTIONS
+            }
+        v_val, t_val, y = val_inputs(Path(run), ref)
+        rows = []
+        base_logits = torch.cat(
+            [ref.logits(v_val[i : i + 64], t_val[i : i + 64]) for i in range(0, len(v_val), 64)]
+        )
+        for o, p in preds.items():
+            got = torch.cat(
+                [p.logits(v_val[i : i + 64], t_val[i : i + 64]) for i in range(0, len(v_val), 64)]
+            )
+            rows.append(
+                {
+                    "option": o,
+                    "val_acc": float((got.argmax(1).numpy() == y).mean()),
+                    "max_diff": float((got - base_logits).abs().max()),
+                    "n_val": len(y),
+                }
+            )
+        s, nv, nt = ref.image_size, ref.vision_frames, ref.touch_frames
+        for b in batches:
+            v, t = torch.randn(b, nv, 3, s, s), torch.randn(b, nt, 3, s, s)
+            times: dict[Any, list[float]] = {o: [] for o in OPTIONS}
+            for p in preds.values():  # warm-up
+                for _ in range(3):
+                    p.logits(v, t)
+            for _ in range(repeats):  # interleaved: drift on a shared machine hits all alike
+                for o, p in preds.items():
+                    t0 = time.perf_counter()
+                    p.logits(v, t)
+                    times[o].append(time.perf_counter() - t0)
+            for row in rows:
+                med, iqr = _median_iqr(times[row["option"]])
+                row[f"b{b}"] = med * 1e3
+                row[f"b{b}_iqr"] = iqr * 1e3
+    return rows
 
 
 def main() -> None:
-    paths = sys.argv[1:] or ["runs/demo/train-material-cec", "runs/demo/train-material-no_cec"]
-    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; batch 1, median (IQR) ms")
-    print(
-        "| model | PyTorch ms | ONNX Runtime ms | PyTorch / ORT | Predictor ms (uint8 in) | max abs logit diff |"
-    )
-    print("|---|---|---|---|---|---|")
-    for p in paths:
-        r = bench(p)
-        print(
-            f"| {p} | {r['torch']:.2f} ({r['torch_iqr']:.2f}) | {r['onnxruntime']:.2f} "
-            f"({r['onnxruntime_iqr']:.2f}) | {r['torch'] / r['onnxruntime']:.2f} | "
-            f"{r['predictor']:.2f} ({r['predictor_iqr']:.2f}) | {r['max_abs_diff']:.1e} |"
-        )
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("runs", nargs="+")
+    ap.add_argument("--batches", nargs="+", type=int, default=[1, 8, 32])
+    ap.add_argument("--repeats", type=int, default=100)
+    args = ap.parse_args()
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median (IQR) ms per call")
+    for run in args.runs:
+        rows = bench(run, args.batches, args.repeats)
+        base = rows[0]
+        print(f"\n{run} (val n={base['n_val']})\n")
+        head = " | ".join(f"batch {b} ms | speed-up" for b in args.batches)
+        print(f"| runtime | precision | {head} | val acc | val acc diff | max logit diff |")
+        print("|---|---|" + "---|---|" * len(args.batches) + "---|---|---|")
+        for r in rows:
+            cells = " | ".join(
+                f"{r[f'b{b}']:.2f} ({r[f'b{b}_iqr']:.2f}) | {base[f'b{b}'] / r[f'b{b}']:.2f}"
+                for b in args.batches
+            )
+            print(
+                f"| {r['option'][0]} | {r['option'][1]} | {cells} | {r['val_acc']:.3f} | "
+                f"{r['val_acc'] - base['val_acc']:+.3f} | {r['max_diff']:.1e} |"
+            )
 
 
 if __name__ == "__main__":

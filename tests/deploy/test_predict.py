@@ -12,7 +12,7 @@ import convitac
 from convitac.cli import main
 from convitac.config import build_config
 from convitac.engine.train import train
-from convitac.errors import DataError
+from convitac.errors import DataError, UserError
 from tests.engine.test_engine import TINY
 
 
@@ -280,3 +280,55 @@ def test_a_pretraining_export_is_not_a_predictor(tmp_path):
     res = pretrain(cfg)
     with pytest.raises(ValueError, match="no classifier: fit its probe"):
         convitac.Predictor.from_pretrained(res["run_dir"])
+
+
+def test_runtimes_give_the_same_predictions_and_auto_takes_onnxruntime(trained, tmp_path, capsys):
+    pytest.importorskip("onnxruntime")
+    from convitac.deploy.predict import Predictor
+
+    _, res, _ = trained
+    export = tmp_path / "export"
+    assert main(["export", str(res["run_dir"]), "--out", str(export)]) == 0
+    torch_only = Predictor.from_pretrained(export)  # no model.onnx yet: auto is torch
+    assert torch_only.runtime == "torch"
+    with pytest.raises(UserError, match="needs an export with model.onnx"):
+        Predictor.from_pretrained(export, runtime="onnxruntime")
+    assert main(["export", str(res["run_dir"]), "--out", str(export), "--format", "onnx"]) == 0
+    auto = Predictor.from_pretrained(export)
+    assert auto.runtime == "onnxruntime"
+    rng = np.random.default_rng(0)
+    v = rng.integers(0, 256, (5, 2, 3, 32, 32), dtype=np.uint8)
+    t = rng.integers(0, 256, (5, 2, 3, 32, 32), dtype=np.uint8)
+    from convitac.data.preprocess import model_inputs
+
+    tv = model_inputs(torch_only.model, torch.from_numpy(v), "vision")
+    tt = model_inputs(torch_only.model, torch.from_numpy(t), "touch")
+    with torch.no_grad():
+        ref = torch_only.logits(tv, tt)
+    assert (auto.logits(tv, tt) - ref).abs().max() < 1e-4  # fp32 parity
+    a = [p.label for p in torch_only.predict_batch(v, t)]
+    assert a == [p.label for p in auto.predict_batch(v, t)]
+    # int8 under both runtimes and bf16 under torch: run, and stay near the fp32 logits
+    for runtime, precision in (("onnxruntime", "int8"), ("torch", "int8"), ("torch", "bf16")):
+        p = Predictor.from_pretrained(export, runtime=runtime, precision=precision)
+        with torch.no_grad():
+            got = p.logits(tv, tt)
+        assert got.shape == ref.shape and (got - ref).abs().max() < 0.5, (runtime, precision)
+    assert (export / "model.int8.onnx").is_file()
+    with pytest.raises(UserError, match="bf16 runs under torch only"):
+        Predictor.from_pretrained(export, runtime="onnxruntime", precision="bf16")
+    # a stream under onnxruntime runs whole windows, and predicts as the batch call does
+    stream = auto.stream()
+    assert not stream.cached
+    preds = [stream.push(v[0, k].transpose(1, 2, 0), t[0, k].transpose(1, 2, 0)) for k in range(2)]
+    assert preds[0] is None and preds[1].label == a[0]
+    # the CLI says which runtime ran
+    paths = []
+    for name, arr in (("v0", v[0, 0]), ("v1", v[0, 1]), ("t0", t[0, 0]), ("t1", t[0, 1])):
+        Image.fromarray(arr.transpose(1, 2, 0)).save(tmp_path / f"{name}.png")
+        paths.append(str(tmp_path / f"{name}.png"))
+    capsys.readouterr()
+    assert main(["predict", str(export), "--vision", *paths[:2], "--touch", *paths[2:]]) == 0
+    captured = capsys.readouterr()
+    assert "runtime onnxruntime, fp32" in captured.err
+    assert f" {auto.class_names[a[0]]} " in captured.out

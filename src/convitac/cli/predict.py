@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -49,7 +50,10 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     )
     from convitac.engine.evaluate import format_confusion
 
-    predictor = Predictor.from_pretrained(args.model)
+    predictor = Predictor.from_pretrained(
+        args.model, runtime=args.runtime, precision=args.precision
+    )
+    print(f"runtime {predictor.runtime}, {predictor.precision}", file=sys.stderr)
     forms = [
         bool(args.vision or args.touch),
         bool(args.manifest),
@@ -150,6 +154,20 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument("--stride", type=positive_int, default=1, help="frames between video windows")
     p.add_argument("--pair", default="index", help="pair video frames by 'index' or 'time'")
+    p.add_argument(
+        "--runtime",
+        choices=["auto", "torch", "onnxruntime"],
+        default="auto",
+        help="auto: ONNX Runtime where the export holds model.onnx (convitac export --format "
+        "onnx), else torch",
+    )
+    p.add_argument(
+        "--precision",
+        choices=["fp32", "bf16", "int8"],
+        default="fp32",
+        help="bf16: torch autocast; int8: dynamic quantisation of the linear layers (docs: "
+        "measured cost)",
+    )
     p.add_argument("--top-k", type=positive_int, default=3)
     p.add_argument(
         "--map-classes",

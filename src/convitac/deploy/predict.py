@@ -10,6 +10,13 @@ scaling, background subtraction and normalisation the model was trained with
 ``predictor.stream()`` returns a :class:`StreamPredictor`: ``push(vision_frame, touch_frame)``
 keeps the last ``Nv`` / ``Nt`` frames and returns a prediction once the window is full (every
 ``stride`` pushes), computed by the windowed model on that window.
+
+Runtimes (``runtime``): ``torch``, or ``onnxruntime`` for an export holding ``model.onnx``
+(``convitac export RUN --format onnx``); ``auto`` (the default) takes ONNX Runtime when that file
+is there and the package is installed. Precisions (``precision``): ``fp32``; ``bf16`` (torch,
+autocast); ``int8`` (dynamic quantisation of the linear layers: torch's ``quantize_dynamic``, or
+ONNX Runtime's, written once beside the export as ``model.int8.onnx``). Preprocessing (scaling,
+background, normalisation) runs in torch in every case; the graph takes its output.
 """
 
 from __future__ import annotations
@@ -30,6 +37,62 @@ from PIL import Image
 from convitac.data.decode import image_to_frame, read_image
 from convitac.data.preprocess import model_inputs
 from convitac.errors import DataError, UserError
+
+RUNTIMES = ("auto", "torch", "onnxruntime")
+PRECISIONS = ("fp32", "bf16", "int8")
+
+
+def resolve_runtime(runtime: str, precision: str, onnx_file: Path | None, device: str) -> str:
+    """The runtime ``auto`` means here, or the one asked for, checked."""
+    from convitac.data.decode import optional_module
+
+    if runtime not in RUNTIMES:
+        raise UserError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+    if precision not in PRECISIONS:
+        raise UserError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    if runtime == "auto":
+        import importlib.util
+
+        usable = (
+            onnx_file is not None
+            and onnx_file.is_file()
+            and importlib.util.find_spec("onnxruntime") is not None
+            and torch.device(device).type == "cpu"
+            and precision != "bf16"
+        )
+        return "onnxruntime" if usable else "torch"
+    if runtime == "onnxruntime":
+        if onnx_file is None or not onnx_file.is_file():
+            raise UserError(
+                f"--runtime onnxruntime needs an export with model.onnx ({onnx_file or 'a checkpoint has none'}); "
+                "write it with `convitac export RUN --format onnx`"
+            )
+        if precision == "bf16":
+            raise UserError(
+                "--precision bf16 runs under torch only (ONNX Runtime's CPU provider has no bf16 "
+                "kernels for these graphs): use --runtime torch, or fp32/int8 under onnxruntime"
+            )
+        optional_module("onnxruntime", "onnx", "--runtime onnxruntime")
+    return runtime
+
+
+def int8_onnx(path: Path) -> Path:
+    """``model.int8.onnx`` beside ``path``: ONNX Runtime's dynamic int8 quantisation of the
+    graph's MatMul weights, written once (an export removes it with the rest)."""
+    out = path.with_name("model.int8.onnx")
+    if not out.is_file() or out.stat().st_mtime < path.stat().st_mtime:
+        import logging
+
+        from onnxruntime.quantization import QuantType, quantize_dynamic
+
+        tmp = path.with_name(".model.int8.onnx.tmp")
+        logging.disable(logging.WARNING)  # its advice to pre-process is for static quantisation
+        try:
+            quantize_dynamic(str(path), str(tmp), weight_type=QuantType.QInt8)
+        finally:
+            logging.disable(logging.NOTSET)
+        tmp.replace(out)
+    return out
 
 
 @dataclass
@@ -87,9 +150,38 @@ def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
 class Predictor:
     """A trained model and what it needs to read inputs; see the module docstring."""
 
-    def __init__(self, model: torch.nn.Module, spec: dict[str, Any], device: str = "cpu") -> None:
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        spec: dict[str, Any],
+        device: str = "cpu",
+        runtime: str = "torch",
+        precision: str = "fp32",
+        onnx_file: Path | None = None,
+    ) -> None:
         from convitac.models.speed import attention_kernel, set_attention, set_patch_embed
 
+        self.runtime = resolve_runtime(runtime, precision, onnx_file, device)
+        self.precision = precision
+        self.session: Any = None
+        if self.runtime == "onnxruntime":
+            import onnxruntime as ort
+
+            assert onnx_file is not None
+            graph = int8_onnx(onnx_file) if precision == "int8" else onnx_file
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = torch.get_num_threads()
+            self.session = ort.InferenceSession(
+                str(graph), opts, providers=["CPUExecutionProvider"]
+            )
+        elif precision == "int8":
+            import warnings
+
+            with warnings.catch_warnings():  # torch marks its int8 tensor kernels deprecated
+                warnings.simplefilter("ignore")
+                model = torch.ao.quantization.quantize_dynamic(
+                    model.eval(), {torch.nn.Linear}, dtype=torch.qint8
+                )
         self.model = model.eval().to(device)
         kind = torch.device(device).type
         set_attention(self.model, attention_kernel("auto", kind, None, False), include_cec=False)
@@ -107,17 +199,36 @@ class Predictor:
         self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
 
     @classmethod
-    def from_pretrained(cls, path: str | Path, device: str = "cpu") -> Predictor:
+    def from_pretrained(
+        cls, path: str | Path, device: str = "cpu", runtime: str = "auto", precision: str = "fp32"
+    ) -> Predictor:
+        """The model at ``path`` (run, checkpoint or export directory) under ``runtime``
+        (``auto``: ONNX Runtime where the export holds ``model.onnx``) at ``precision``."""
         from convitac.engine.checkpoint import load_model_and_spec
         from convitac.engine.saved import model_path
 
-        model, spec = load_model_and_spec(model_path(Path(path)))
+        where = model_path(Path(path))
+        model, spec = load_model_and_spec(where)
         if spec.get("stage") == "pretrain":
             raise UserError(
                 f"{path} is a self-supervised pretraining export with no classifier: fit its probe "
                 "with `convitac probe RUN` and predict with RUN/probe-*/export"
             )
-        return cls(model, spec, device)
+        onnx_file = where / "model.onnx" if where.is_dir() else None
+        return cls(model, spec, device, runtime, precision, onnx_file)
+
+    def logits(self, vision: torch.Tensor, touch: torch.Tensor) -> torch.Tensor:
+        """Normalised (B, Nv, 3, S, S), (B, Nt, 3, S, S) floats -> (B, classes) float logits,
+        under this predictor's runtime and precision."""
+        if self.session is not None:
+            out = self.session.run(
+                None, {"vision": vision.cpu().numpy(), "touch": touch.cpu().numpy()}
+            )[0]
+            return torch.from_numpy(out)
+        if self.precision == "bf16":
+            with torch.autocast(self.device.type, dtype=torch.bfloat16):
+                return self.model(vision, touch).float()
+        return self.model(vision, touch).float()
 
     @torch.no_grad()
     def predict_batch(
@@ -130,7 +241,7 @@ class Predictor:
         t = model_inputs(
             self.model, torch.from_numpy(np.ascontiguousarray(touch)).to(self.device), "touch"
         )
-        probs = torch.softmax(self.model(v, t).float(), dim=1).cpu()
+        probs = torch.softmax(self.logits(v, t), dim=1).cpu()
         return self.to_predictions(probs, top_k)
 
     def to_predictions(self, probs: torch.Tensor, top_k: int = 3) -> list[Prediction]:
@@ -183,7 +294,18 @@ class StreamPredictor:
                 "note: this model subtracts each window's first tactile frame, so a stream "
                 "recomputes every window (per-frame tokens cannot be reused)"
             )
-        self.cached = cache and not first and hasattr(model, "features_from_frame_tokens")
+        if predictor.runtime != "torch" and cache:
+            print(
+                f"note: under {predictor.runtime} a stream runs each window through the whole "
+                "graph (reusing per-frame tokens needs the model's parts: --runtime torch)"
+            )
+        self.cached = (
+            cache
+            and not first
+            and predictor.runtime == "torch"
+            and predictor.precision == "fp32"
+            and hasattr(model, "features_from_frame_tokens")
+        )
         cec = getattr(model, "cec", None)
         self._cec = cec if cec is not None and cec.cacheable else None
         k = getattr(self._cec, "frames", None) if self._cec is not None else None

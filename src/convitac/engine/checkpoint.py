@@ -123,7 +123,14 @@ def filter_state_dict(
 
 # Every file an export directory may hold that convitac wrote: a new export removes them first,
 # so nothing of an earlier model (its ONNX graph, its model card) sits beside the new weights.
-EXPORT_FILES = ("model.safetensors", "config.json", "README.md", "model.onnx", "model.onnx.data")
+EXPORT_FILES = (
+    "model.safetensors",
+    "config.json",
+    "README.md",
+    "model.onnx",
+    "model.onnx.data",
+    "model.int8.onnx",
+)
 
 
 def export_model(model: nn.Module, spec: dict[str, Any], out_dir: str | Path) -> Path:
