@@ -46,8 +46,9 @@ def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
     world = world_from_config(cfg.data, cfg.synthetic)
     lim = world.limits(args.scenes, seed=args.seed)
     version = getattr(world, "version", 2)
+    name = "the sim world" if cfg.synthetic.world == "sim" else f"world v{version}"
     print(
-        f"Best achievable accuracy on held-out objects, world v{version} ({args.scenes} "
+        f"Best achievable accuracy on held-out objects, {name} ({args.scenes} "
         f"Monte-Carlo scenes, {world.num_materials} materials, {world.distractors} distractors, "
         f"confuser_prob {world.confuser_prob}); +/- is three standard errors of each column:"
     )

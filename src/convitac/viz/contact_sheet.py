@@ -1,4 +1,9 @@
-"""A contact sheet: one row per sample, vision frames then touch frames, labels on the left."""
+"""A contact sheet: one row per sample, vision frames then touch frames, labels on the left.
+
+Where a sample's ``meta`` says where the contact is (the synthetic worlds), it is marked: a ring
+at ``contact_px`` in every camera frame, and the outline of ``contact_mask`` on the last tactile
+frame.
+"""
 
 from __future__ import annotations
 
@@ -19,6 +24,7 @@ def contact_sheet(
     num_samples: int = 8,
     scale: int = 2,
     material_names: tuple[str, ...] | None = None,
+    mark_contact: bool = True,
 ) -> Path:
     """Write a PNG grid of ``num_samples`` evenly spaced samples of ``dataset``.
 
@@ -28,6 +34,7 @@ def contact_sheet(
         num_samples: rows in the sheet.
         scale: integer upscaling of each frame (nearest neighbour).
         material_names: names to print for material ids.
+        mark_contact: ring the contact pixel, outline the contact mask (when the meta has them).
     """
     n = len(dataset)
     if n == 0:
@@ -55,10 +62,22 @@ def contact_sheet(
                 lines.append(f"{t}: {v}")
         draw.multiline_text((4, y), "\n".join(lines), fill=(0, 0, 0), spacing=1)
         x = _LABEL_W
+        meta = s["meta"]
+        tips = np.asarray(meta.get("contact_px", []), dtype=np.float64).reshape(-1, 2)
+        mask = meta.get("contact_mask")
         for mod, gap in (("vision", 8), ("touch", 0)):
-            for frame in s[mod].numpy():
+            frames = np.asarray(s[mod])
+            for k, frame in enumerate(frames):
                 im = Image.fromarray(np.ascontiguousarray(frame.transpose(1, 2, 0)))
                 im = im.resize((im.width * scale, im.height * scale), Image.Resampling.NEAREST)
+                if mark_contact and mod == "vision" and len(tips):
+                    cx, cy = tips[min(k, len(tips) - 1)] * scale
+                    ImageDraw.Draw(im).ellipse(
+                        (cx - 3 * scale, cy - 3 * scale, cx + 3 * scale, cy + 3 * scale),
+                        outline=(255, 255, 255),
+                    )
+                if mark_contact and mod == "touch" and mask is not None and k == len(frames) - 1:
+                    im = _outline(im, np.asarray(mask, dtype=bool), scale)
                 sheet.paste(im, (x, y))
                 x += im.width
             x += gap
@@ -66,3 +85,18 @@ def contact_sheet(
     out.parent.mkdir(parents=True, exist_ok=True)
     sheet.save(out)
     return out
+
+
+def _outline(im: Image.Image, mask: np.ndarray, scale: int) -> Image.Image:
+    """``im`` with the boundary of ``mask`` (the frame's size) drawn in white."""
+    if mask.ndim != 2 or not mask.any():
+        return im
+    inner = mask.copy()
+    inner[1:-1, 1:-1] = (
+        mask[1:-1, 1:-1] & mask[:-2, 1:-1] & mask[2:, 1:-1] & mask[1:-1, :-2] & mask[1:-1, 2:]
+    )
+    edge = np.kron(mask & ~inner, np.ones((scale, scale), dtype=bool))
+    arr = np.array(im)
+    if edge.shape == arr.shape[:2]:
+        arr[edge] = 255
+    return Image.fromarray(arr)
