@@ -83,7 +83,7 @@ class SyntheticConfig:
     jitter: float = 0.25  # v3: within-class variability (tint, stripe/grating frequency, rotation)
     nuisance: float = 1.0  # sim: scale of the per-sample nuisances (viewpoint, light, sensor, ...)
     urdf_share: float = 0.25  # sim: share of objects that are pybullet_data random_urdfs meshes
-    cache: str | None = None  # sim: chunk cache directory (null: ~/.cache/convitac/sim/<hash>)
+    cache: str | None = None  # sim: chunk cache root; chunks in ROOT/<hash of the settings>
     workers: int = 1  # sim: processes rendering missing chunks
     noise: float = 0.03  # pixel noise std (0..1 scale)
     label_noise: float = 0.1  # grasp label flip probability

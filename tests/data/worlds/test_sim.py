@@ -29,7 +29,7 @@ def test_shapes_labels_and_a_deterministic_cache(world, chunk):
     assert np.array_equal(ds.vision[:32], chunk["vision"]) and np.array_equal(
         ds.touch[:32], chunk["touch"]
     )
-    again = SimWorld(**world._kwargs, cache=str(world.cache), progress=False).render_chunk(1)
+    again = SimWorld(**world._kwargs, cache=str(world.cache_root), progress=False).render_chunk(1)
     stored = np.load(world.cache / "chunk_00001.npz")
     assert np.array_equal(stored["vision"], again["vision"])  # same bytes, rendered twice
     assert np.array_equal(stored["touch"], again["touch"])
@@ -40,6 +40,15 @@ def test_shapes_labels_and_a_deterministic_cache(world, chunk):
         "contact_point",
         "contact_normal",
     }
+
+
+def test_one_cache_root_keeps_worlds_of_other_settings_apart(world, chunk):
+    other = SimWorld(
+        **{**world._kwargs, "nuisance": 0.5}, cache=str(world.cache_root), progress=False
+    )
+    assert other.cache != world.cache and other.cache.parent == world.cache.parent
+    assert not (other.cache / "chunk_00000.npz").exists()  # not the other world's frames
+    assert not np.array_equal(other.render_chunk(0)["vision"], chunk["vision"])
 
 
 def test_a_fresh_scene_renders_the_same_bytes(world, chunk):
@@ -58,7 +67,7 @@ def test_two_worker_processes_write_the_same_bytes(world, tmp_path):
     other = SimWorld(**world._kwargs, cache=str(tmp_path / "c"), workers=2, progress=False)
     other.render_chunks([0, 1])
     for i in (0, 1):
-        a = np.load(tmp_path / "c" / f"chunk_{i:05d}.npz")
+        a = np.load(other.cache / f"chunk_{i:05d}.npz")
         b = world._render_chunk(i)
         assert np.array_equal(a["vision"], b["vision"]) and np.array_equal(a["touch"], b["touch"])
 

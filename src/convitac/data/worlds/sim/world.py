@@ -17,8 +17,8 @@ roughness); what differs is the rendering:
 sensor roll, calibration choice, noise); it is the difficulty knob, set on val (README).
 
 Samples are rendered in chunks of :data:`SIM_CHUNK`, each a deterministic function of the world's
-settings and its index, written to a cache directory (``synthetic.cache``, default
-``~/.cache/convitac/sim/<hash of the settings>``) atomically, so generation resumes after a kill
+settings and its index, written to ``<root>/<hash of the settings>`` (the root is
+``synthetic.cache``, default ``~/.cache/convitac/sim``) atomically, so generation resumes after a kill
 and runs in ``workers`` processes; training reads the cached chunks.
 """
 
@@ -63,7 +63,8 @@ class SimWorld(SyntheticWorld):
     Args:
         nuisance: scale of the per-sample nuisances (0: a fixed camera, light and sensor).
         urdf_share: share of objects that are pybullet_data ``random_urdfs`` meshes.
-        cache: chunk cache directory (``None``: ``~/.cache/convitac/sim/<hash>``).
+        cache: root of the chunk cache; chunks go to ``<root>/<hash of the settings>``, so a
+            root can hold several worlds (``None``: ``~/.cache/convitac/sim``).
         workers: processes rendering missing chunks.
         progress: a progress bar while rendering.
     """
@@ -102,7 +103,9 @@ class SimWorld(SyntheticWorld):
             4096, generator=ref
         )
         self._grasp_tau = float(self._grip_margin(o, travel).median())
-        self.cache = Path(cache) if cache else default_cache() / self.key()
+        # chunks of other settings never mix: they live under the root in a folder per settings
+        self.cache_root = Path(cache) if cache else default_cache()
+        self.cache = self.cache_root / self.key()
 
     depth_range = (1.4, 2.8)  # press travel (mm) at the last tactile frame (past the gel's dome)
 
@@ -311,7 +314,7 @@ class SimWorld(SyntheticWorld):
 
     def _state(self) -> dict[str, Any]:
         """What a worker process needs to rebuild this world."""
-        return {"kwargs": self._kwargs, "cache": str(self.cache)}
+        return {"kwargs": self._kwargs, "cache": str(self.cache_root)}
 
     def generate(self, num_samples: int, start: int = 0) -> Any:
         """As :meth:`SyntheticWorld.generate`, from the chunk cache (missing chunks rendered
