@@ -1,9 +1,10 @@
-"""Synthetic world generation speed: samples/s by thread count and frame count.
+"""Procedural world generation speed: samples/s by world version, thread count and frame count.
 
     python benchmarks/bench_synthetic.py
 
-Prints a table and each row's ratio to the first row (1 thread, the demo's 3+3 frames, 64 px),
-all measured in this one process.
+Prints a table and each row's ratio to the first row (world v3, the default; 1 thread, the
+demo's 3+3 frames, 64 px), all measured in this one process. (The sim world prints its own rate
+when it renders: ``convitac data synth --config sim``.)
 """
 
 from __future__ import annotations
@@ -12,12 +13,22 @@ import time
 
 import torch
 
-from convitac.data.worlds.procedural import SyntheticWorld
+from convitac.config import build_config
+from convitac.data import world_from_config
 
 
-def rate(threads: int, frames: int, size: int, n: int = 1024) -> float:
+def rate(version: int, threads: int, frames: int, size: int, n: int = 1024) -> float:
     torch.set_num_threads(threads)
-    world = SyntheticWorld(image_size=size, vision_frames=frames, touch_frames=frames)
+    cfg = build_config(
+        "demo",
+        {
+            "synthetic.version": version,
+            "data.image_size": size,
+            "data.vision_frames": frames,
+            "data.touch_frames": frames,
+        },
+    )
+    world = world_from_config(cfg.data, cfg.synthetic)
     world.generate(256)  # warm-up (noise banks, allocator)
     best = 0.0
     for _ in range(5):  # best of 5: the machine is shared and noisy
@@ -28,13 +39,13 @@ def rate(threads: int, frames: int, size: int, n: int = 1024) -> float:
 
 
 def main() -> None:
-    rows = [(1, 3, 64), (2, 3, 64), (1, 1, 64), (1, 3, 32)]
-    results = [(t, f, s, rate(t, f, s)) for t, f, s in rows]
-    ref = results[0][3]
-    print("| threads | frames per modality | px | samples/s | frames/s | ratio |")
-    print("|---|---|---|---|---|---|")
-    for t, f, s, r in results:
-        print(f"| {t} | {f} | {s} | {r:.0f} | {r * 2 * f:.0f} | {r / ref:.2f} |")
+    rows = [(3, 1, 3, 64), (3, 2, 3, 64), (3, 1, 1, 64), (3, 1, 3, 32), (2, 1, 3, 64)]
+    results = [(v, t, f, s, rate(v, t, f, s)) for v, t, f, s in rows]
+    ref = results[0][4]
+    print("| world | threads | frames per modality | px | samples/s | frames/s | ratio |")
+    print("|---|---|---|---|---|---|---|")
+    for v, t, f, s, r in results:
+        print(f"| v{v} | {t} | {f} | {s} | {r:.0f} | {r * 2 * f:.0f} | {r / ref:.2f} |")
 
 
 if __name__ == "__main__":

@@ -151,6 +151,34 @@ def test_stage1_keys_differ_across_data_settings():
         assert stage1_key(build_config(None, {**TINY, key: value})) == stage1_key(base)
 
 
+def test_a_setting_added_at_its_default_keeps_the_stage1_key(monkeypatch):
+    """Stage-1 encoders stay reusable when a later version adds a data option at its default
+    (as data.background and data.normalize were added): only values off the default count."""
+    import dataclasses
+
+    from convitac import config as config_mod
+    from convitac.experiments import launch
+
+    cfg = build_config(None, TINY)
+    before = launch.stage1_key(cfg)
+    extended = dataclasses.make_dataclass(
+        "DataConfig",
+        [("future_option", str, dataclasses.field(default="off"))],
+        bases=(config_mod.DataConfig,),
+    )
+
+    def later_defaults() -> config_mod.Config:
+        c = config_mod.Config()
+        c.data = extended(**vars(c.data))
+        return c
+
+    monkeypatch.setattr(launch, "Config", later_defaults)
+    cfg.data = extended(**vars(cfg.data))
+    assert launch.stage1_key(cfg) == before
+    cfg.data.future_option = "on"
+    assert launch.stage1_key(cfg) != before
+
+
 def test_label_fractions_share_stage1_and_subset_objects_by_class(tmp_path):
     from convitac.data import create_dataset
     from convitac.data.tasks import labelled_subset

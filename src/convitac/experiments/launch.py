@@ -54,11 +54,18 @@ def stage1_key(cfg: Config) -> str:
     """What a ConViTac Stage 1 depends on: every data and synthetic setting (the pairs it sees),
     the contrastive section, the token grid, the seed and the precision. Not the task, the
     Stage-2 schedule or the labelled fraction: Stage 1 uses no labels."""
-    c = copy.deepcopy(cfg)
+    c, base = copy.deepcopy(cfg), Config()
+
+    def changed(section: str, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+        # values at their default are left out, as in config_key: a setting added later at its
+        # default keeps every Stage-1 key (and so every pretrained encoder) valid
+        now, default = vars(getattr(c, section)), vars(getattr(base, section))
+        return {k: v for k, v in now.items() if k not in skip and default.get(k) != v}
+
     keep = {
-        "data": {k: v for k, v in vars(c.data).items() if k not in ("task", "num_workers")},
-        "synthetic": vars(c.synthetic),
-        "contrastive": vars(c.contrastive),
+        "data": changed("data", ("task", "num_workers")),
+        "synthetic": changed("synthetic"),
+        "contrastive": changed("contrastive"),
         "token_grid": c.model.token_grid,
         "seed": c.run.seed,
         "precision": c.run.precision,
