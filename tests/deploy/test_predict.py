@@ -233,6 +233,18 @@ def test_onnx_export_matches_pytorch(tmp_path, conditioning):
     spec = {"kwargs": {"img_size": 32, "vision_frames": 2, "touch_frames": 3}}
     path = export_onnx(model, spec, tmp_path / "model.onnx")
     assert onnx_parity(model, path, batch=1) < 1e-4 and onnx_parity(model, path, batch=5) < 1e-4
+    # int8: the quantised graph loads and stays near fp32
+    import onnxruntime as ort
+
+    from convitac.deploy.predict import int8_onnx
+
+    session = ort.InferenceSession(str(int8_onnx(path)), providers=["CPUExecutionProvider"])
+    v, t = torch.randn(3, 2, 3, 32, 32), torch.randn(3, 3, 3, 32, 32)
+    with torch.no_grad():
+        want = model(v, t)
+        want = want["logits"] if isinstance(want, dict) else want
+    got = session.run(None, {"vision": v.numpy(), "touch": t.numpy()})[0]
+    assert got.shape == tuple(want.shape) and abs(got - want.numpy()).max() < 0.5
 
 
 @pytest.mark.slow
@@ -332,3 +344,43 @@ def test_runtimes_give_the_same_predictions_and_auto_takes_onnxruntime(trained, 
     captured = capsys.readouterr()
     assert "runtime onnxruntime, fp32" in captured.err
     assert f" {auto.class_names[a[0]]} " in captured.out
+
+
+def test_int8_of_a_weight_two_gemms_share(tmp_path):
+    """A trained ConViTac's export had the frozen encoder's patch embedding as two Gemms on one
+    reshaped weight; ONNX Runtime's quantiser then wrote a graph that failed to load ("Duplicate
+    definition of name view_2_Transposed"). The same pattern, by hand: it must quantise, load,
+    and compute what the fp32 graph computes, within int8 error."""
+    onnx = pytest.importorskip("onnx")
+    ort = pytest.importorskip("onnxruntime")
+    from onnx import TensorProto, helper, numpy_helper
+
+    from convitac.deploy.predict import int8_onnx, unshare_gemm_weights
+
+    rng = np.random.default_rng(0)
+    inits = [
+        numpy_helper.from_array(rng.normal(size=(4, 2, 4)).astype(np.float32), "W"),
+        numpy_helper.from_array(np.array([4, 8], np.int64), "shape"),
+        numpy_helper.from_array(np.zeros(4, np.float32), "b"),
+        numpy_helper.from_array(rng.normal(size=(4, 4)).astype(np.float32), "M"),
+    ]
+    nodes = [
+        helper.make_node("Reshape", ["W", "shape"], ["view"], name="reshape"),
+        helper.make_node("Gemm", ["x1", "view", "b"], ["y1"], name="gemm1", transB=1),
+        helper.make_node("Gemm", ["x2", "view", "b"], ["y2"], name="gemm2", transB=1),
+        helper.make_node("Add", ["y1", "y2"], ["s"], name="add"),
+        helper.make_node("MatMul", ["s", "M"], ["y"], name="matmul"),
+    ]
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", 8]) for n in ("x1", "x2")]
+    output = helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 4])
+    graph = helper.make_graph(nodes, "shared", inputs, [output], inits)
+    path = tmp_path / "model.onnx"
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    assert unshare_gemm_weights(onnx.load(str(path))) == ["gemm1", "gemm2"]
+    q = int8_onnx(path)
+    assert "MatMulInteger" in {n.op_type for n in onnx.load(str(q)).graph.node}  # still int8
+    feed = {"x1": rng.normal(size=(3, 8)).astype(np.float32)}
+    feed["x2"] = rng.normal(size=(3, 8)).astype(np.float32)
+    want = ort.InferenceSession(str(path)).run(None, feed)[0]
+    got = ort.InferenceSession(str(q)).run(None, feed)[0]
+    assert np.abs(got - want).max() < 0.1 * np.abs(want).max()

@@ -76,6 +76,35 @@ def resolve_runtime(runtime: str, precision: str, onnx_file: Path | None, device
     return runtime
 
 
+def unshare_gemm_weights(model: Any) -> list[str]:
+    """Give every Gemm its own copy of a constant weight that another Gemm also reads; returns
+    the nodes rewired. CEC's frozen encoder embeds the patches of both modalities with one weight,
+    which the exporter may write as two Gemms on one reshaped weight; ONNX Runtime's dynamic
+    quantiser then writes one transposed copy per node under the same name and the graph fails to
+    load. With a copy each (a small weight, twice), each Gemm quantises on its own."""
+    from onnx import numpy_helper
+
+    graph = model.graph
+    const = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+    for node in graph.node:  # a Reshape of a constant is a constant (what the exporter writes)
+        if node.op_type == "Reshape" and all(x in const for x in node.input[:2]):
+            const[node.output[0]] = const[node.input[0]].reshape(const[node.input[1]])
+    readers: dict[str, list[Any]] = {}
+    for node in graph.node:
+        if node.op_type == "Gemm" and len(node.input) > 1 and node.input[1] in const:
+            readers.setdefault(node.input[1], []).append(node)
+    rewired = []
+    for name, nodes in readers.items():
+        if len(nodes) < 2:
+            continue
+        for node in nodes:
+            copy = f"{name}__{node.name}"
+            graph.initializer.append(numpy_helper.from_array(const[name].copy(), copy))
+            node.input[1] = copy
+            rewired.append(node.name)
+    return sorted(rewired)
+
+
 def int8_onnx(path: Path) -> Path:
     """``model.int8.onnx`` beside ``path``: ONNX Runtime's dynamic int8 quantisation of the
     graph's MatMul weights, written once (an export removes it with the rest)."""
@@ -85,12 +114,21 @@ def int8_onnx(path: Path) -> Path:
 
         from onnxruntime.quantization import QuantType, quantize_dynamic
 
+        import onnx
+
         tmp = path.with_name(".model.int8.onnx.tmp")
+        source = path
+        model = onnx.load(str(path))
+        if unshare_gemm_weights(model):
+            source = path.with_name(".model.unshared.onnx.tmp")
+            onnx.save(model, str(source))
         logging.disable(logging.WARNING)  # its advice to pre-process is for static quantisation
         try:
-            quantize_dynamic(str(path), str(tmp), weight_type=QuantType.QInt8)
+            quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8)
         finally:
             logging.disable(logging.NOTSET)
+            if source != path:
+                source.unlink(missing_ok=True)
         tmp.replace(out)
     return out
 
