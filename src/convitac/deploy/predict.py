@@ -112,9 +112,8 @@ def int8_onnx(path: Path) -> Path:
     if not out.is_file() or out.stat().st_mtime < path.stat().st_mtime:
         import logging
 
-        from onnxruntime.quantization import QuantType, quantize_dynamic
-
         import onnx
+        from onnxruntime.quantization import QuantType, quantize_dynamic
 
         tmp = path.with_name(".model.int8.onnx.tmp")
         source = path
