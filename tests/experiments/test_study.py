@@ -151,6 +151,24 @@ def test_stage1_keys_differ_across_data_settings():
         assert stage1_key(build_config(None, {**TINY, key: value})) == stage1_key(base)
 
 
+def test_where_data_is_cached_is_not_part_of_a_cell():
+    """A sim-world study rerun with another --synthetic.cache recomputed every cell: the cache's
+    place and the number of loader / renderer processes do not change what a cell computes."""
+    from convitac.experiments.launch import config_key, stage1_key
+
+    base = build_config(None, TINY)
+    for key, value in (
+        ("synthetic.cache", "/elsewhere/sim"),
+        ("synthetic.workers", 2),
+        ("data.cache", "/elsewhere/cache"),
+        ("data.num_workers", 2),
+    ):
+        c = build_config(None, {**TINY, key: value})
+        assert config_key(c) == config_key(base), key
+        assert stage1_key(c) == stage1_key(base), key
+    assert config_key(build_config(None, {**TINY, "synthetic.noise": 0.1})) != config_key(base)
+
+
 def test_a_setting_added_at_its_default_keeps_the_stage1_key(monkeypatch):
     """Stage-1 encoders stay reusable when a later version adds a data option at its default
     (as data.background and data.normalize were added): only values off the default count."""
@@ -200,3 +218,18 @@ def test_label_fractions_share_stage1_and_subset_objects_by_class(tmp_path):
     assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1  # one Stage 1 for both
     assert (tmp_path / "label_efficiency.png").is_file()
     assert "labels of 25% of the training objects" in (tmp_path / "results.md").read_text()
+
+
+def test_one_seed_prints_no_interval_rather_than_nan():
+    from convitac.experiments.study import format_summary, summarize
+
+    row = {"val_macro_f1": 0.5, "test_macro_f1": 0.5, "wall_s": 1.0, "epochs_run": 3}
+    rows = [
+        {**row, "seed": 0, "variant": "a", "val_accuracy": 0.5, "test_accuracy": 0.4,
+         "params_mib": 1.0},
+        {**row, "seed": 0, "variant": "b", "val_accuracy": 0.6, "test_accuracy": 0.5,
+         "params_mib": 1.0},
+    ]  # fmt: skip
+    text = format_summary(summarize(rows, ["a", "b"], "a"), rows, "a")
+    assert "nan" not in text
+    assert "| b | 1 | +0.100 | - | 1/0/0 | - | - | +0.100 | - | 1/0/0 |" in text

@@ -33,14 +33,20 @@ from convitac.experiments.store import ResultStore
 
 # Keys of a run's config that say where and how it is written, not what it computes.
 PLACEMENT = ("name", "out_dir", "progress", "resume", "overwrite")
+# where things are stored or how many processes make them: not what a cell computes (the cache
+# holds the same frames wherever it is; loader and renderer processes give the same samples)
+STORAGE = {"data": ("cache", "num_workers"), "synthetic": ("cache", "workers")}
 LAUNCHERS = ("local", "submitit")
 
 
 def config_key(cfg: Config, *parts: Any) -> str:
     """The hash of the config values that differ from the defaults (so a key added later at its
-    default keeps every hash) and of ``parts``, without where the run is written."""
+    default keeps every hash) and of ``parts``, without where the run is written or where its
+    data is cached."""
     d, base = cfg.to_dict(), Config().to_dict()
     d["run"] = {k: v for k, v in d["run"].items() if k not in PLACEMENT}
+    for section, keys in STORAGE.items():
+        d[section] = {k: v for k, v in d[section].items() if k not in keys}
     d = {
         section: {k: v for k, v in values.items() if base.get(section, {}).get(k) != v}
         for section, values in d.items()
@@ -63,8 +69,8 @@ def stage1_key(cfg: Config) -> str:
         return {k: v for k, v in now.items() if k not in skip and default.get(k) != v}
 
     keep = {
-        "data": changed("data", ("task", "num_workers")),
-        "synthetic": changed("synthetic"),
+        "data": changed("data", ("task", *STORAGE["data"])),
+        "synthetic": changed("synthetic", STORAGE["synthetic"]),
         "contrastive": changed("contrastive"),
         "token_grid": c.model.token_grid,
         "seed": c.run.seed,

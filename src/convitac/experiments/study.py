@@ -313,6 +313,13 @@ def _p(p: float) -> str:
     return "-" if math.isnan(p) else f"{p:.3f}" if p >= 0.001 else "<0.001"
 
 
+def _ci(d: Any) -> str:
+    """A paired difference's 95% interval; ``-`` with one seed, where there is none."""
+    if math.isnan(d.low) or math.isnan(d.high):
+        return "-"
+    return f"[{d.low:+.3f}, {d.high:+.3f}]"
+
+
 def format_summary(
     summary: Mapping[str, Any],
     rows: Sequence[Mapping[str, Any]],
@@ -350,9 +357,8 @@ def format_summary(
             continue
         t, va = e["vs_reference"]["test_accuracy"], e["vs_reference"]["val_accuracy"]
         lines.append(
-            f"| {v} | {t.k} | {t.mean:+.3f} | [{t.low:+.3f}, {t.high:+.3f}] | {t.wtl} | {_p(t.p)} | "
-            f"{_p(e['holm']['test_accuracy'])} | {va.mean:+.3f} | [{va.low:+.3f}, {va.high:+.3f}] | "
-            f"{va.wtl} |"
+            f"| {v} | {t.k} | {t.mean:+.3f} | {_ci(t)} | {t.wtl} | {_p(t.p)} | "
+            f"{_p(e['holm']['test_accuracy'])} | {va.mean:+.3f} | {_ci(va)} | {va.wtl} |"
         )
     variants = list(summary)
     by = {(int(r["seed"]), r["variant"]): r for r in rows}
@@ -376,7 +382,7 @@ def format_summary(
                     [float(by[s, a]["test_accuracy"]) for s in pair],
                     [float(by[s, b]["test_accuracy"]) for s in pair],
                 )
-                cells.append(f"{d.mean:+.3f} [{d.low:+.3f}, {d.high:+.3f}] {d.wtl}")
+                cells.append(f"{d.mean:+.3f} {_ci(d)} {d.wtl}")
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
     lines += ["", "Per seed, test accuracy:", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
