@@ -108,3 +108,14 @@ def test_bench_command_takes_its_defaults_from_a_preset(tmp_path, capsys):
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "test_convitac at 32 px, 2+2 frames" in text and out.is_file()
+    assert "CEC: E^c on every frame at full size" in text
+    # the config's CEC setting is the one measured (the demo preset's cheap CEC)
+    cfg.write_text(cfg.read_text() + "  cec_frames: 1\n  cec_image_size: 16\n")
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "CEC: E^c on the last 1 frame(s) at 16 px" in text
+    rows = list(csv.DictReader(out.open()))
+    assert {(r["cec"], r["cec_frames"], r["cec_image_size"]) for r in rows} == {
+        ("True", "1", "16"),
+        ("False", "", ""),
+    }

@@ -115,10 +115,18 @@ def cmd_bench(args: argparse.Namespace, cfg: Config) -> int:
         repeats=args.repeats,
         precisions=args.precisions,
         device=args.device,
+        cec_frames=cfg.model.cec_frames,
+        cec_image_size=cfg.model.cec_image_size,
+    )
+    k, size = cfg.model.cec_frames, cfg.model.cec_image_size
+    setting = (
+        f"E^c on {f'the last {k} frame(s)' if k else 'every frame'} "
+        f"{f'at {size} px' if size else 'at full size'}"
     )
     print(
-        f"{args.model} at {args.image_size} px, {args.frames}+{args.frames} frames, median of "
-        f"{args.repeats} interleaved repeats (warm-up excluded), on {args.device}:"
+        f"{args.model} at {args.image_size} px, {args.frames}+{args.frames} frames, CEC: {setting} "
+        f"(--model.cec_frames, --model.cec_image_size), median of {args.repeats} interleaved "
+        f"repeats (warm-up excluded), on {args.device}:"
     )
     print(format_bench(rows))
     if args.out:

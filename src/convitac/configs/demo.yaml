@@ -11,6 +11,10 @@ synthetic:
   num_objects: 400  # world v3: at least 10 objects per material in val and in test
 model:
   name: convitac_micro
+  # the cheap CEC: E^c on the last frame at half size, decided on val over 5 seeds of world v3
+  # (val, cheap - full: +0.000; docs/reports/cec-default.md)
+  cec_frames: 1
+  cec_image_size: 32
 contrastive:
   encoder: vit_micro
   epochs: 15

@@ -56,8 +56,12 @@ def bench(
     conditionings: Sequence[str] = ("none", "both"),
     num_classes: int = 20,
     device: str = "cpu",
+    cec_frames: int | None = None,
+    cec_image_size: int | None = None,
 ) -> list[dict[str, Any]]:
-    """Measure every (conditioning, precision); returns one row each."""
+    """Measure every (conditioning, precision); returns one row each. ``cec_frames`` and
+    ``cec_image_size`` are CEC's inference setting (``model.cec_*``; None: every frame, full
+    size), so the overhead printed is that of the setting a config trains and exports."""
     for p in precisions:
         if p not in PRECISIONS:
             raise UserError(f"precision must be one of {sorted(PRECISIONS)}, got {p!r}")
@@ -71,6 +75,7 @@ def bench(
             vision_frames=frames,
             touch_frames=frames,
             conditioning=c,
+            **({"cec_frames": cec_frames, "cec_image_size": cec_image_size} if c != "none" else {}),
         )
         .to(dev)
         .eval()
@@ -107,6 +112,8 @@ def bench(
                 "precision": p,
                 "image_size": image_size,
                 "frames": frames,
+                "cec_frames": cec_frames if c != "none" else None,
+                "cec_image_size": cec_image_size if c != "none" else None,
                 "params_mib": param_mib(m.parameters()),
                 "trainable_mib": trainable,
                 "frozen_mib": param_mib(m.parameters()) - trainable,

@@ -24,7 +24,7 @@ smoke:
     synthetic.num_samples: 240
     synthetic.num_objects: 40
 demo:
-  description: numbers worth reading on the synthetic world; about 40 minutes of cell time per seed on 2 CPU cores
+  description: numbers worth reading on the synthetic world (world v3, trained to convergence on val); hours of cell time per seed on 2 CPU cores
   size: micro
   convitac: convitac_micro
   encoders: {dino: dino_vit_micro, vit: vit_micro, cnn: resnet_micro}
@@ -33,15 +33,16 @@ demo:
     data.image_size: 64
     data.vision_frames: 3
     data.touch_frames: 3
-    train.epochs: 8
+    train.epochs: 40  # at most: early stopping on val ends each cell (epochs_run is recorded)
+    train.patience: 5
     train.batch_size: 64
-    contrastive.epochs: 8
+    contrastive.epochs: 15
     contrastive.batch_size: 128
     contrastive.dino_out_dim: 256
     run.precision: 32-true
-  synthetic:
-    synthetic.num_samples: 1500
-    synthetic.num_objects: 80
+  synthetic:  # the demo preset's world v3: at least 10 objects per material in val and test
+    synthetic.num_samples: 3000
+    synthetic.num_objects: 400
 paper:
   description: the paper's settings (224 px, ViT-S/16 encoders, ResNet-18/50 baselines, 30 epochs, batch 16); for a GPU
   size: ""
