@@ -102,10 +102,15 @@ def test_supervised_baseline_trains_with_model_kwargs(tmp_path):
             "model.name": "test_vtfsa",
             "model.kwargs": "{tactile_input: difference}",
             "train.epochs": 1,
+            # the demo preset's cheap CEC: a baseline has no CEC, so it records null
+            "model.cec_frames": 1,
+            "model.cec_image_size": 16,
         },
     )
     res = train(cfg)
     assert res["spec"]["kwargs"]["tactile_input"] == "difference"
+    saved = (res["run_dir"] / "config.yaml").read_text()
+    assert "cec_frames: null" in saved and "cec_image_size: null" in saved
     assert (res["run_dir"] / "eval.json").is_file() and (
         res["run_dir"] / "export" / "model.safetensors"
     ).is_file()

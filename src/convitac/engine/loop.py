@@ -226,9 +226,15 @@ def check_run_dir(cfg: Config, path: Path) -> None:
         )
 
 
+# CEC's inference-cost settings: a preset may set them for ConViTac (the demo's cheap CEC); a
+# baseline trained from that preset runs without them, and its run records null
+CEC_INFERENCE_KEYS = ("cec_frames", "cec_image_size")
+
+
 def record_inputs(cfg: Config, sample: dict[str, Any], say: Callable[[str], None] = print) -> None:
-    """Make ``cfg`` say what the data gives: a folder's rows fix their own frame counts, so a
-    ``data.vision_frames`` that does not apply is replaced (with a note) before it is recorded."""
+    """Make ``cfg`` say what the data gives and what the model uses: a folder's rows fix their own
+    frame counts, so a ``data.vision_frames`` that does not apply is replaced (with a note) before
+    it is recorded; so are CEC's ``model.cec_frames`` / ``cec_image_size`` for a baseline."""
     from convitac.data.tasks import touch_streams
 
     streams = touch_streams(cfg.data)  # tactile sensors whose frames one sample concatenates
@@ -243,6 +249,16 @@ def record_inputs(cfg: Config, sample: dict[str, Any], say: Callable[[str], None
                 f"data, whose samples have {value}; recorded as {value}"
             )
             setattr(cfg.data, key, value)
+    from convitac.models.baselines import base_name
+
+    if base_name(cfg.model.name):  # a baseline has no CEC: a preset's CEC setting does not apply
+        for key in CEC_INFERENCE_KEYS:
+            if getattr(cfg.model, key) is not None:
+                say(
+                    f"note: model.{key} {getattr(cfg.model, key)} is CEC's setting and "
+                    f"{cfg.model.name} has no CEC; recorded as null"
+                )
+                setattr(cfg.model, key, None)
 
 
 class RunDir:

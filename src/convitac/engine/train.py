@@ -41,6 +41,7 @@ from convitac.engine.evaluate import (
     write_eval,
 )
 from convitac.engine.loop import (
+    CEC_INFERENCE_KEYS,
     RunDir,
     autocast_dtype,
     build_optimizer,
@@ -106,6 +107,8 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
     for key in (*CONVITAC_KEYS, "drop_rate"):
         value = getattr(m, key)
         if baseline and key in CONVITAC_KEYS:
+            if key in CEC_INFERENCE_KEYS:
+                continue  # not the baseline's: record_inputs records them as null, with a note
             if value != getattr(defaults, key):
                 raise UserError(
                     f"model.{key} is a ConViTac option; baseline {m.name!r} has no such axis "
