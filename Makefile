@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # torch first, on its own: pip then takes the wheel that fits this platform (override for CUDA etc.).
 TORCH_SPEC ?= "torch>=2.4" "torchvision>=0.19"
 
-.PHONY: venv demo test test-all lint bench clean
+.PHONY: venv demo test test-all lint docs bench clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -29,10 +29,14 @@ lint: venv
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/mypy src
 
+docs: venv
+	$(BIN)/python -m convitac.cli.reference docs/reference/cli.md
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
 bench: venv
 	$(BIN)/python benchmarks/bench_synthetic.py
 	$(BIN)/python benchmarks/bench_attention.py
 	$(BIN)/python benchmarks/bench_precision.py
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs site .pytest_cache
