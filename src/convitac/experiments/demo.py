@@ -131,8 +131,10 @@ def run_demo(
     print(table)
     print(
         "\nThis is one seed: an anecdote. For the evidence (4 variants incl. controls x 5 seeds, "
-        "paired intervals, ~20 min here):\n"
-        f"  convitac study --config demo --out {out_dir.parent / 'study'}"
+        "trained to convergence, paired intervals; about 2 hours of cells on 2 CPU cores; "
+        "docs/reports/study-v3.md):\n"
+        "  convitac study --config study --variants no_cec,learned,random_frozen,cec --seeds 0 1 2 "
+        f"3 4 --out {out_dir.parent / 'study'}"
     )
     (out_dir / "results.md").write_text(table + f"\n\nwall time: {wall:.0f}s\n")
     with (out_dir / "results.csv").open("w", newline="") as fh:
