@@ -83,3 +83,37 @@ def test_a_stale_claim_is_taken_over(tmp_path):
     assert not store.try_claim("k")  # another machine's live claim
     time.sleep(0.6)
     assert store.try_claim("k")  # too old: abandoned
+
+
+def test_submitit_local_jobs_are_not_killed_after_two_minutes(tmp_path, monkeypatch):
+    """submitit's local executor times a job out after 2 minutes by default; a cell on a busy
+    machine takes longer (the slow tables test failed so). Without --slurm.timeout_min the local
+    and debug executors get a day; a given timeout is passed on; SLURM keeps its own default."""
+    import types
+
+    from convitac.experiments import launch as launch_mod
+
+    seen: list[dict] = []
+
+    class FakeExecutor:
+        def __init__(self, folder, cluster=None):
+            self.cluster = cluster or "slurm"
+
+        def update_parameters(self, **kw):
+            seen.append(kw)
+
+        def submit(self, fn, *args):
+            return types.SimpleNamespace(result=lambda: None)
+
+    fake = types.SimpleNamespace(AutoExecutor=FakeExecutor)
+    monkeypatch.setattr("convitac.data.decode.optional_module", lambda *a: fake)
+    for cluster, slurm, want in (
+        ("local", {}, launch_mod.LOCAL_TIMEOUT_MIN),
+        ("debug", {}, launch_mod.LOCAL_TIMEOUT_MIN),
+        ("local", {"timeout_min": 30}, 30),
+        (None, {}, None),  # SLURM: its partition's default
+    ):
+        seen.clear()
+        launch = launch_mod.Launch(launcher="submitit", cluster=cluster, slurm=slurm)
+        launch_mod._run_submitit([], tmp_path, launch)
+        assert seen[0].get("timeout_min") == want, (cluster, slurm, seen)

@@ -37,6 +37,7 @@ PLACEMENT = ("name", "out_dir", "progress", "resume", "overwrite")
 # holds the same frames wherever it is; loader and renderer processes give the same samples)
 STORAGE = {"data": ("cache", "num_workers"), "synthetic": ("cache", "workers")}
 LAUNCHERS = ("local", "submitit")
+LOCAL_TIMEOUT_MIN = 24 * 60  # submitit's local / debug executors without --slurm.timeout_min
 
 
 def config_key(cfg: Config, *parts: Any) -> str:
@@ -312,6 +313,10 @@ def _run_submitit(todo: list[Job], out: Path, launch: Launch) -> None:
     executor = submitit.AutoExecutor(folder=str(out / "submitit" / "%j"), cluster=launch.cluster)
     params = {k: v for k, v in launch.slurm.items() if v is not None}
     timeout = params.pop("timeout_min", None)
+    if timeout is None and executor.cluster in ("local", "debug"):
+        # submitit's local executor kills a job after 2 minutes unless told otherwise: a cell on a
+        # busy machine takes longer (SLURM keeps its partition's default)
+        timeout = LOCAL_TIMEOUT_MIN
     extra = {f"slurm_{k}": v for k, v in params.items()}
     executor.update_parameters(name="convitac", **({"timeout_min": timeout} if timeout else {}))
     if executor.cluster == "slurm":
