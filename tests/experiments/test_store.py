@@ -107,6 +107,24 @@ def test_submitit_local_jobs_are_not_killed_after_two_minutes(tmp_path, monkeypa
 
     fake = types.SimpleNamespace(AutoExecutor=FakeExecutor)
     monkeypatch.setattr("convitac.data.decode.optional_module", lambda *a: fake)
+    # the local executor starts what is submitted at once: at most --jobs run together there
+    running, most = [0], [0]
+
+    class Handle:
+        def result(self):
+            running[0] -= 1
+
+    def submit(self, fn, *args):
+        running[0] += 1
+        most[0] = max(most[0], running[0])
+        return Handle()
+
+    FakeExecutor.submit = submit
+    jobs = [launch_mod.Job(key=f"k{i}", kind="train", config={}) for i in range(5)]
+    for cluster, n, want_most in (("local", 2, 2), ("local", 1, 1), (None, 1, 5)):
+        running[0] = most[0] = 0
+        launch_mod._run_submitit(jobs, tmp_path, launch_mod.Launch("submitit", n, cluster))
+        assert most[0] == want_most and running[0] == 0, (cluster, n, most)
     for cluster, slurm, want in (
         ("local", {}, launch_mod.LOCAL_TIMEOUT_MIN),
         ("debug", {}, launch_mod.LOCAL_TIMEOUT_MIN),

@@ -321,6 +321,13 @@ def _run_submitit(todo: list[Job], out: Path, launch: Launch) -> None:
     executor.update_parameters(name="convitac", **({"timeout_min": timeout} if timeout else {}))
     if executor.cluster == "slurm":
         executor.update_parameters(**extra)
-    handles = [executor.submit(run_one, j, str(out), launch.threads) for j in todo]
-    for h in handles:
-        h.result()
+    # SLURM queues what it cannot run yet; submitit's local executors start every job at once
+    # (150 processes on a laptop ran it out of memory), so there at most --jobs run together
+    wave = len(todo) if executor.cluster not in ("local", "debug") else max(1, launch.jobs)
+    for start in range(0, len(todo), max(1, wave)):
+        handles = [
+            executor.submit(run_one, j, str(out), launch.threads)
+            for j in todo[start : start + wave]
+        ]
+        for h in handles:
+            h.result()
