@@ -40,42 +40,42 @@ LAUNCHERS = ("local", "submitit")
 LOCAL_TIMEOUT_MIN = 24 * 60  # submitit's local / debug executors without --slurm.timeout_min
 
 
-def config_key(cfg: Config, *parts: Any) -> str:
-    """The hash of the config values that differ from the defaults (so a key added later at its
-    default keeps every hash) and of ``parts``, without where the run is written or where its
-    data is cached."""
+def _identity(cfg: Config) -> dict[str, dict[str, Any]]:
+    """Per section, the config values that differ from the defaults (so a key added later at its
+    default keeps every hash), without where the run is written or where its data is cached."""
     d, base = cfg.to_dict(), Config().to_dict()
-    d["run"] = {k: v for k, v in d["run"].items() if k not in PLACEMENT}
-    for section, keys in STORAGE.items():
-        d[section] = {k: v for k, v in d[section].items() if k not in keys}
-    d = {
-        section: {k: v for k, v in values.items() if base.get(section, {}).get(k) != v}
+    skip = {"run": PLACEMENT, **STORAGE}
+    return {
+        section: {
+            k: v
+            for k, v in values.items()
+            if k not in skip.get(section, ()) and base.get(section, {}).get(k) != v
+        }
         for section, values in d.items()
         if isinstance(values, dict)
     }
-    blob = json.dumps([d, *parts], sort_keys=True, default=str)
+
+
+def config_key(cfg: Config, *parts: Any) -> str:
+    """The hash of :func:`_identity` and of ``parts``."""
+    blob = json.dumps([_identity(cfg), *parts], sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
 def stage1_key(cfg: Config) -> str:
     """What a ConViTac Stage 1 depends on: every data and synthetic setting (the pairs it sees),
     the contrastive section, the token grid, the seed and the precision. Not the task, the
-    Stage-2 schedule or the labelled fraction: Stage 1 uses no labels."""
-    c, base = copy.deepcopy(cfg), Config()
-
-    def changed(section: str, skip: tuple[str, ...] = ()) -> dict[str, Any]:
-        # values at their default are left out, as in config_key: a setting added later at its
-        # default keeps every Stage-1 key (and so every pretrained encoder) valid
-        now, default = vars(getattr(c, section)), vars(getattr(base, section))
-        return {k: v for k, v in now.items() if k not in skip and default.get(k) != v}
-
+    Stage-2 schedule or the labelled fraction: Stage 1 uses no labels. Values at their default are
+    left out, as in :func:`config_key`, so every pretrained encoder stays valid when a setting is
+    added later."""
+    ident = _identity(cfg)
     keep = {
-        "data": changed("data", ("task", *STORAGE["data"])),
-        "synthetic": changed("synthetic", STORAGE["synthetic"]),
-        "contrastive": changed("contrastive"),
-        "token_grid": c.model.token_grid,
-        "seed": c.run.seed,
-        "precision": c.run.precision,
+        "data": {k: v for k, v in ident["data"].items() if k != "task"},
+        "synthetic": ident["synthetic"],
+        "contrastive": ident["contrastive"],
+        "token_grid": cfg.model.token_grid,
+        "seed": cfg.run.seed,
+        "precision": cfg.run.precision,
     }
     blob = json.dumps(keep, sort_keys=True, default=str)
     return "s1-" + hashlib.sha1(blob.encode()).hexdigest()[:12]
