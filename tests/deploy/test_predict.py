@@ -10,7 +10,9 @@ from PIL import Image
 
 import convitac
 from convitac.cli import main
-from convitac.config import build_config
+from convitac.config import build_config, config_from_dict
+from convitac.deploy.predict import Prediction
+from convitac.engine.saved import run_config
 from convitac.engine.train import train
 from convitac.errors import DataError, UserError
 from tests.engine.test_engine import TINY
@@ -384,3 +386,42 @@ def test_int8_of_a_weight_two_gemms_share(tmp_path):
     want = ort.InferenceSession(str(path)).run(None, feed)[0]
     got = ort.InferenceSession(str(q)).run(None, feed)[0]
     assert np.abs(got - want).max() < 0.1 * np.abs(want).max()
+
+
+def _reliance_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[2] / "benchmarks" / "modality_reliance.py"
+    spec = importlib.util.spec_from_file_location("modality_reliance", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_modality_reliance_rebuilds_the_run_and_swaps_one_modality(trained, monkeypatch):
+    _, res, _ = trained
+    mod = _reliance_module()
+    s = mod.scores(res["run_dir"], seed=0)
+    # the run's own world, split and export: the true pairs give the recorded test accuracy
+    assert s["true pairs"] == pytest.approx(res["test"]["accuracy"], abs=1e-6)
+
+    # a predictor that reads only the camera frames (a lookup from each test sample's camera
+    # frames to its label) keeps its accuracy when touch is swapped, and loses it when vision is
+    cfg = config_from_dict(run_config(res["run_dir"]))
+    test = convitac.create_dataset(cfg)["test"]
+    batch = test.get_batch(np.arange(len(test)))
+    truth = {
+        v.tobytes(): int(y)
+        for v, y in zip(
+            batch["vision"].numpy(), batch["labels"][cfg.data.task].numpy(), strict=True
+        )
+    }
+
+    def vision_only(self, vision, touch, top_k=3):
+        return [Prediction(truth[v.tobytes()], "", 1.0, []) for v in vision]
+
+    monkeypatch.setattr(convitac.Predictor, "predict_batch", vision_only)
+    s = mod.scores(res["run_dir"], seed=0)
+    assert s["true pairs"] == 1.0 and s["touch from another sample"] == 1.0
+    assert s["vision from another sample"] < 1.0
