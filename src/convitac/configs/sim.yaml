@@ -9,10 +9,14 @@ data:
 synthetic:
   world: sim
   num_samples: 1600
-  num_objects: 160  # 20 objects per material: 12 / 4 / 4 for train / val / test
+  num_objects: 320  # 40 objects per material: 24 / 8 / 8 for train / val / test (160 gave val 0.44)
   workers: 2
 model:
   name: convitac_micro
+  cec_frames: 1  # the cheap CEC, decided on val over the sim study's 5 seeds (docs/reports/cec-default.md)
+  cec_image_size: 32
+  kwargs:
+    patch_size: 8  # 8x8 tokens per 64 px frame; patch 16 (4x4) reached val 0.44 (docs/reports/sim.md)
 contrastive:
   encoder: vit_micro
   epochs: 30
