@@ -123,7 +123,11 @@ def int8_onnx(path: Path) -> Path:
             onnx.save(model, str(source))
         logging.disable(logging.WARNING)  # its advice to pre-process is for static quantisation
         try:
-            quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8)
+            # 7-bit weights (reduce_range): with full 8-bit int8 weights and uint8 activations
+            # the x86 u8s8 kernels can saturate their 16-bit pair sums; seen on this project's
+            # CPU with onnxruntime 1.32 as errors of 25% of the output on a 4x4 MatMul
+            # (tests/deploy/test_predict.py::test_int8_of_a_weight_two_gemms_share)
+            quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8, reduce_range=True)
         finally:
             logging.disable(logging.NOTSET)
             if source != path:
