@@ -21,18 +21,23 @@ import numpy as np
 import torch
 
 import convitac
-from convitac.config import config_from_dict
-from convitac.engine.saved import run_config
+from convitac.config import Config
+from convitac.engine.saved import data_for_model, run_config
 from convitac.explain.scores import derangement
 
 
-def scores(run: Path, seed: int) -> dict[str, float]:
-    cfg = config_from_dict(run_config(run))
-    test = convitac.create_dataset(cfg)["test"]
+def test_batch(run: Path) -> tuple[dict, np.ndarray]:
+    """The whole test split of the data ``run`` was trained on, as one batch, and its labels."""
+    task = run_config(run)["data"]["task"]
+    test = data_for_model(run, Config(), task, "test", {}, explicit_config=False)["test"]
     batch = test.get_batch(np.arange(len(test)))
-    y = batch["labels"][cfg.data.task].numpy()
+    return batch, batch["labels"][task].numpy()
+
+
+def scores(run: Path, seed: int) -> dict[str, float]:
+    batch, y = test_batch(run)
     vision, touch = batch["vision"].numpy(), batch["touch"].numpy()
-    other = derangement(len(test), seed=seed)
+    other = derangement(len(y), seed=seed)
     predictor = convitac.Predictor.from_pretrained(run, runtime="torch")
     out = {}
     for name, (v, t) in {

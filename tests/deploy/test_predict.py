@@ -10,9 +10,8 @@ from PIL import Image
 
 import convitac
 from convitac.cli import main
-from convitac.config import build_config, config_from_dict
+from convitac.config import build_config
 from convitac.deploy.predict import Prediction
-from convitac.engine.saved import run_config
 from convitac.engine.train import train
 from convitac.errors import DataError, UserError
 from tests.engine.test_engine import TINY
@@ -412,15 +411,8 @@ def test_modality_reliance_rebuilds_the_run_and_swaps_one_modality(trained, monk
 
     # a predictor that reads only the camera frames (a lookup from each test sample's camera
     # frames to its label) keeps its accuracy when touch is swapped, and loses it when vision is
-    cfg = config_from_dict(run_config(res["run_dir"]))
-    test = convitac.create_dataset(cfg)["test"]
-    batch = test.get_batch(np.arange(len(test)))
-    truth = {
-        v.tobytes(): int(y)
-        for v, y in zip(
-            batch["vision"].numpy(), batch["labels"][cfg.data.task].numpy(), strict=True
-        )
-    }
+    batch, labels = mod.test_batch(res["run_dir"])
+    truth = {v.tobytes(): int(y) for v, y in zip(batch["vision"].numpy(), labels, strict=True)}
 
     def vision_only(self, vision, touch, top_k=3):
         return [Prediction(truth[v.tobytes()], "", 1.0, []) for v in vision]
