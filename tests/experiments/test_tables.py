@@ -123,6 +123,33 @@ def test_a_table_without_a_column_for_the_data_is_skipped_or_an_error(tmp_path):
         load_table(bad)
 
 
+def test_tasks_narrow_the_columns_and_a_later_full_run_reuses_their_cells(tmp_path):
+    two_cols = {
+        "synthetic": [{"task": "material", "paper": "TaG"}, {"task": "grasp", "paper": "FoS"}]
+    }
+    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:1], columns=two_cols))
+    out = tmp_path / "out"
+    run_tables([str(path)], "synthetic", [0], "smoke", out, FAST, progress=False, tasks=["grasp"])
+    rows = list(csv.DictReader((out / "table_tiny.csv").open()))
+    assert [r["column"] for r in rows] == ["grasp"]
+    assert len(list((out / "cells").glob("*.json"))) == 1
+    grasp_acc = rows[0]["test_accuracy"]
+    (grasp_cell,) = (out / "cells").glob("*.json")
+    written = grasp_cell.stat().st_mtime_ns
+
+    run_tables([str(path)], "synthetic", [0], "smoke", out, FAST, progress=False)
+    rows = list(csv.DictReader((out / "table_tiny.csv").open()))
+    assert sorted(r["column"] for r in rows) == ["grasp", "material"]
+    assert [r["test_accuracy"] for r in rows if r["column"] == "grasp"] == [grasp_acc]
+    assert len(list((out / "cells").glob("*.json"))) == 2  # only the material cell was added
+    assert grasp_cell.stat().st_mtime_ns == written  # the grasp cell was reused, not rerun
+
+    with pytest.raises(ValueError, match="--tasks hardness: no column"):
+        run_tables(
+            [str(path)], "synthetic", [0], "smoke", out, FAST, progress=False, tasks=["hardness"]
+        )
+
+
 def test_cli_tables_and_probe(tmp_path, capsys):
     spec = dict(TABLE, rows=TABLE["rows"][:1], reference="Concat")
     path = _yaml(tmp_path, spec)

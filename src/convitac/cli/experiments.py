@@ -84,6 +84,7 @@ def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
         cfg.run.progress,
         command_line(),
         launch_from_args(args),
+        args.tasks,
     )
     for tid, f in res["files"].items():
         if tid != "readme":
@@ -189,5 +190,12 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds")
     p.add_argument("--budget", default="smoke", help="smoke | demo | paper")
+    p.add_argument(
+        "--tasks",
+        nargs="+",
+        default=None,
+        help="only the columns of these tasks (material, hardness, roughness, grasp); default "
+        "every column. A later run into the same --out reuses the finished cells",
+    )
     p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")
     add_launch_args(p)

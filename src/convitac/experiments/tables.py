@@ -100,6 +100,20 @@ def load_table(table: int | str | Path) -> dict[str, Any]:
     return spec
 
 
+def select_tasks(spec: dict[str, Any], data: str, tasks: Sequence[str] | None) -> dict[str, Any]:
+    """``spec`` with the columns on ``data`` narrowed to ``tasks`` (a table left without a column
+    on ``data`` is then skipped like a table that never had one)."""
+    if tasks is None or data not in spec["columns"]:
+        return spec
+    spec = copy.deepcopy(spec)
+    kept = [c for c in spec["columns"][data] if c["task"] in tasks]
+    if kept:
+        spec["columns"][data] = kept
+    else:
+        del spec["columns"][data]
+    return spec
+
+
 def load_budget(name: str) -> dict[str, Any]:
     budgets = _read_yaml("budgets")
     if name not in budgets:
@@ -147,19 +161,34 @@ def run_tables(
     progress: bool = True,
     command: str | None = None,
     launch: Launch | None = None,
+    tasks: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``."""
+    """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``.
+
+    ``tasks`` keeps only the columns of those tasks (``None``: every column), so a part of the
+    tables can be run, and later the rest into the same ``out``: finished cells are reused.
+    """
     if data not in DATASETS:
         raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
+    budget = load_budget(budget_name)
+    specs = [select_tasks(load_table(t), data, tasks) for t in tables]
+    if tasks is not None:
+        have = {c["task"] for s in specs for c in s["columns"].get(data, [])}
+        missing = [t for t in tasks if t not in have]
+        if missing:
+            raise UserError(
+                f"--tasks {' '.join(missing)}: no column of the tables {list(tables)} on {data} "
+                f"has that task (their tasks: {', '.join(sorted(have)) or 'none of those asked'})"
+            )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    budget = load_budget(budget_name)
-    specs = [load_table(t) for t in tables]
     runnable = [s for s in specs if data in s["columns"]]
     for s in specs:
         if s not in runnable:
             print(
-                f"table {s['id']}: no {data} column (columns: {', '.join(s['columns'])}); skipped"
+                f"table {s['id']}: no {data} column"
+                + (f" of the tasks {', '.join(tasks)}" if tasks is not None else "")
+                + f" (columns: {', '.join(s['columns'])}); skipped"
             )
     if not runnable:
         raise UserError(f"none of the tables {list(tables)} has a column on {data}")
