@@ -150,6 +150,32 @@ def test_tasks_narrow_the_columns_and_a_later_full_run_reuses_their_cells(tmp_pa
         )
 
 
+def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):
+    preset = tmp_path / "small_world.yaml"
+    preset.write_text(
+        yaml.safe_dump(
+            {
+                "data": {"dataset": "synthetic"},
+                "synthetic": {"num_samples": 120, "num_objects": 24},
+                "probe": {"epochs": 4},
+            }
+        )
+    )
+    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:1]))
+    out = tmp_path / "out"
+    run_tables([str(path)], "synthetic", [0], "smoke", out, progress=False, preset=str(preset))
+    (cfg_file,) = (out / "runs").glob("seed0/*/config.yaml")
+    cfg = yaml.safe_load(cfg_file.read_text())
+    # the preset's world, not the smoke budget's (240 samples, 40 objects); the budget's schedule
+    assert cfg["synthetic"]["num_samples"] == 120 and cfg["synthetic"]["num_objects"] == 24
+    assert cfg["train"]["epochs"] == 1 and cfg["data"]["image_size"] == 32
+    assert f"applied to the `{preset}` preset" in (out / "README.md").read_text()
+    with pytest.raises(ValueError, match="is a touch_and_go config"):
+        run_tables(
+            [str(path)], "synthetic", [0], "smoke", out, progress=False, preset="touch_and_go"
+        )
+
+
 def test_cli_tables_and_probe(tmp_path, capsys):
     spec = dict(TABLE, rows=TABLE["rows"][:1], reference="Concat")
     path = _yaml(tmp_path, spec)

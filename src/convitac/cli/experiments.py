@@ -85,6 +85,7 @@ def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
         command_line(),
         launch_from_args(args),
         args.tasks,
+        args.config,
     )
     for tid, f in res["files"].items():
         if tid != "readme":

@@ -162,11 +162,16 @@ def run_tables(
     command: str | None = None,
     launch: Launch | None = None,
     tasks: Sequence[str] | None = None,
+    preset: str | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``.
 
     ``tasks`` keeps only the columns of those tasks (``None``: every column), so a part of the
     tables can be run, and later the rest into the same ``out``: finished cells are reused.
+    ``preset`` is the config the cells start from (a preset name or YAML path; default ``demo``
+    on the synthetic world, else the dataset's preset), e.g. ``sim`` for the sim world. The
+    budget's schedule applies on top of it; the budget's ``synthetic`` sizes (the demo world's)
+    only when no preset is given, since a preset brings its own world.
     """
     if data not in DATASETS:
         raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
@@ -192,14 +197,19 @@ def run_tables(
             )
     if not runnable:
         raise UserError(f"none of the tables {list(tables)} has a column on {data}")
-    preset = "demo" if data == "synthetic" else data
+    given = preset is not None
+    preset = preset if given else ("demo" if data == "synthetic" else data)
     over = dict(budget.get("overrides") or {})
-    if data == "synthetic":
+    if data == "synthetic" and not given:
         over.update(budget.get("synthetic") or {})
     over.update(PROTOCOLS.get(data, {}))
     over.update(overrides or {})
     over = {k: v for k, v in over.items() if v is not None or k.startswith(("probe.", "train."))}
     base = build_config(preset, over)
+    if base.data.dataset != data:
+        raise UserError(
+            f"--config {preset} is a {base.data.dataset} config (data.dataset), but --data is {data}"
+        )
     base.run.progress = False
 
     # Every cell, in order: (table spec, row, column, seed, cell key); and the jobs behind them.
@@ -256,7 +266,7 @@ def run_tables(
         }
     readme = out / "README.md"
     readme.write_text(
-        _readme(runnable, data, seeds, budget_name, budget, over, wall, store, command)
+        _readme(runnable, data, seeds, budget_name, budget, preset, over, wall, store, command)
     )
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}
@@ -460,6 +470,7 @@ def _readme(
     seeds: Sequence[int],
     budget_name: str,
     budget: dict[str, Any],
+    preset: str,
     over: dict[str, Any],
     wall: float,
     store: ResultStore,
@@ -485,7 +496,7 @@ def _readme(
         "",
         f"- seeds: {', '.join(map(str, seeds))}",
         f"- budget: {budget.get('description', '')}",
-        f"- overrides applied to the `{'demo' if data == 'synthetic' else data}` preset: "
+        f"- overrides applied to the `{preset}` preset: "
         + ", ".join(f"`{k}={v}`" for k, v in over.items()),
         f"- wall time of this invocation: {wall:.0f} s; jobs in the store: {len(finished)}, "
         f"{cell_s:.0f} s of job time in all (a resumed run reuses finished jobs)",
