@@ -21,6 +21,7 @@ TABLE = {
         {"name": "SSVTP", "model": "ssvtp"},
     ],
     "paper": {"Concat": {"TaG": 79.3}, "STAM": {"TaG": 52.6}},
+    "pairs": [["SSVTP", "STAM"]],
 }
 FAST = {"synthetic.num_samples": 160, "synthetic.num_objects": 24, "probe.epochs": 4}
 
@@ -74,6 +75,12 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
     d = paired([acc["STAM", 0], acc["STAM", 1]], [acc["Concat", 0], acc["Concat", 1]])
     md = files["md"].read_text()
     assert f"| STAM | {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wtl} " in md
+    # the table's own pairs, with the same statistics (one pair: Holm leaves p as it is)
+    e = paired([acc["SSVTP", 0], acc["SSVTP", 1]], [acc["STAM", 0], acc["STAM", 1]])
+    assert (
+        f"| SSVTP - STAM | {100 * e.mean:+.1f} [{100 * e.low:+.1f}, {100 * e.high:+.1f}] "
+        f"{e.wtl} p(Holm) " in md
+    )
     assert all(r["epochs_run"] for r in rows)  # every cell records how far it trained
     assert "| STAM |" in md and "52.6" in md and "paper (their data: TaG)" in md
     ssl = [r for r in rows if r["row"] == "SSVTP"]
@@ -120,6 +127,9 @@ def test_a_table_without_a_column_for_the_data_is_skipped_or_an_error(tmp_path):
         run_tables([str(path)], "imagenet", [0], "smoke", tmp_path / "o", {}, progress=False)
     bad = _yaml(tmp_path, dict(TABLE, reference="Nobody"), "bad.yaml")
     with pytest.raises(ValueError, match="reference 'Nobody' is not a row"):
+        load_table(bad)
+    bad = _yaml(tmp_path, dict(TABLE, pairs=[["SSVTP", "Nobody"]]), "bad_pair.yaml")
+    with pytest.raises(ValueError, match="'pairs' must be \\[row, row\\]"):
         load_table(bad)
 
 

@@ -2,7 +2,9 @@
 
 Each table is a YAML file in ``convitac/configs/tables/`` listing its rows (a model plus config
 overrides, and for ConViTac the contrastive encoder: ``dino``, ``vit`` or ``cnn``), its columns per
-dataset (a task, and the paper column it corresponds to) and the paper's numbers. A budget
+dataset (a task, and the paper column it corresponds to), the paper's numbers, and ``pairs``: the
+comparisons a claim needs besides the reference row (Table V: each fusion with CEC against itself
+without and against its controls), paired over seeds like the reference. A budget
 (``budgets.yaml``: ``smoke``, ``demo``, ``paper``) picks the registered sizes and the schedule.
 A new row is a config change.
 
@@ -97,6 +99,12 @@ def load_table(table: int | str | Path) -> dict[str, Any]:
     names = [r["name"] for r in spec["rows"]]
     if spec["reference"] not in names:
         raise UserError(f"table {table}: reference {spec['reference']!r} is not a row ({names})")
+    for pair in spec.get("pairs") or []:
+        if not (isinstance(pair, list) and len(pair) == 2 and all(p in names for p in pair)):
+            raise UserError(
+                f"table {table}: every entry of 'pairs' must be [row, row] of its rows ({names}), "
+                f"got {pair!r}"
+            )
     return spec
 
 
@@ -327,11 +335,34 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
         adjusted = holm([out["cells"][n, task]["vs_reference"].p for n in family])
         for n, p_adj in zip(family, adjusted, strict=True):
             out["cells"][n, task]["holm"] = p_adj
+        # the table's other comparisons (``pairs``: [row, against]), Holm over them per column
+        found = []
+        for a, b in spec.get("pairs") or []:
+            both = [s for s in seeds if (a, task, s) in by and (b, task, s) in by]
+            if both:
+                d = paired(
+                    [float(by[a, task, s]["test_accuracy"]) for s in both],
+                    [float(by[b, task, s]["test_accuracy"]) for s in both],
+                )
+                found.append((a, b, d))
+        adjusted = holm([d.p for _, _, d in found])
+        for (a, b, d), p_adj in zip(found, adjusted, strict=True):
+            out.setdefault("pairs", {})[a, b, task] = {"diff": d, "holm": p_adj}
     return out
 
 
 def _p(p: float) -> str:
     return "-" if p != p else f"{p:.3f}" if p >= 0.001 else "<0.001"
+
+
+def _diff(d: Any, p_holm: float) -> str:
+    """A paired difference in accuracy points: mean [95% CI] W/T/L p(Holm)."""
+    if d.k < 2:
+        return f"{100 * d.mean:+.1f} (K=1)"
+    return (
+        f"{100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wtl} "
+        f"p(Holm) {_p(p_holm)}"
+    )
 
 
 def _paper(spec: dict[str, Any], row: str, column: dict[str, Any]) -> str:
@@ -389,16 +420,23 @@ def format_table(
         for c in cols:
             e = summary["cells"].get((row["name"], c["task"]))
             d = e.get("vs_reference") if e else None
-            if d is None:
-                cells += " - |"
-            elif d.k < 2:
-                cells += f" {100 * d.mean:+.1f} (K=1) |"
-            else:
-                cells += (
-                    f" {100 * d.mean:+.1f} [{100 * d.low:+.1f}, {100 * d.high:+.1f}] {d.wtl} "
-                    f"p(Holm) {_p(e.get('holm', float('nan')))} |"
-                )
+            cells += " - |" if d is None else f" {_diff(d, e.get('holm', float('nan')))} |"
         lines.append(f"| {row['name']} |" + cells)
+    if summary.get("pairs"):
+        lines += [
+            "",
+            "The table's other comparisons (first - second, test accuracy points, the same "
+            "statistics; Holm over these pairs per column):",
+            "",
+            "| Comparison |" + "".join(f" {c['task']} |" for c in cols),
+            "|---|" + "---|" * len(cols),
+        ]
+        for a, b in spec.get("pairs") or []:
+            cells = ""
+            for c in cols:
+                e = summary["pairs"].get((a, b, c["task"]))
+                cells += f" {_diff(e['diff'], e['holm'])} |" if e else " - |"
+            lines.append(f"| {a} - {b} |" + cells)
     over = [
         (row["name"], c["task"], summary["cells"][row["name"], c["task"]]["best_test_over_epochs"])
         for row in spec["rows"]

@@ -1,8 +1,8 @@
 # Budgets of `convitac tables`: which registered sizes the rows use and the schedule.
 # `models` maps a row's model (or `convitac`) to a name suffix/prefix; `encoders` maps a row's
 # contrastive encoder (dino | vit | cnn) to a registered encoder; `overrides` are dotted config
-# keys applied on top of the dataset's preset (synthetic: `demo`); `synthetic` only on the
-# synthetic world.
+# keys applied on top of the dataset's preset (synthetic: `demo`, or the one `--config` names);
+# `synthetic` (the world's size) only on the demo preset's world, as a named preset brings its own.
 smoke:
   description: proves the pipeline (tiny models, one epoch); about a minute per seed on 2 CPU cores
   size: test

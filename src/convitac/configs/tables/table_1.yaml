@@ -26,6 +26,10 @@ rows:
   - {name: "VT CMC, random frozen trunk (ours)", model: vt_cmc, overrides: {probe.trunk: random}}
   - {name: "SSVTP, random frozen trunk (ours)", model: ssvtp, overrides: {probe.trunk: random}}
   - {name: "MViTac, random frozen trunk (ours)", model: mvitac, overrides: {probe.trunk: random}}
+pairs:  # each self-supervised baseline against its probe on a random frozen trunk
+  - [VT CMC, "VT CMC, random frozen trunk (ours)"]
+  - [SSVTP, "SSVTP, random frozen trunk (ours)"]
+  - [MViTac, "MViTac, random frozen trunk (ours)"]
 paper:
   Chance: {TaG Category: 18.6, TaG Hard/Soft: 66.1, TaG Rough/Smooth: 56.3, OFR Category: 13.8, OFR Hard/Soft: 50.6, OFR Rough/Smooth: 49.0}
   VT CMC: {TaG Category: 68.6, TaG Hard/Soft: 87.1, TaG Rough/Smooth: 82.4, OFR Category: 29.5, OFR Hard/Soft: 59.8, OFR Rough/Smooth: 65.6}

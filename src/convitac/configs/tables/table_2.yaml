@@ -19,6 +19,10 @@ rows:
   - {name: "VT CMC, random frozen trunk (ours)", model: vt_cmc, overrides: {probe.trunk: random}}
   - {name: "SSVTP, random frozen trunk (ours)", model: ssvtp, overrides: {probe.trunk: random}}
   - {name: "MViTac, random frozen trunk (ours)", model: mvitac, overrides: {probe.trunk: random}}
+pairs:  # each self-supervised baseline against its probe on a random frozen trunk
+  - [VT CMC, "VT CMC, random frozen trunk (ours)"]
+  - [SSVTP, "SSVTP, random frozen trunk (ours)"]
+  - [MViTac, "MViTac, random frozen trunk (ours)"]
 paper:
   Chance: {FoS: 50.8}
   VT CMC: {FoS: 56.3}

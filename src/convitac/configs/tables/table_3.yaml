@@ -17,6 +17,12 @@ rows:
   - {name: DINO, model: convitac, encoder: dino}
   - {name: "learned queries, no encoder (ours)", model: convitac, overrides: {model.conditioning: both, model.conditioning_source: learned}}
   - {name: "DINO layout, random frozen (ours)", model: convitac, encoder: dino, overrides: {model.conditioning_source: random_frozen}}
+pairs:  # the paper's order (DINO > ViT > CNN), and DINO against the two controls
+  - [DINO, ViT]
+  - [ViT, CNN]
+  - [DINO, CNN]
+  - [DINO, "learned queries, no encoder (ours)"]
+  - [DINO, "DINO layout, random frozen (ours)"]
 paper:
   Baseline: {TaG: 79.3, FoS: 77.0, OFR: 50.7}
   CNN: {TaG: 84.2, FoS: 84.1, OFR: 52.4}

@@ -17,6 +17,11 @@ rows:
   - {name: V+T, model: convitac, encoder: dino, overrides: {model.conditioning: both}}
   - {name: "V+T, learned queries (ours)", model: convitac, overrides: {model.conditioning: both, model.conditioning_source: learned}}
   - {name: "V+T, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.conditioning: both, model.conditioning_source: random_frozen}}
+pairs:  # both modalities against one, and against the two controls
+  - [V+T, Vision]
+  - [V+T, Touch]
+  - [V+T, "V+T, learned queries (ours)"]
+  - [V+T, "V+T, random frozen E^c (ours)"]
 paper:
   None: {TaG: 79.3, FoS: 77.0, OFR: 50.7}
   Vision: {TaG: 84.4, FoS: 82.8, OFR: 56.1}

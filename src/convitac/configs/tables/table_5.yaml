@@ -23,6 +23,16 @@ rows:
   - {name: SWS-Con, model: convitac, encoder: dino, overrides: {model.fusion: sws}}
   - {name: "SWS, learned queries (ours)", model: convitac, overrides: {model.fusion: sws, model.conditioning: both, model.conditioning_source: learned}}
   - {name: "SWS, random frozen E^c (ours)", model: convitac, encoder: dino, overrides: {model.fusion: sws, model.conditioning_source: random_frozen}}
+pairs:  # each fusion with CEC against itself without, and against the two controls
+  - [Add-Con, Add]
+  - [Add-Con, "Add, learned queries (ours)"]
+  - [Add-Con, "Add, random frozen E^c (ours)"]
+  - [Concat-Con, Concat]
+  - [Concat-Con, "Concat, learned queries (ours)"]
+  - [Concat-Con, "Concat, random frozen E^c (ours)"]
+  - [SWS-Con, SWS]
+  - [SWS-Con, "SWS, learned queries (ours)"]
+  - [SWS-Con, "SWS, random frozen E^c (ours)"]
 paper:
   Add: {TaG: 77.5, FoS: 77.4, OFR: 48.9}
   Add-Con: {TaG: 80.8, FoS: 82.5, OFR: 56.3}
