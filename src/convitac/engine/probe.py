@@ -208,13 +208,14 @@ def probe(
     from convitac.data.tasks import class_names
     from convitac.engine.train import input_spec
 
+    names = class_names(declared, task, num_classes)
     spec = {
         "name": pre_spec["name"],
         "kwargs": kwargs,
         "contrastive": None,
         "task": task,
         "num_classes": num_classes,
-        "class_names": class_names(declared, task, num_classes),
+        "class_names": names,
         "input": input_spec(kwargs),
         "precision": "32-true",
         "stage": "probe",
@@ -257,7 +258,7 @@ def probe(
         from convitac.engine.evaluate import eval_report, write_eval
 
         report_test = eval_report(
-            task, "test", out / "export", spec["class_names"], result["test"], best_epoch=selected
+            task, "test", out / "export", names, result["test"], best_epoch=selected
         )
         write_eval(out, report_test, f"probe {pre_spec['name']}, {task}, test")
         print(
@@ -267,7 +268,7 @@ def probe(
             f"best test over epochs {report['best_test_over_epochs']['accuracy']:.3f} (selected on "
             "test: the published protocol, not a headline)"
         )
-        print(format_confusion(result["test"]["confusion"], spec["class_names"]))
+        print(format_confusion(result["test"]["confusion"], names))
     result["best_test_over_epochs"] = report["best_test_over_epochs"]["accuracy"]
     result["params_mib"] = param_mib(model.parameters())
     result["trainable_mib"] = param_mib(head.parameters())

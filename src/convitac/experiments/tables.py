@@ -205,18 +205,18 @@ def run_tables(
             )
     if not runnable:
         raise UserError(f"none of the tables {list(tables)} has a column on {data}")
-    given = preset is not None
-    preset = preset if given else ("demo" if data == "synthetic" else data)
+    base_name = preset or ("demo" if data == "synthetic" else data)
     over = dict(budget.get("overrides") or {})
-    if data == "synthetic" and not given:
+    if data == "synthetic" and preset is None:
         over.update(budget.get("synthetic") or {})
     over.update(PROTOCOLS.get(data, {}))
     over.update(overrides or {})
     over = {k: v for k, v in over.items() if v is not None or k.startswith(("probe.", "train."))}
-    base = build_config(preset, over)
+    base = build_config(base_name, over)
     if base.data.dataset != data:
         raise UserError(
-            f"--config {preset} is a {base.data.dataset} config (data.dataset), but --data is {data}"
+            f"--config {base_name} is a {base.data.dataset} config (data.dataset), but --data is "
+            f"{data}"
         )
     base.run.progress = False
 
@@ -274,7 +274,7 @@ def run_tables(
         }
     readme = out / "README.md"
     readme.write_text(
-        _readme(runnable, data, seeds, budget_name, budget, preset, over, wall, store, command)
+        _readme(runnable, data, seeds, budget_name, budget, base_name, over, wall, store, command)
     )
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}

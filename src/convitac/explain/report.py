@@ -175,7 +175,7 @@ def score_maps(
     ]
     other = [
         (energy_share(maps[j], m), pointing_hit(maps[j], m))
-        for j, m in zip(shuffle, regions, strict=True)
+        for j, m in zip(shuffle.tolist(), regions, strict=True)
     ]
     e, p = np.array([v[0] for v in own]), np.array([v[1] for v in own], dtype=float)
     return {
