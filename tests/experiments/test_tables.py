@@ -102,10 +102,10 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
 
 
 def test_identical_cells_of_two_tables_run_once(tmp_path):
-    one = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:2]), "one.yaml")
+    one = _yaml(tmp_path, dict(TABLE, pairs=[], rows=TABLE["rows"][:2]), "one.yaml")
     two = _yaml(
         tmp_path,
-        dict(TABLE, rows=[dict(TABLE["rows"][0], name="Baseline")], reference="Baseline"),
+        dict(TABLE, pairs=[], rows=[dict(TABLE["rows"][0], name="Baseline")], reference="Baseline"),
         "two.yaml",
     )
     out = tmp_path / "out"
@@ -137,7 +137,7 @@ def test_tasks_narrow_the_columns_and_a_later_full_run_reuses_their_cells(tmp_pa
     two_cols = {
         "synthetic": [{"task": "material", "paper": "TaG"}, {"task": "grasp", "paper": "FoS"}]
     }
-    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:1], columns=two_cols))
+    path = _yaml(tmp_path, dict(TABLE, pairs=[], rows=TABLE["rows"][:1], columns=two_cols))
     out = tmp_path / "out"
     run_tables([str(path)], "synthetic", [0], "smoke", out, FAST, progress=False, tasks=["grasp"])
     rows = list(csv.DictReader((out / "table_tiny.csv").open()))
@@ -171,7 +171,7 @@ def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):
             }
         )
     )
-    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:1]))
+    path = _yaml(tmp_path, dict(TABLE, pairs=[], rows=TABLE["rows"][:1]))
     out = tmp_path / "out"
     run_tables([str(path)], "synthetic", [0], "smoke", out, progress=False, preset=str(preset))
     (cfg_file,) = (out / "runs").glob("seed0/*/config.yaml")
@@ -187,7 +187,7 @@ def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):
 
 
 def test_cli_tables_and_probe(tmp_path, capsys):
-    spec = dict(TABLE, rows=TABLE["rows"][:1], reference="Concat")
+    spec = dict(TABLE, pairs=[], rows=TABLE["rows"][:1], reference="Concat")
     path = _yaml(tmp_path, spec)
     args = [
         "tables",
@@ -269,7 +269,7 @@ def test_tables_run_on_a_prepared_real_dataset_cache(tmp_path):
 def test_parallel_jobs_give_the_sequential_tables(tmp_path):
     from convitac.experiments.launch import Launch
 
-    path = _yaml(tmp_path, dict(TABLE, rows=TABLE["rows"][:2]))
+    path = _yaml(tmp_path, dict(TABLE, pairs=[], rows=TABLE["rows"][:2]))
     outs = {}
     for name, launch in (("seq", Launch(threads=1)), ("two", Launch(jobs=2, threads=1))):
         res = run_tables([str(path)], "synthetic", [0, 1], "smoke", tmp_path / name, FAST,
