@@ -483,7 +483,9 @@ def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: P
                 xs.append(j + (i - (len(rows) - 1) / 2) * width)
                 ys.append(100 * e["test"][0])
                 es.append(100 * e["test"][1])
-        ax.bar(xs, ys, width, yerr=es, capsize=2, label=name)
+        # tab10 repeats after 10 rows (Table V has 12): then tab20, one colour per row
+        colour = plt.get_cmap("tab10" if len(rows) <= 10 else "tab20")(i % 20)
+        ax.bar(xs, ys, width, yerr=es, capsize=2, label=name, color=colour)
     for j, task in enumerate(cols):
         ch = summary["chance"].get(task)
         if ch:
