@@ -295,6 +295,29 @@ def _write_csv(path: Path, rows: list[dict[str, Any]]) -> None:
     tmp.replace(path)
 
 
+def _paired_family(
+    by: dict[tuple[str, str, int], dict[str, Any]],
+    seeds: Sequence[int],
+    task: str,
+    pairs: Sequence[Sequence[str]],
+) -> list[tuple[str, str, Any, float]]:
+    """Paired test-accuracy differences ``a - b`` over the seeds both rows have, Holm over the family.
+
+    A pair with no common seed is left out (and so does not count in the correction).
+    """
+    found = []
+    for a, b in pairs:
+        both = [s for s in seeds if (a, task, s) in by and (b, task, s) in by]
+        if both:
+            d = paired(
+                [float(by[a, task, s]["test_accuracy"]) for s in both],
+                [float(by[b, task, s]["test_accuracy"]) for s in both],
+            )
+            found.append((a, b, d))
+    adjusted = holm([d.p for _, _, d in found])
+    return [(a, b, d, p_adj) for (a, b, d), p_adj in zip(found, adjusted, strict=True)]
+
+
 def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str) -> dict[str, Any]:
     """Per (row, column): mean ± std over seeds and the paired difference to the reference row."""
     by = {(r["row"], r["column"], int(r["seed"])): r for r in rows}
@@ -320,33 +343,12 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
             over = [r.get("best_test_over_epochs") for r in mine]
             if all(v is not None for v in over):
                 entry["best_test_over_epochs"] = mean_std([float(v) for v in over])  # type: ignore[arg-type]
-            pair = [s for s in seeds if (name, task, s) in by and (ref, task, s) in by]
-            if name != ref and pair:
-                entry["vs_reference"] = paired(
-                    [float(by[name, task, s]["test_accuracy"]) for s in pair],
-                    [float(by[ref, task, s]["test_accuracy"]) for s in pair],
-                )
             out["cells"][name, task] = entry
-        family = [
-            r["name"]
-            for r in spec["rows"]
-            if "vs_reference" in out["cells"].get((r["name"], task), {})
-        ]
-        adjusted = holm([out["cells"][n, task]["vs_reference"].p for n in family])
-        for n, p_adj in zip(family, adjusted, strict=True):
-            out["cells"][n, task]["holm"] = p_adj
-        # the table's other comparisons (``pairs``: [row, against]), Holm over them per column
-        found = []
-        for a, b in spec.get("pairs") or []:
-            both = [s for s in seeds if (a, task, s) in by and (b, task, s) in by]
-            if both:
-                d = paired(
-                    [float(by[a, task, s]["test_accuracy"]) for s in both],
-                    [float(by[b, task, s]["test_accuracy"]) for s in both],
-                )
-                found.append((a, b, d))
-        adjusted = holm([d.p for _, _, d in found])
-        for (a, b, d), p_adj in zip(found, adjusted, strict=True):
+        # the rows against the reference, and the table's own ``pairs``: Holm within each family
+        versus = [(r["name"], ref) for r in spec["rows"] if r["name"] != ref]
+        for a, _, d, p_adj in _paired_family(by, seeds, task, versus):
+            out["cells"][a, task].update(vs_reference=d, holm=p_adj)
+        for a, b, d, p_adj in _paired_family(by, seeds, task, spec.get("pairs") or []):
             out.setdefault("pairs", {})[a, b, task] = {"diff": d, "holm": p_adj}
     return out
 
