@@ -140,3 +140,47 @@ def test_the_gel_sees_the_object_end_on_the_side_the_probe_presses(world):
     for i in range(len(sc.obj)):
         places = sc.place[i][sc.probed[i]].tolist()
         assert len(set(places)) == len(places)
+
+
+def _properties_from_material():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[3] / "benchmarks" / "properties_from_material.py"
+    spec = importlib.util.spec_from_file_location("properties_from_material", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_properties_read_from_material_predictions(tmp_path):
+    """World v3: material m = 4b + 2i + j, hardness i ^ j, roughness i ^ j ^ (b % 2). Predicting
+    m ^ 1 (the feel bit) flips both; m ^ 4 (the block) flips roughness only."""
+    import json
+
+    import numpy as np
+
+    from convitac.data.worlds.materials import material_table
+
+    mod = _properties_from_material()
+    names = list(material_table(8, "paired").names)
+
+    def run(predicted, name):
+        confusion = np.zeros((8, 8), dtype=int)
+        for m in range(8):
+            confusion[m, predicted(m)] = 10
+        d = tmp_path / name
+        d.mkdir()
+        (d / "eval.json").write_text(
+            json.dumps({"task": "material", "class_names": names, "confusion": confusion.tolist()})
+        )
+        return mod.score(d)
+
+    assert run(lambda m: m, "exact") == {"material": 1.0, "hardness": 1.0, "roughness": 1.0}
+    assert run(lambda m: m ^ 1, "feel") == {"material": 0.0, "hardness": 0.0, "roughness": 0.0}
+    assert run(lambda m: m ^ 4, "block") == {"material": 0.0, "hardness": 1.0, "roughness": 0.0}
+    bad = tmp_path / "grasp"
+    bad.mkdir()
+    (bad / "eval.json").write_text(json.dumps({"task": "grasp"}))
+    with pytest.raises(SystemExit, match="expected 'material'"):
+        mod.score(bad)
