@@ -132,3 +132,27 @@ def test_the_missing_extra_is_named(monkeypatch):
         UserError, match=r"needs the 'pybullet' package: pip install 'convitac\[sim\]'"
     ):
         world_from_config(cfg.data, cfg.synthetic)
+
+
+def test_two_jobs_that_need_one_world_render_it_once(world, tmp_path, monkeypatch):
+    """The second caller waits on the cache's lock, then finds the chunk and renders nothing."""
+    import threading
+    import time
+
+    calls = []
+
+    def fake_render(self, index, swap=None):
+        calls.append(index)
+        time.sleep(0.3)  # long enough for the other thread to arrive while this one holds the lock
+        return {"vision": np.zeros(2, np.uint8), "meta": {}}
+
+    monkeypatch.setattr(SimWorld, "render_chunk", fake_render)
+    a = SimWorld(**world._kwargs, cache=str(tmp_path), progress=False)
+    b = SimWorld(**world._kwargs, cache=str(tmp_path), progress=False)
+    threads = [threading.Thread(target=w.render_chunks, args=([0],)) for w in (a, b)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert calls == [0]
+    assert a._chunk_file(0).is_file()

@@ -24,11 +24,13 @@ and runs in ``workers`` processes; training reads the cached chunks.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
 import os
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -267,13 +269,23 @@ class SimWorld(SyntheticWorld):
 
     def render_chunks(self, indices: list[int]) -> None:
         """Render the chunks missing from the cache (in ``workers`` processes), each stored
-        atomically; a progress bar with rate and ETA; the measured samples/s at the end."""
+        atomically; a progress bar with rate and ETA; the measured samples/s at the end.
+
+        One process renders a world at a time (a lock file in its cache directory): a second
+        job that needs the same world, such as the other cell of ``tables --jobs 2``, waits and
+        then reads the chunks instead of rendering them again beside the first."""
+        if all(self._chunk_file(i).is_file() for i in indices):
+            return
+        self.cache.mkdir(parents=True, exist_ok=True)
+        with _render_lock(self.cache, self.progress):
+            self._render_missing(indices)
+
+    def _render_missing(self, indices: list[int]) -> None:
         from tqdm import tqdm
 
         todo = [i for i in indices if not self._chunk_file(i).is_file()]
         if not todo:
             return
-        self.cache.mkdir(parents=True, exist_ok=True)
         (self.cache / "world.json").write_text(json.dumps(self.settings(), indent=1))
         t0 = time.perf_counter()
         bar = tqdm(
@@ -330,6 +342,30 @@ class SimWorld(SyntheticWorld):
             f"Sim visual-tactile world (pybullet camera, Taxim GelSight; nuisance {self.nuisance}):",
         )
         return "\n".join(head)
+
+
+@contextlib.contextmanager
+def _render_lock(cache: Path, progress: bool) -> Iterator[None]:
+    """An exclusive ``flock`` on ``cache/.render.lock`` for as long as the block runs (released
+    by the kernel if the process dies). Without ``fcntl`` (Windows) no lock is taken: renders of
+    one world may then overlap, which costs time but no correctness (chunks are stored
+    atomically and are bit-identical)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(cache / ".render.lock", "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if progress:
+                print(f"sim world: another process is rendering {cache}; waiting for it")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 def default_cache() -> Path:
