@@ -135,3 +135,36 @@ def test_submitit_local_jobs_are_not_killed_after_two_minutes(tmp_path, monkeypa
         launch = launch_mod.Launch(launcher="submitit", cluster=cluster, slurm=slurm)
         launch_mod._run_submitit([], tmp_path, launch)
         assert seen[0].get("timeout_min") == want, (cluster, slurm, seen)
+
+
+def test_a_restored_store_reruns_a_stage1_only_for_a_cell_that_needs_its_missing_weights(
+    tmp_path, monkeypatch
+):
+    """Cells copied from docs/results/*/cells/ onto another machine keep the Stage-1 rows, not the
+    encoder files they point to: a new cell reruns that Stage 1; finished cells rerun nothing."""
+    from convitac.experiments import launch
+
+    ran = []
+
+    def fake_compute(job, out):
+        ran.append(job.key)
+        if job.kind == "stage1":
+            path = Path(out) / f"{job.key}.pt"
+            path.write_text("weights")
+            return {"kind": "stage1", "path": str(path), "wall_s": 1.0}
+        assert Path(ResultStore(out).get(job.needs)["path"]).exists()
+        return {"kind": "train", "test_accuracy": 0.5, "wall_s": 1.0}
+
+    monkeypatch.setattr(launch, "compute", fake_compute)
+    store = ResultStore(tmp_path)
+    gone = str(tmp_path / "elsewhere" / "encoder.pt")  # the path the other machine wrote
+    store.put("s1-a", {"kind": "stage1", "path": gone, "wall_s": 1.0})
+    store.put("cell-done", {"kind": "train", "test_accuracy": 0.7, "wall_s": 1.0})
+    s1 = launch.Job("s1-a", "stage1", {})
+    done = launch.Job("cell-done", "train", {}, needs="s1-a")
+    launch.execute([s1, done], tmp_path)
+    assert ran == []  # nothing to compute: the missing weights are not needed
+    new = launch.Job("cell-new", "train", {}, needs="s1-a")
+    launch.execute([s1, done, new], tmp_path)
+    assert ran == ["s1-a", "cell-new"]
+    assert Path(ResultStore(tmp_path).get("s1-a")["path"]).exists()

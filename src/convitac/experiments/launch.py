@@ -200,6 +200,16 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
     return row
 
 
+def finished(store: ResultStore, job: Job) -> bool:
+    """``job``'s row is in the store and, for a pretraining job, the weights it points to are on
+    this machine: a store restored elsewhere (``docs/results/*/cells/``) keeps its Stage-1 rows
+    but not their files, and a cell that needs one then reruns it instead of failing."""
+    row = store.get(job.key)
+    if row is None:
+        return False
+    return job.kind not in ("stage1", "ssl") or Path(str(row.get("path", ""))).exists()
+
+
 def run_one(job: Job, out: str | Path, threads: int | None = None) -> str:
     """Claim, compute and store ``job`` (a worker's entry point); returns what happened.
 
@@ -211,12 +221,12 @@ def run_one(job: Job, out: str | Path, threads: int | None = None) -> str:
 
         torch.set_num_threads(threads)
     store = ResultStore(out)
-    if job.key in store:
+    if finished(store, job):
         return "done"
     with store.claimed(job.key) as mine:
         if not mine:
             return "claimed"  # another worker computes it
-        if job.key in store:  # finished between the check and the claim
+        if finished(store, job):  # finished between the check and the claim
             return "done"
         store.put(job.key, compute(job, out))
     return "computed"
@@ -258,8 +268,15 @@ def execute(
     done = [sum(j.key in store for j in unique.values())]
     if progress:
         progress(done[0], total)
+    # a pretraining job whose weights are gone (a store restored on another machine) reruns
+    # only when a cell still to compute needs it
+    wanted = {j.needs for j in rest if j.needs and j.key not in store}
+
+    def pending(j: Job) -> bool:
+        return j.key not in store or (j.key in wanted and not finished(store, j))
+
     for phase in (first, rest):
-        todo = [j for j in phase if j.key not in store]
+        todo = [j for j in phase if pending(j)]
         if not todo:
             continue
         if launch.launcher == "submitit":
@@ -272,7 +289,7 @@ def execute(
                     progress(done[0], total)
         else:
             _run_processes(todo, out, launch, lambda: _tick(done, total, progress))
-        missing = [j.key for j in phase if j.key not in store]
+        missing = [j.key for j in phase if pending(j)]
         if missing:
             raise UserError(
                 f"{len(missing)} job(s) did not finish (e.g. {missing[0]}); rerun the same command "
