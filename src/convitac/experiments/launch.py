@@ -265,9 +265,6 @@ def execute(
     first = [j for j in unique.values() if j.kind in ("stage1", "ssl")]
     rest = [j for j in unique.values() if j.kind not in ("stage1", "ssl")]
     total = len(unique)
-    done = [sum(j.key in store for j in unique.values())]
-    if progress:
-        progress(done[0], total)
     # a pretraining job whose weights are gone (a store restored on another machine) reruns
     # only when a cell still to compute needs it
     wanted = {j.needs for j in rest if j.needs and j.key not in store}
@@ -275,6 +272,9 @@ def execute(
     def pending(j: Job) -> bool:
         return j.key not in store or (j.key in wanted and not finished(store, j))
 
+    done = [sum(not pending(j) for j in unique.values())]
+    if progress:
+        progress(done[0], total)
     for phase in (first, rest):
         todo = [j for j in phase if pending(j)]
         if not todo:
@@ -295,7 +295,7 @@ def execute(
                 f"{len(missing)} job(s) did not finish (e.g. {missing[0]}); rerun the same command "
                 "to compute only what is missing"
             )
-        done[0] = sum(j.key in store for j in unique.values())
+        done[0] = sum(not pending(j) for j in unique.values())
         if progress:
             progress(done[0], total)
     return store
