@@ -20,3 +20,20 @@ def tiny_world():
 @pytest.fixture(scope="session")
 def tiny_data(tiny_world):
     return tiny_world.generate(300)
+
+
+@pytest.fixture(scope="session")
+def load_benchmark():
+    """``load_benchmark("name")``: the script ``benchmarks/name.py`` imported as a module (the
+    benchmarks are scripts, not a package)."""
+    import importlib.util
+    from pathlib import Path
+
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+
+    return load

@@ -391,20 +391,11 @@ def test_int8_of_a_weight_two_gemms_share(tmp_path):
     assert np.abs(got - want).max() < 0.1 * np.abs(want).max()
 
 
-def _reliance_module():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).parents[2] / "benchmarks" / "modality_reliance.py"
-    spec = importlib.util.spec_from_file_location("modality_reliance", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_modality_reliance_rebuilds_the_run_and_swaps_one_modality(trained, monkeypatch):
+def test_modality_reliance_rebuilds_the_run_and_swaps_one_modality(
+    trained, monkeypatch, load_benchmark
+):
     _, res, _ = trained
-    mod = _reliance_module()
+    mod = load_benchmark("modality_reliance")
     s = mod.scores(res["run_dir"], seed=0)
     # the run's own world, split and export: the true pairs give the recorded test accuracy
     assert s["true pairs"] == pytest.approx(res["test"]["accuracy"], abs=1e-6)

@@ -142,18 +142,7 @@ def test_the_gel_sees_the_object_end_on_the_side_the_probe_presses(world):
         assert len(set(places)) == len(places)
 
 
-def _properties_from_material():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).parents[3] / "benchmarks" / "properties_from_material.py"
-    spec = importlib.util.spec_from_file_location("properties_from_material", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
-def test_properties_read_from_material_predictions(tmp_path):
+def test_properties_read_from_material_predictions(tmp_path, load_benchmark):
     """World v3: material m = 4b + 2i + j, hardness i ^ j, roughness i ^ j ^ (b % 2). Predicting
     m ^ 1 (the feel bit) flips both; m ^ 4 (the block) flips roughness only."""
     import json
@@ -162,7 +151,7 @@ def test_properties_read_from_material_predictions(tmp_path):
 
     from convitac.data.worlds.materials import material_table
 
-    mod = _properties_from_material()
+    mod = load_benchmark("properties_from_material")
     names = list(material_table(8, "paired").names)
 
     def run(predicted, name):
