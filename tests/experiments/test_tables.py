@@ -304,3 +304,26 @@ def test_all_tables_smoke_with_two_jobs_and_with_submitit_equal_the_sequential_r
             for t in tables_mod.TABLE_IDS
         }
     assert texts["jobs"] == texts["seq"] and texts["submitit"] == texts["seq"]
+
+
+def test_a_presets_model_kwargs_reach_convitac_rows_only():
+    import torch
+
+    from convitac.config import build_config
+    from convitac.engine.train import model_kwargs
+    from convitac.models import create_model
+
+    base = build_config("sim", {})
+    assert base.model.kwargs == {"patch_size": 8}  # the sim preset's ViT patch
+    budget = load_budget("demo")
+    sample = {"vision": torch.zeros(3, 3, 64, 64), "touch": torch.zeros(3, 3, 64, 64)}
+    built = set()
+    for row in load_table(2)["rows"]:
+        c = tables_mod.cell_config(base, row, {"task": "grasp"}, budget, 0)
+        want = {"patch_size": 8} if row["model"] == "convitac" else {}
+        assert c.model.kwargs == want, row["name"]
+        if c.model.name not in built:  # every row's model builds from its cell's config
+            create_model(c.model.name, **model_kwargs(c, 2, sample))
+            built.add(c.model.name)
+    assert len(built) == 7  # the six baselines and ConViTac
+    assert base.model.kwargs == {"patch_size": 8}  # the base is not changed

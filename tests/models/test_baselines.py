@@ -279,3 +279,13 @@ def test_load_backbone_weights_rejects_a_wrong_shape(tmp_path):
     torch.save(other.net.state_dict(), tmp_path / "o.pth")
     with pytest.raises(ValueError, match="of another shape"):
         load_backbone_weights(trunk.net, tmp_path / "o.pth")
+
+
+@pytest.mark.parametrize("name", BASELINES)
+def test_a_baseline_refuses_an_argument_it_would_ignore(name):
+    # ResNet baselines have no patch size: before, patch_size was swallowed by **data unused
+    with pytest.raises(ValueError, match=f"'test_{name}' takes no argument 'patch_size'"):
+        create_model(f"test_{name}", patch_size=8, **KW)
+    with pytest.raises(ValueError, match="its arguments: .*vision_weights"):
+        create_model(f"{name}_micro", depth=2, **KW)
+    create_model(f"test_{name}", arch="resnet18", **KW)  # its own arguments still pass

@@ -16,7 +16,9 @@ How a cell runs (one seed, one row, one column), with the study runner's protoco
   per distinct contrastive setting and seed (``encoder: dino`` adds DINO self-distillation before
   SimCLR); supervised baselines train the same way; self-supervised baselines are pretrained once
   per seed and probed per column (:mod:`convitac.engine.probe`);
-- ``best.ckpt`` (or the probe's epoch) is chosen on val and test is scored once.
+- ``best.ckpt`` (or the probe's epoch) is chosen on val and test is scored once;
+- a preset's ``model.kwargs`` are arguments of its own model (ConViTac's), so baseline rows start
+  without them (a baseline row's arguments go in the row's ``overrides``).
 
 Identical cells of different tables (Table I's ConViTac is Table III's DINO row) are run once:
 every cell and Stage 1 is a job keyed by the hash of its resolved config
@@ -145,6 +147,10 @@ def cell_config(
     """The resolved config of one cell: base, row, column, seed."""
     c = copy.deepcopy(base)
     override(c, "model.name", model_name(row, budget))
+    if row["model"] != "convitac":
+        # ``model.kwargs`` are factory arguments of the preset's model (the sim preset's ViT
+        # ``patch_size``); a baseline row brings its own, in its overrides.
+        override(c, "model.kwargs", {})
     if row["model"] == "convitac":
         enc = row.get("encoder")
         if enc is not None:

@@ -18,6 +18,7 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 import abc
+import inspect
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -241,6 +242,37 @@ class DualEncoder(Baseline):
         """Pretraining loss on paired frames (B, 3, H, W) in [0, 1]; ``view`` augments+normalises."""
 
 
+DATA_ARGUMENTS = ("img_size", "vision_frames", "touch_frames")  # passed to every model
+
+
+def accepted_arguments(factory: Callable[..., nn.Module]) -> set[str]:
+    """The named keyword arguments a baseline class takes, over its ``__init__`` chain."""
+    names: set[str] = set()
+    for klass in getattr(factory, "__mro__", (factory,)):
+        init = klass.__dict__.get("__init__") if isinstance(klass, type) else klass
+        if init is None or klass is nn.Module or klass is object:
+            continue
+        for p in inspect.signature(init).parameters.values():
+            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and p.name != "self":
+                names.add(p.name)
+    return names
+
+
+def check_arguments(factory: Callable[..., nn.Module], kwargs: dict[str, Any], name: str) -> None:
+    """Refuse an argument the baseline would swallow unused (``patch_size`` for a ResNet, ...).
+
+    The data-shape arguments the engine passes every model are accepted; anything else must be a
+    named argument of the class or one of its bases.
+    """
+    known = accepted_arguments(factory) | set(DATA_ARGUMENTS)
+    unknown = sorted(set(kwargs) - known)
+    if unknown:
+        raise UserError(
+            f"baseline {name!r} takes no argument {', '.join(map(repr, unknown))}; "
+            f"its arguments: {', '.join(sorted(known - set(DATA_ARGUMENTS)))}"
+        )
+
+
 def register_sizes(
     name: str,
     factory: Callable[..., nn.Module],
@@ -253,14 +285,15 @@ def register_sizes(
     ``micro`` and ``test`` add size-specific keyword arguments (a smaller MLP, ...).
     """
     extra = {"": {}, "micro": micro or {}, "test": test or {}}
+    registered = {"": name, "micro": f"{name}_micro", "test": f"test_{name}"}
 
     def make(size: str) -> Callable[..., nn.Module]:
         def build(**kwargs: Any) -> nn.Module:
+            check_arguments(factory, kwargs, registered[size])
             return factory(**{**published, **SIZES[size], **extra[size], **kwargs})
 
         build.__doc__ = factory.__doc__
         return build
 
-    MODELS.register(name)(make(""))
-    MODELS.register(f"{name}_micro")(make("micro"))
-    MODELS.register(f"test_{name}")(make("test"))
+    for size, registered_name in registered.items():
+        MODELS.register(registered_name)(make(size))
