@@ -35,6 +35,7 @@ from __future__ import annotations
 import copy
 import platform
 import sys
+import textwrap
 import time
 from collections.abc import Sequence
 from importlib import resources
@@ -482,7 +483,9 @@ def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: P
     cols = [c["task"] for c in spec["columns"][data]]
     rows = [r["name"] for r in spec["rows"]]
     width = 0.8 / max(1, len(rows))
-    fig, ax = plt.subplots(figsize=(2.0 + 1.1 * len(cols) * max(1, len(rows)) * 0.45, 3.8), dpi=110)
+    # the bars' width grows with rows x columns; the legend sits to their right, outside the axes
+    bars_w = 1.0 + 0.5 * len(cols) * max(1, len(rows)) * 0.45
+    fig, ax = plt.subplots(figsize=(bars_w + 3.2, 3.8), dpi=110)
     for i, name in enumerate(rows):
         xs, ys, es = [], [], []
         for j, task in enumerate(cols):
@@ -500,11 +503,11 @@ def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: P
             ax.hlines(100 * ch[0], j - 0.45, j + 0.45, colors="k", linestyles=":", lw=1)
     ax.set_xticks(range(len(cols)), cols)
     ax.set_ylabel("test accuracy % (val-selected)")
+    title = textwrap.fill(spec["title"], width=max(40, int(14 * bars_w)))
     ax.set_title(
-        f"{spec['title'][:70]}\n{data}, K={len(summary['seeds'])} seeds, dotted: majority class",
-        fontsize=8,
+        f"{title}\n{data}, K={len(summary['seeds'])} seeds, dotted: majority class", fontsize=8
     )
-    ax.legend(fontsize=7, ncol=2, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.grid(axis="y", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path)
