@@ -34,8 +34,8 @@ def _worker(out, n, seed, *extra):
 
 
 def test_concurrent_workers_compute_every_cell_exactly_once(tmp_path):
-    n = 60
-    procs = [_worker(tmp_path, n, seed) for seed in range(4)]
+    n = 120  # 8 workers: under load the old exclusive-create-then-write claim let 2 compute a cell
+    procs = [_worker(tmp_path, n, seed) for seed in range(8)]
     for p in procs:
         assert p.wait(timeout=120) == 0
     store = ResultStore(tmp_path)
@@ -83,6 +83,43 @@ def test_a_stale_claim_is_taken_over(tmp_path):
     assert not store.try_claim("k")  # another machine's live claim
     time.sleep(0.6)
     assert store.try_claim("k")  # too old: abandoned
+
+
+def test_a_claim_being_written_is_not_taken_over_and_release_removes_only_its_own(tmp_path):
+    # under load a reader saw a claim between its exclusive create and its write (empty), took
+    # it for abandoned, and both workers computed the cell; claims are now written whole first
+    store = ResultStore(tmp_path)
+    claim = tmp_path / "claims" / "k.claim"
+    claim.write_text("")  # fresh and unreadable: a writer without hard links at work
+    assert not store.try_claim("k")
+    old = time.time() - 3600
+    os.utime(claim, (old, old))  # unreadable for an hour: damage
+    assert store.try_claim("k")
+    assert json.loads(claim.read_text())["pid"] == os.getpid()
+    theirs = {"host": "another-host", "pid": 1, "time": time.time()}
+    claim.write_text(json.dumps(theirs))
+    store.release("k")  # not ours: left alone
+    assert json.loads(claim.read_text()) == theirs
+    assert [p.name for p in (tmp_path / "claims").iterdir()] == ["k.claim"]  # no temporaries
+
+
+def test_a_fresh_claim_that_replaced_a_stale_one_is_put_back(tmp_path, monkeypatch):
+    store = ResultStore(tmp_path, stale_after=0.5)
+    claim = tmp_path / "claims" / "k.claim"
+    claim.write_text(json.dumps({"host": "another-host", "pid": 1, "time": time.time() - 60}))
+    fresh = {"host": "another-host", "pid": 2, "time": time.time()}
+    judge = store._stale
+
+    def judged_then_replaced(text, age):
+        stale = judge(text, age)  # the old claim is judged stale ...
+        os.remove(claim)  # ... and meanwhile another worker took it over and claimed the cell
+        claim.write_text(json.dumps(fresh))
+        return stale
+
+    monkeypatch.setattr(store, "_stale", judged_then_replaced)
+    assert not store.try_claim("k")  # it moved the fresh claim aside, saw so and put it back
+    assert json.loads(claim.read_text()) == fresh
+    assert [p.name for p in (tmp_path / "claims").iterdir()] == ["k.claim"]
 
 
 def test_submitit_local_jobs_are_not_killed_after_two_minutes(tmp_path, monkeypatch):

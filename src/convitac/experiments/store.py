@@ -4,7 +4,9 @@ Layout under the experiment's ``--out``::
 
     cells/<key>.json     one finished cell (its result row), written to a temporary file and
                          renamed into place, so a reader sees a whole file or none
-    claims/<key>.claim   who is computing the cell: host, pid, start time (created exclusively)
+    claims/<key>.claim   who is computing the cell: host, pid, start time (written whole to a
+                         temporary file, then hard-linked to its name: exclusive and never
+                         seen half-written)
 
 Why files and not SQLite in WAL mode: WAL needs shared memory between the writers, which network
 filesystems (where a cluster's ``--out`` usually lives) do not provide, and SQLite's own
@@ -30,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 STALE_AFTER_S = 6 * 3600.0  # a claim this old is abandoned, whoever holds it
+UNREADABLE_GRACE_S = 60.0  # an unreadable claim older than this is damage, not a writer at work
 
 
 class ResultStore:
@@ -95,11 +98,17 @@ class ResultStore:
     def _claim_file(self, key: str) -> Path:
         return self.claims / f"{key}.claim"
 
-    def _stale(self, path: Path) -> bool:
+    def _owner(self) -> dict[str, Any]:
+        return {"host": socket.gethostname(), "pid": os.getpid()}
+
+    def _stale(self, text: str, age: float) -> bool:
+        """Whether a claim with this content, last written ``age`` seconds ago, is abandoned."""
         try:
-            owner = json.loads(path.read_text())
-        except (FileNotFoundError, json.JSONDecodeError, OSError):
-            return True  # half-written or vanished: nobody holds it
+            owner = json.loads(text)
+        except json.JSONDecodeError:
+            # a claim is written whole before it gets its name, so an unreadable one is damage;
+            # still, give a writer on a filesystem without hard links time to finish
+            return age > UNREADABLE_GRACE_S
         if time.time() - float(owner.get("time", 0)) > self.stale_after:
             return True
         if owner.get("host") == socket.gethostname():
@@ -111,25 +120,73 @@ class ResultStore:
                 return False
         return False
 
-    def try_claim(self, key: str) -> bool:
-        """Claim ``key`` for this process; False when another live process holds it."""
-        path = self._claim_file(key)
-        owner = json.dumps({"host": socket.gethostname(), "pid": os.getpid(), "time": time.time()})
-        for _ in range(2):
+    def _create(self, tmp: Path, path: Path) -> bool:
+        """Give the whole claim ``tmp`` the name ``path`` unless a claim has it (atomic)."""
+        try:
+            os.link(tmp, path)  # fails if path exists, and path never exists half-written
+            return True
+        except FileExistsError:
+            return False
+        except OSError:  # a filesystem without hard links: exclusive create, then write
             try:
                 fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
             except FileExistsError:
-                if not self._stale(path):
-                    return False
-                path.unlink(missing_ok=True)  # taken over: its owner is gone or too old
-                continue
+                return False
             with os.fdopen(fd, "w") as fh:
-                fh.write(owner)
+                fh.write(tmp.read_text())
             return True
-        return False
+
+    def _take_over(self, key: str, path: Path) -> bool:
+        """Remove the claim at ``path`` if it is stale; False when a live process holds it.
+
+        Two workers may judge the same claim stale at once. Each moves it aside under its own name
+        and checks that what it moved is what it judged (the same content: a claim holds its
+        owner and its start time): if a fresh claim had replaced it meanwhile, that claim is put
+        back and this worker gives way.
+        """
+        try:
+            judged, age = path.read_text(), time.time() - path.stat().st_mtime
+        except FileNotFoundError:
+            return True  # released meanwhile
+        if not self._stale(judged, age):
+            return False
+        tomb = self.claims / f".{key}.{socket.gethostname()}.{os.getpid()}.stale"
+        try:
+            os.replace(path, tomb)
+        except FileNotFoundError:
+            return True  # another worker moved it first
+        try:
+            if tomb.read_text() != judged:  # a fresh claim: give it back
+                self._create(tomb, path)
+                return False
+            return True
+        finally:
+            tomb.unlink(missing_ok=True)
+
+    def try_claim(self, key: str) -> bool:
+        """Claim ``key`` for this process; False when another live process holds it."""
+        path = self._claim_file(key)
+        tmp = self.claims / f".{key}.{socket.gethostname()}.{os.getpid()}.tmp"
+        tmp.write_text(json.dumps({**self._owner(), "time": time.time()}))
+        try:
+            for _ in range(3):
+                if self._create(tmp, path):
+                    return True
+                if not self._take_over(key, path):
+                    return False
+            return False
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def release(self, key: str) -> None:
-        self._claim_file(key).unlink(missing_ok=True)
+        """Remove this process's claim of ``key`` (never another process's)."""
+        path = self._claim_file(key)
+        try:
+            owner = json.loads(path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return
+        if {k: owner.get(k) for k in ("host", "pid")} == self._owner():
+            path.unlink(missing_ok=True)
 
     @contextmanager
     def claimed(self, key: str) -> Iterator[bool]:
