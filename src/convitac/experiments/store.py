@@ -85,7 +85,7 @@ class ResultStore:
         """Write cell ``key`` atomically (temporary file in the same folder, then rename)."""
         row = {**row, "cell": key}
         path = self.cells / f"{key}.json"
-        tmp = self.cells / f".{key}.{socket.gethostname()}.{os.getpid()}.tmp"
+        tmp = self._private(self.cells, key, "tmp")
         with tmp.open("w") as fh:
             fh.write(json.dumps(row, indent=1, default=str))
             fh.flush()
@@ -97,6 +97,11 @@ class ResultStore:
     # ---- claims -----------------------------------------------------------------------------
     def _claim_file(self, key: str) -> Path:
         return self.claims / f"{key}.claim"
+
+    @staticmethod
+    def _private(folder: Path, key: str, suffix: str) -> Path:
+        """A hidden name of ``key`` in ``folder`` that only this process uses."""
+        return folder / f".{key}.{socket.gethostname()}.{os.getpid()}.{suffix}"
 
     def _owner(self) -> dict[str, Any]:
         return {"host": socket.gethostname(), "pid": os.getpid()}
@@ -150,7 +155,7 @@ class ResultStore:
             return True  # released meanwhile
         if not self._stale(judged, age):
             return False
-        tomb = self.claims / f".{key}.{socket.gethostname()}.{os.getpid()}.stale"
+        tomb = self._private(self.claims, key, "stale")
         try:
             os.replace(path, tomb)
         except FileNotFoundError:
@@ -166,7 +171,7 @@ class ResultStore:
     def try_claim(self, key: str) -> bool:
         """Claim ``key`` for this process; False when another live process holds it."""
         path = self._claim_file(key)
-        tmp = self.claims / f".{key}.{socket.gethostname()}.{os.getpid()}.tmp"
+        tmp = self._private(self.claims, key, "tmp")
         tmp.write_text(json.dumps({**self._owner(), "time": time.time()}))
         try:
             for _ in range(3):
