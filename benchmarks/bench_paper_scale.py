@@ -3,6 +3,7 @@
     python benchmarks/bench_paper_scale.py                      # the README's table (~15 min here)
     python benchmarks/bench_paper_scale.py --quick              # convitac_micro at 64 px: a smoke run
     python benchmarks/bench_paper_scale.py --profile            # where a bf16 training step goes
+    python benchmarks/bench_paper_scale.py --profile --precision fp32   # the same without autocast
     python benchmarks/bench_paper_scale.py --sections compile   # run.compile against eager
     python benchmarks/bench_paper_scale.py --sections kernels   # attention and patch-embed kernels
 
@@ -54,6 +55,9 @@ from convitac.models.speed import attention_kernel, set_attention, set_patch_emb
 
 NUM_CLASSES = 20
 DEVICE = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # --device overrides
+
+
+DTYPES: dict[str, torch.dtype | None] = {"bf16": torch.bfloat16, "fp32": None}  # None: no autocast
 
 
 def autocast(dtype: torch.dtype | None) -> Any:
@@ -180,6 +184,17 @@ def matmul_peak(dtype: torch.dtype, shapes: list[tuple[int, int, int]], reps: in
     return best
 
 
+def measured_peaks(precisions: list[str], batch: int, size: int) -> dict[torch.dtype, float]:
+    """The matmul peak of each precision asked for: square GEMMs and the ViT-S MLP's shapes at
+    ``batch`` samples of 2+2 frames (a bf16 peak on a CPU without bf16 units takes minutes)."""
+    rows = batch * 4 * (size // 16) ** 2
+    shapes = [(2048, 2048, 2048), (rows, 384, 1536), (rows, 1536, 384)]
+    return {
+        DTYPES[p] or torch.float32: matmul_peak(DTYPES[p] or torch.float32, shapes)
+        for p in precisions
+    }
+
+
 def run_group(
     variants: dict[str, Callable[[], None]], reps: int, steps: int
 ) -> dict[str, list[float]]:
@@ -201,20 +216,15 @@ def fmt_row(cells: list[Any]) -> str:
 
 # ---- sections -------------------------------------------------------------------------------------
 def speed_tables(args: argparse.Namespace, name: str, size: int) -> None:
-    peaks = {}
-    for dt in (torch.bfloat16, torch.float32):
-        rows = args.batch[-1] * 4 * (size // 16) ** 2
-        peaks[dt] = matmul_peak(dt, [(2048, 2048, 2048), (rows, 384, 1536), (rows, 1536, 384)])
-    print(
-        f"matmul peak (same process): bf16 {peaks[torch.bfloat16]:.2f} TFLOP/s, "
-        f"fp32 {peaks[torch.float32]:.2f} TFLOP/s\n"
-    )
+    peaks = measured_peaks(args.precision, args.batch[-1], size)
+    said = ", ".join(f"{p} {peaks[DTYPES[p] or torch.float32]:.2f} TFLOP/s" for p in args.precision)
+    print(f"matmul peak (same process): {said}\n")
     head = ["phase", "precision", "batch", "variant", "CEC", "samples/s (median)", "min-max",
             "GFLOP/sample", "TFLOP/s", "% of peak", "vs bare"]  # fmt: skip
     print(fmt_row(head))
     print(fmt_row(["---"] * len(head)))
     for prec in args.precision:
-        dtype = torch.bfloat16 if prec == "bf16" else None
+        dtype = DTYPES[prec]
         for batch in args.batch:
             for phase in ("train", "infer"):
                 models = {"none": build(name, size, "none"), "both": build(name, size, "both")}
@@ -358,55 +368,136 @@ def stream_table(args: argparse.Namespace, name: str, size: int) -> None:
     print()
 
 
-def profile(args: argparse.Namespace, name: str, size: int) -> None:
+# Self-time categories of a profiled step; the first pattern an op's name contains decides.
+# "matrix" is the work the FLOP counter counts (GEMMs, convolutions, fused attention kernels).
+CATEGORIES: list[tuple[str, tuple[str, ...]]] = [
+    ("matrix: mm, addmm, bmm, conv, fused attention",
+     ("::mm", "::addmm", "::bmm", "::baddbmm", "convolution", "scaled_dot_product", "flash_attention")),
+    ("dtype casts (copy_, to)", ("::copy_", "::_to_copy", "::to")),
+    ("GELU forward + backward", ("gelu",)),
+    ("softmax forward + backward", ("softmax",)),
+    ("LayerNorm forward + backward", ("layer_norm",)),
+    ("optimizer (AdamW, every op under Optimizer.step)", ("adam", "_foreach_")),
+    ("sums, adds, muls, concatenations, layout", ("::sum", "::add", "::mul", "::div", "::cat", "::clone",
+                                                  "::contiguous", "::fill_", "::zero_", "::transpose",
+                                                  "::permute", "::reshape", "::view", "::empty")),
+]  # fmt: skip
+MATRIX, OPTIMIZER = CATEGORIES[0][0], CATEGORIES[5][0]
+
+
+def categorise(key: str) -> str:
+    if key.startswith("Optimizer."):  # the optimizer's own record_function ranges
+        return OPTIMIZER
+    for label, patterns in CATEGORIES:
+        if any(p in key for p in patterns):
+            return label
+    return "other"
+
+
+def profiled_step(
+    step: Callable[[], None],
+) -> tuple[float, dict[str, float], list[tuple[str, float]]]:
+    """One profiled call of ``step`` (after a warm-up): wall seconds, self seconds per category
+    (an op called from ``Optimizer.step`` counts as the optimizer's, whatever its name), and the
+    self seconds of each op name."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
-    model = build(name, size, "none")
-    step = train_step(model, "ours", torch.bfloat16, args.batch[0], size)
     step()
     acts = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if DEVICE.type == "cuda" else [])
+    t0 = clock()
     with torch_profile(activities=acts) as prof:
         step()
-    rows = sorted(prof.key_averages(), key=lambda e: -e.self_cpu_time_total)
-    total = sum(e.self_cpu_time_total for e in rows)
-    print(fmt_row(["op (self time)", "ms", "share"]))
-    print(fmt_row(["---"] * 3))
-    for e in rows[:14]:
+        sync()
+    wall = clock() - t0
+    cats: dict[str, float] = {}
+    per_op: dict[str, float] = {}
+    for e in prof.events():
+        sec = e.self_cpu_time_total / 1e6
+        parent, cat = e, None
+        while parent is not None and cat is None:
+            if parent.name.startswith("Optimizer.step"):
+                cat = OPTIMIZER
+            parent = parent.cpu_parent
+        cat = cat or categorise(e.name)
+        cats[cat] = cats.get(cat, 0.0) + sec
+        per_op[e.name] = per_op.get(e.name, 0.0) + sec
+    return wall, cats, sorted(per_op.items(), key=lambda r: -r[1])
+
+
+def profile(args: argparse.Namespace, name: str, size: int) -> None:
+    """Where a training step goes (``--precision``'s first, ``--batch``'s first), ours against
+    bare, without and with CEC, and what that bounds: with every op but the matrix products at
+    zero time, and with the matrix products at the measured matmul peak as well, how far ours
+    could get ahead of bare's step."""
+    prec, batch = args.precision[0], args.batch[0]
+    dtype = DTYPES[prec]
+    peak = measured_peaks([prec], batch, size)[dtype or torch.float32]
+    print(f"matmul peak (same process): {prec} {peak:.3f} TFLOP/s\n")
+    for cond in ("none", "both"):
+        model = build(name, size, cond)
+        steps = {v: train_step(model, v, dtype, batch, size) for v in ("bare", "ours")}
+        flops = {v: count_flops(fn) for v, fn in steps.items()}
+        times = {v: statistics.median(ts) for v, ts in run_group(steps, args.reps, args.steps).items()}  # fmt: skip
+        prof = {v: profiled_step(fn)[1:] for v, fn in steps.items()}
+        cec = "CEC" if cond == "both" else "no CEC"
+        print(f"training step, {prec}, batch {batch}, {cec}: self time per category, one profiled step each\n")  # fmt: skip
+        print(fmt_row(["category", "bare ms", "bare share", "ours ms", "ours share"]))
+        print(fmt_row(["---"] * 5))
+        for label in [c for c, _ in CATEGORIES] + ["other"]:
+            cells = [label]
+            for variant in ("bare", "ours"):
+                cats = prof[variant][0]
+                sec = cats.get(label, 0.0)
+                cells += [f"{sec * 1e3:.0f}", f"{100 * sec / sum(cats.values()):.1f}%"]
+            print(fmt_row(cells))
+        ocats, oops = prof["ours"]
+        share = ocats.get(MATRIX, 0.0) / sum(ocats.values())  # of ours' profiled self time
+        tf = {v: flops[v] / 1e12 / times[v] for v in steps}
         print(
-            fmt_row(
-                [
-                    e.key,
-                    f"{e.self_cpu_time_total / 1e3:.0f}",
-                    f"{100 * e.self_cpu_time_total / total:.1f}%",
-                ]
-            )
+            f"\nUnprofiled, median of {args.reps}: bare {times['bare']:.2f} s a step "
+            f"({flops['bare'] / batch / 1e9:.1f} GFLOP/sample, {100 * tf['bare'] / peak:.0f}% of peak), "
+            f"ours {times['ours']:.2f} s ({flops['ours'] / batch / 1e9:.1f} GFLOP/sample, "
+            f"{100 * tf['ours'] / peak:.0f}% of peak): ours / bare {times['bare'] / times['ours']:.2f}x. "
+            f"Ours' matrix products ({100 * share:.0f}% of its profiled self time) run at "
+            f"{100 * tf['ours'] / share / peak:.0f}% of peak.\n"
+            f"Bounds on ours / bare, {cec}: every op but the matrix products at zero time "
+            f"<= {times['bare'] / (times['ours'] * share):.2f}x; the matrix products at the "
+            f"measured peak as well <= {times['bare'] * peak * 1e12 / flops['ours']:.2f}x.\n"
         )
-    print()
+        print(fmt_row(["op of ours (self time)", "category", "ms", "share"]))
+        print(fmt_row(["---"] * 4))
+        total = sum(sec for _, sec in oops)
+        for key, sec in oops[:12]:
+            print(fmt_row([key, categorise(key), f"{sec * 1e3:.0f}", f"{100 * sec / total:.1f}%"]))
+        print()
+        del model
 
 
 def kernel_table(args: argparse.Namespace, name: str, size: int) -> None:
     """One ViT of the model (timm, as ConViTac builds it) on a batch of frames: each kernel choice
-    against the other, fwd+bwd (training) and fwd (inference), bf16; time ratio > 1: the first
-    choice is slower."""
+    against the other, fwd+bwd (training) and fwd (inference), at ``--precision``'s first; time
+    ratio > 1: the first choice is slower."""
     from convitac.models.encoders import FrameEncoder
 
     big = name == "convitac_small"
     torch.manual_seed(0)
     enc = FrameEncoder(size, 16, 384 if big else 64, 12 if big else 2, 6 if big else 4).to(DEVICE)
     x = torch.randn(args.batch[-1], 1, 3, size, size, device=DEVICE)
+    dtype = DTYPES[args.precision[0]]
 
     def run(attn: str, patch: str, train: bool) -> Callable[[], None]:
         def step() -> None:
             set_attention(enc, attn)
             set_patch_embed(enc, patch)
-            with autocast(torch.bfloat16), torch.set_grad_enabled(train):
+            with autocast(dtype), torch.set_grad_enabled(train):
                 y = enc(x)
             if train:
                 y.float().sum().backward()
 
         return step
 
+    print(f"one ViT of the model, {args.precision[0]}\n")
     print(fmt_row(["frames", "phase", "choice", "A ms", "B ms", "A / B"]))
     print(fmt_row(["---"] * 6))
     for train in (True, False):
@@ -453,14 +544,15 @@ def cec_table(args: argparse.Namespace, name: str, size: int) -> None:
             name, size, "touch", cec_frames=1, cec_image_size=quarter
         ),
     }  # fmt: skip
-    steps = {k: infer_step(m, "ours", torch.bfloat16, batch, size) for k, m in settings.items()}
+    prec = args.precision[0]
+    steps = {k: infer_step(m, "ours", DTYPES[prec], batch, size) for k, m in settings.items()}
     flops = {k: count_flops(fn) for k, fn in steps.items()}
     times = run_group(steps, args.cec_reps, 3)
     base = times["no CEC"]
     print(
         fmt_row(
             [
-                "inference, bf16, batch " + str(batch),
+                f"inference, {prec}, batch {batch}",
                 "samples/s",
                 "GFLOP/sample",
                 "CEC overhead (paired median)",
@@ -479,14 +571,16 @@ def cec_table(args: argparse.Namespace, name: str, size: int) -> None:
 
 
 def compile_table(args: argparse.Namespace, name: str, size: int) -> None:
-    """``run.compile``: torch.compile'd training step against eager, bf16, no CEC."""
+    """``run.compile``: torch.compile'd training step against eager, no CEC, at ``--precision``'s
+    first."""
     from convitac.models.speed import maybe_compile
 
     batch = args.batch[0]
     eager_model = build(name, size, "none")
     compiled_model = maybe_compile(build(name, size, "none"), True)
-    eager = train_step(eager_model, "ours", torch.bfloat16, batch, size)
-    compiled = train_step(compiled_model, "ours", torch.bfloat16, batch, size)
+    prec = args.precision[0]
+    eager = train_step(eager_model, "ours", DTYPES[prec], batch, size)
+    compiled = train_step(compiled_model, "ours", DTYPES[prec], batch, size)
     t0 = clock()
     compiled()  # compiles forward and backward
     compile_s = clock() - t0
@@ -495,7 +589,7 @@ def compile_table(args: argparse.Namespace, name: str, size: int) -> None:
     print(
         fmt_row(
             [
-                "training step, bf16, batch",
+                f"training step, {prec}, batch",
                 "eager samples/s",
                 "compiled samples/s",
                 "ratio",
@@ -523,7 +617,11 @@ def main() -> None:
     ap.add_argument("--sections", nargs="+", default=["speed", "cec", "loader", "stream"],
                     choices=["speed", "kernels", "cec", "loader", "stream", "profile", "compile"])  # fmt: skip
     ap.add_argument("--cec-reps", type=int, default=7)
-    ap.add_argument("--profile", action="store_true", help="only the bf16 training-step profile")
+    ap.add_argument(
+        "--profile",
+        action="store_true",
+        help="only the training-step profile (--precision and --batch: their first)",
+    )
     ap.add_argument("--step-rate", type=float, default=None,
                     help="training samples/s to compare the loader with (default: measured)")  # fmt: skip
     ap.add_argument("--device", default=None, help="cpu or cuda (default: cuda when available)")
@@ -551,13 +649,14 @@ def main() -> None:
         rate = args.step_rate
         if rate is None:
             model = build(name, size, "none")
-            step = train_step(model, "ours", torch.bfloat16, args.batch[0], size)
+            prec = args.precision[0]
+            step = train_step(model, "ours", DTYPES[prec], args.batch[0], size)
             step()
             t0 = clock()
             step()
             rate = args.batch[0] / (clock() - t0)
             print(
-                f"training step (ours, bf16, no CEC, batch {args.batch[0]}): {rate:.2f} samples/s\n"
+                f"training step (ours, {prec}, no CEC, batch {args.batch[0]}): {rate:.2f} samples/s\n"
             )
         loader_table(args, size, rate)
     if "stream" in args.sections:

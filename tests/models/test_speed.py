@@ -298,8 +298,44 @@ def test_the_paper_scale_benchmark_runs_in_its_quick_form():
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_paper_scale.py"
     out = subprocess.run(
         [sys.executable, str(script), "--quick", "--reps", "1", "--batch", "4", "--precision",
-         "bf16", "--cec-reps", "1", "--stream-frames", "2", "--sections", "speed", "cec", "stream"],
+         "bf16", "--cec-reps", "1", "--stream-frames", "2", "--sections", "speed", "cec", "stream",
+         "profile"],
         capture_output=True, text=True, timeout=600, check=True,
     ).stdout  # fmt: skip
     assert "| train | bf16 | 4 | ours | yes |" in out and "CEC overhead (paired median)" in out
     assert "ring buffer ms/prediction" in out
+    assert "Bounds on ours / bare, no CEC" in out and "Bounds on ours / bare, CEC" in out
+
+
+def test_the_profile_splits_a_step_into_matrix_work_elementwise_work_and_the_optimizer(
+    load_benchmark,
+):
+    bench = load_benchmark("bench_paper_scale")
+    torch.manual_seed(0)
+    model = torch.nn.Sequential(
+        torch.nn.Linear(32, 64), torch.nn.GELU(), torch.nn.LayerNorm(64), torch.nn.Linear(64, 4)
+    )
+    # the for-loop AdamW: its ops are plain muls and adds, found only by being under step()
+    opt = torch.optim.AdamW(model.parameters(), foreach=False, fused=False)
+    x = torch.randn(16, 32)
+
+    def step():
+        loss = model(x).square().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    wall, cats, ops = bench.profiled_step(step)
+    assert wall > 0
+    assert cats[bench.MATRIX] > 0 and cats["GELU forward + backward"] > 0
+    assert cats["LayerNorm forward + backward"] > 0
+    own_ranges = sum(sec for name, sec in ops if name.startswith("Optimizer."))
+    assert cats[bench.OPTIMIZER] > own_ranges  # the muls and adds under step() count as its own
+    assert sum(cats.values()) == pytest.approx(sum(sec for _, sec in ops))
+    assert bench.categorise("aten::addmm") == bench.MATRIX
+    assert bench.categorise("aten::_scaled_dot_product_flash_attention_for_cpu_backward") == (
+        bench.MATRIX
+    )
+    assert bench.categorise("aten::_to_copy") == "dtype casts (copy_, to)"
+    assert bench.categorise("aten::native_layer_norm_backward") == "LayerNorm forward + backward"
+    assert bench.categorise("aten::nonsense") == "other"
