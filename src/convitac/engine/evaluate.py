@@ -1,4 +1,9 @@
-"""Evaluation: accuracy, macro-F1, confusion matrix (torchmetrics), majority-class chance, speed."""
+"""Evaluation: accuracy, macro-F1, confusion matrix, majority-class chance, speed.
+
+The metrics come from the confusion matrix, in plain torch: torchmetrics' definitions (a test holds
+them equal) without the dependency. Lightning Fabric imports torchmetrics whenever it is installed,
+and that import added about 1.7 s to every command's start-up on 2 CPU cores.
+"""
 
 from __future__ import annotations
 
@@ -9,14 +14,35 @@ from typing import Any
 
 import numpy as np
 import torch
-from torchmetrics.classification import (
-    MulticlassAccuracy,
-    MulticlassConfusionMatrix,
-    MulticlassF1Score,
-)
 
 from convitac.data.loader import BatchLoader
 from convitac.data.preprocess import model_inputs
+
+
+def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int) -> torch.Tensor:
+    """Counts, rows = truth, columns = prediction (int64, ``num_classes`` x ``num_classes``)."""
+    if len(target) and (int(target.min()) < 0 or int(target.max()) >= num_classes):
+        raise ValueError(
+            f"labels must lie in [0, {num_classes}), got {target.min()}..{target.max()}"
+        )
+    flat = target.long() * num_classes + pred.long()
+    return torch.bincount(flat, minlength=num_classes**2).reshape(num_classes, num_classes)
+
+
+def accuracy_and_macro_f1(confusion: torch.Tensor) -> tuple[float, float]:
+    """Accuracy and macro-F1 from a confusion matrix. A class's F1 is 2tp / (2tp + fp + fn); the
+    macro mean leaves out classes that are neither in the truth nor predicted (as torchmetrics'
+    ``average="macro"`` does), and an empty matrix scores 0."""
+    cm = confusion.double()
+    tp = cm.diagonal()
+    fp, fn = cm.sum(0) - tp, cm.sum(1) - tp
+    total = cm.sum()
+    acc = float(tp.sum() / total) if total > 0 else 0.0
+    seen = (tp + fp + fn) > 0
+    if not bool(seen.any()):
+        return acc, 0.0
+    f1 = 2 * tp[seen] / (2 * tp[seen] + fp[seen] + fn[seen])
+    return acc, float(f1.mean())
 
 
 @torch.no_grad()
@@ -44,9 +70,7 @@ def evaluate(
     was_training = model.training
     model.eval()
     # Every caller scores the whole split itself, so no cross-process sync (rank 0 may be alone).
-    acc = MulticlassAccuracy(num_classes, average="micro", sync_on_compute=False)
-    f1 = MulticlassF1Score(num_classes, average="macro", sync_on_compute=False)
-    cm = MulticlassConfusionMatrix(num_classes, sync_on_compute=False)
+    cm = torch.zeros(num_classes, num_classes, dtype=torch.long)
     labels_all = []
     model_time, n = 0.0, 0
     for batch in BatchLoader(dataset, batch_size):
@@ -62,17 +86,16 @@ def evaluate(
         pred = logits.float().argmax(1).cpu()
         model_time += time.perf_counter() - t0
         n += len(y)
-        acc.update(pred, y)
-        f1.update(pred, y)
-        cm.update(pred, y)
+        cm += confusion_matrix(pred, y, num_classes)
         labels_all.append(y.numpy())
     model.train(was_training)
     labels = np.concatenate(labels_all)
     counts = np.bincount(labels, minlength=num_classes)
+    acc, f1 = accuracy_and_macro_f1(cm)
     return {
-        "accuracy": float(acc.compute()),
-        "macro_f1": float(f1.compute()),
-        "confusion": cm.compute().tolist(),
+        "accuracy": acc,
+        "macro_f1": f1,
+        "confusion": cm.tolist(),
         "chance": float(counts.max() / counts.sum()),
         "n": int(n),
         "samples_per_s": n / max(model_time, 1e-9),
