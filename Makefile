@@ -19,10 +19,10 @@ demo: venv
 	$(BIN)/convitac demo
 
 test: venv
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto
 
 test-all: venv
-	$(BIN)/python -m pytest -q -m ""
+	$(BIN)/python -m pytest -q -n auto -m ""
 
 lint: venv
 	$(BIN)/ruff format --check src tests benchmarks
