@@ -295,14 +295,19 @@ def test_the_paper_scale_benchmark_runs_in_its_quick_form():
     import sys
     from pathlib import Path
 
+    from convitac.engine.loop import cpu_has_bf16
+
+    # bf16 where the CPU has bf16 units; without them bf16 is emulated and this took > 10 min
+    precision = "bf16" if cpu_has_bf16() else "fp32"
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_paper_scale.py"
     out = subprocess.run(
         [sys.executable, str(script), "--quick", "--reps", "1", "--batch", "4", "--precision",
-         "bf16", "--cec-reps", "1", "--stream-frames", "2", "--sections", "speed", "cec", "stream",
-         "profile"],
+         precision, "--cec-reps", "1", "--stream-frames", "2", "--sections", "speed", "cec",
+         "stream", "profile"],
         capture_output=True, text=True, timeout=600, check=True,
     ).stdout  # fmt: skip
-    assert "| train | bf16 | 4 | ours | yes |" in out and "CEC overhead (paired median)" in out
+    assert f"| train | {precision} | 4 | ours | yes |" in out
+    assert "CEC overhead (paired median)" in out
     assert "ring buffer ms/prediction" in out
     assert "Bounds on ours / bare, no CEC" in out and "Bounds on ours / bare, CEC" in out
 
