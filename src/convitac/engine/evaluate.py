@@ -12,7 +12,6 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from convitac.data.loader import BatchLoader
@@ -71,7 +70,6 @@ def evaluate(
     model.eval()
     # Every caller scores the whole split itself, so no cross-process sync (rank 0 may be alone).
     cm = torch.zeros(num_classes, num_classes, dtype=torch.long)
-    labels_all = []
     model_time, n = 0.0, 0
     for batch in BatchLoader(dataset, batch_size):
         y = batch["labels"][task]
@@ -87,16 +85,14 @@ def evaluate(
         model_time += time.perf_counter() - t0
         n += len(y)
         cm += confusion_matrix(pred, y, num_classes)
-        labels_all.append(y.numpy())
     model.train(was_training)
-    labels = np.concatenate(labels_all)
-    counts = np.bincount(labels, minlength=num_classes)
     acc, f1 = accuracy_and_macro_f1(cm)
+    per_class = cm.sum(1)  # the truth's class counts
     return {
         "accuracy": acc,
         "macro_f1": f1,
         "confusion": cm.tolist(),
-        "chance": float(counts.max() / counts.sum()),
+        "chance": int(per_class.max()) / int(per_class.sum()),
         "n": int(n),
         "samples_per_s": n / max(model_time, 1e-9),
     }
