@@ -39,7 +39,7 @@ def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
-    import numpy as np
+    import torch
 
     from convitac.deploy.predict import (
         Predictor,
@@ -48,7 +48,7 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
         timed,
         write_predictions,
     )
-    from convitac.engine.evaluate import format_confusion
+    from convitac.engine.evaluate import accuracy_and_macro_f1, confusion_matrix, format_confusion
 
     predictor = Predictor.from_pretrained(
         args.model, runtime=args.runtime, precision=args.precision
@@ -114,11 +114,9 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     )
     known = [(p.label, g) for p, g in zip(preds, gold, strict=False) if g is not None]
     if known:
-        k = len(predictor.class_names)
-        cm = np.zeros((k, k), dtype=int)
-        for pred_label, true_label in known:
-            cm[true_label, pred_label] += 1
-        acc = float(np.trace(cm) / cm.sum())
+        pred_labels, true_labels = torch.tensor(known).T
+        cm = confusion_matrix(pred_labels, true_labels, len(predictor.class_names))
+        acc, _ = accuracy_and_macro_f1(cm)
         print(f"accuracy {acc:.3f} on {len(known)} labelled input(s); confusion (rows = true):")
         print(format_confusion(cm.tolist(), predictor.class_names))
     if args.out:
