@@ -49,15 +49,13 @@ from torch.utils.flop_counter import FlopCounterMode
 from convitac.data.loader import BatchLoader
 from convitac.data.sample import ArrayDataset
 from convitac.data.transforms import light_augment, normalize, to_unit
+from convitac.engine.evaluate import precision_dtype
 from convitac.engine.loop import build_optimizer
 from convitac.models import create_model
 from convitac.models.speed import attention_kernel, set_attention, set_patch_embed
 
 NUM_CLASSES = 20
 DEVICE = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # --device overrides
-
-
-DTYPES: dict[str, torch.dtype | None] = {"bf16": torch.bfloat16, "fp32": None}  # None: no autocast
 
 
 def autocast(dtype: torch.dtype | None) -> Any:
@@ -184,15 +182,12 @@ def matmul_peak(dtype: torch.dtype, shapes: list[tuple[int, int, int]], reps: in
     return best
 
 
-def measured_peaks(precisions: list[str], batch: int, size: int) -> dict[torch.dtype, float]:
+def measured_peaks(precisions: list[str], batch: int, size: int) -> dict[str, float]:
     """The matmul peak of each precision asked for: square GEMMs and the ViT-S MLP's shapes at
     ``batch`` samples of 2+2 frames (a bf16 peak on a CPU without bf16 units takes minutes)."""
     rows = batch * 4 * (size // 16) ** 2
     shapes = [(2048, 2048, 2048), (rows, 384, 1536), (rows, 1536, 384)]
-    return {
-        DTYPES[p] or torch.float32: matmul_peak(DTYPES[p] or torch.float32, shapes)
-        for p in precisions
-    }
+    return {p: matmul_peak(precision_dtype(p) or torch.float32, shapes) for p in precisions}
 
 
 def run_group(
@@ -217,14 +212,14 @@ def fmt_row(cells: list[Any]) -> str:
 # ---- sections -------------------------------------------------------------------------------------
 def speed_tables(args: argparse.Namespace, name: str, size: int) -> None:
     peaks = measured_peaks(args.precision, args.batch[-1], size)
-    said = ", ".join(f"{p} {peaks[DTYPES[p] or torch.float32]:.2f} TFLOP/s" for p in args.precision)
+    said = ", ".join(f"{p} {peaks[p]:.2f} TFLOP/s" for p in args.precision)
     print(f"matmul peak (same process): {said}\n")
     head = ["phase", "precision", "batch", "variant", "CEC", "samples/s (median)", "min-max",
             "GFLOP/sample", "TFLOP/s", "% of peak", "vs bare"]  # fmt: skip
     print(fmt_row(head))
     print(fmt_row(["---"] * len(head)))
     for prec in args.precision:
-        dtype = DTYPES[prec]
+        dtype = precision_dtype(prec)
         for batch in args.batch:
             for phase in ("train", "infer"):
                 models = {"none": build(name, size, "none"), "both": build(name, size, "both")}
@@ -261,7 +256,7 @@ def speed_tables(args: argparse.Namespace, name: str, size: int) -> None:
                 for key, (variant, cond, _) in specs.items():
                     med = statistics.median(times[key])
                     tf = flops[key] / med / 1e12
-                    peak = peaks[dtype or torch.float32]
+                    peak = peaks[prec]
                     print(
                         fmt_row(
                             [
@@ -431,8 +426,8 @@ def profile(args: argparse.Namespace, name: str, size: int) -> None:
     zero time, and with the matrix products at the measured matmul peak as well, how far ours
     could get ahead of bare's step."""
     prec, batch = args.precision[0], args.batch[0]
-    dtype = DTYPES[prec]
-    peak = measured_peaks([prec], batch, size)[dtype or torch.float32]
+    dtype = precision_dtype(prec)
+    peak = measured_peaks([prec], batch, size)[prec]
     print(f"matmul peak (same process): {prec} {peak:.3f} TFLOP/s\n")
     for cond in ("none", "both"):
         model = build(name, size, cond)
@@ -484,7 +479,7 @@ def kernel_table(args: argparse.Namespace, name: str, size: int) -> None:
     torch.manual_seed(0)
     enc = FrameEncoder(size, 16, 384 if big else 64, 12 if big else 2, 6 if big else 4).to(DEVICE)
     x = torch.randn(args.batch[-1], 1, 3, size, size, device=DEVICE)
-    dtype = DTYPES[args.precision[0]]
+    dtype = precision_dtype(args.precision[0])
 
     def run(attn: str, patch: str, train: bool) -> Callable[[], None]:
         def step() -> None:
@@ -545,7 +540,9 @@ def cec_table(args: argparse.Namespace, name: str, size: int) -> None:
         ),
     }  # fmt: skip
     prec = args.precision[0]
-    steps = {k: infer_step(m, "ours", DTYPES[prec], batch, size) for k, m in settings.items()}
+    steps = {
+        k: infer_step(m, "ours", precision_dtype(prec), batch, size) for k, m in settings.items()
+    }
     flops = {k: count_flops(fn) for k, fn in steps.items()}
     times = run_group(steps, args.cec_reps, 3)
     base = times["no CEC"]
@@ -579,8 +576,8 @@ def compile_table(args: argparse.Namespace, name: str, size: int) -> None:
     eager_model = build(name, size, "none")
     compiled_model = maybe_compile(build(name, size, "none"), True)
     prec = args.precision[0]
-    eager = train_step(eager_model, "ours", DTYPES[prec], batch, size)
-    compiled = train_step(compiled_model, "ours", DTYPES[prec], batch, size)
+    eager = train_step(eager_model, "ours", precision_dtype(prec), batch, size)
+    compiled = train_step(compiled_model, "ours", precision_dtype(prec), batch, size)
     t0 = clock()
     compiled()  # compiles forward and backward
     compile_s = clock() - t0
@@ -650,7 +647,7 @@ def main() -> None:
         if rate is None:
             model = build(name, size, "none")
             prec = args.precision[0]
-            step = train_step(model, "ours", DTYPES[prec], args.batch[0], size)
+            step = train_step(model, "ours", precision_dtype(prec), args.batch[0], size)
             step()
             t0 = clock()
             step()
