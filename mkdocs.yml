@@ -50,6 +50,7 @@ nav:
       - Baselines: models/baselines.md
       - Pretrained tactile encoders: models/tactile-encoders.md
   - Training and the evidence protocol: training.md
+  - Tuning: tuning.md
   - Reports:
       - What we found: reports/index.md
       - Study, world v3: reports/study-v3.md
@@ -57,6 +58,7 @@ nav:
       - The sim world: reports/sim.md
       - Tables I-V: reports/tables.md
       - The CEC default: reports/cec-default.md
+      - Fair comparison: reports/fair-comparison.md
   - Explain: explain.md
   - Use a trained model: deploy.md
   - Performance: performance.md

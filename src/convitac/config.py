@@ -144,15 +144,19 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 0.05
     momentum: float = 0.9  # sgd only
-    epochs: int = 15  # the most epochs a run trains (fewer with train.patience)
-    patience: int | None = None  # stop after this many epochs without a better val accuracy
+    epochs: int = 15  # the schedule: every epoch runs unless train.patience is set
+    patience: int | None = (
+        None  # opt-in early stopping: epochs without a better val, after min_epochs
+    )
+    min_epochs: int = 0  # with train.patience: never stop before this many epochs
     label_fraction: float = 1.0  # share of the training objects whose labels Stage 2 uses
     batch_size: int = 64
     warmup_epochs: float = 1.0
     schedule: str = "cosine"  # cosine | constant
     grad_clip: float | None = 1.0
     label_smoothing: float = 0.0
-    augment: bool = False  # light batched augmentation (flips, colour) in stage 2
+    augment: bool = False  # light batched augmentation (brightness / contrast) in stage 2
+    augment_strength: float = 0.15  # with train.augment: the jitter's relative amplitude
     cache_contrastive: bool = True  # precompute frozen E^c tokens once when not augmenting
 
 
@@ -391,10 +395,12 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "train.epochs": (0, math.inf, True, True),
     "train.batch_size": (1, math.inf, True, True),
     "train.patience": (1, math.inf, True, True),
+    "train.min_epochs": (0, math.inf, True, True),
     "train.label_fraction": (0, 1, False, True),
     "train.warmup_epochs": (0, math.inf, True, True),
     "train.grad_clip": (0, math.inf, False, True),
     "train.label_smoothing": (0, 1, True, False),
+    "train.augment_strength": (0, 1, True, True),
     "probe.epochs": (1, math.inf, True, True),
     "probe.lr": (0, math.inf, False, True),
     "probe.batch_size": (1, math.inf, True, True),
@@ -453,6 +459,11 @@ def validate(cfg: Config) -> Config:
     if cfg.run.resume not in (None, "last") and not Path(str(cfg.run.resume)).is_file():
         problems.append(
             f"run.resume must be 'last' or a checkpoint file; {cfg.run.resume!r} is neither"
+        )
+    if cfg.train.min_epochs > cfg.train.epochs:
+        problems.append(
+            f"train.min_epochs ({cfg.train.min_epochs}) must be <= train.epochs "
+            f"({cfg.train.epochs}): a run cannot train more epochs than its schedule has"
         )
     if problems:
         raise UserError("invalid configuration: " + "; ".join(problems))

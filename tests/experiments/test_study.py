@@ -232,4 +232,6 @@ def test_one_seed_prints_no_interval_rather_than_nan():
     ]  # fmt: skip
     text = format_summary(summarize(rows, ["a", "b"], "a"), rows, "a")
     assert "nan" not in text
-    assert "| b | 1 | +0.100 | - | 1/0/0 | - | - | +0.100 | - | 1/0/0 |" in text
+    assert "| b | 1 | +0.100 | - | 1/0/0 | - | +0.100 | - | 1/0/0 |" in text
+    # no default hypothesis among a, b: the family is b - a; one seed has no t, no threshold
+    assert "| b - a | 1 | +0.100 | - | 1/0/0 | - | - | - | - | +0.100 | 1/0/0 |" in text

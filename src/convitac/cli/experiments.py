@@ -12,6 +12,7 @@ from convitac.cli.options import (
     command_line,
     given_options,
     launch_from_args,
+    positive_int,
 )
 from convitac.config import DEMO_QUICK, Config
 from convitac.errors import UserError
@@ -39,6 +40,16 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.experiments.study import run_study
 
     variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
+    if args.tuned:
+        from convitac.experiments.tuned import apply, read_best
+
+        info = read_best(args.tuned)
+        apply(cfg, info["overrides"])
+        print(
+            f"--tuned {args.tuned}: {info['space']}'s best of {info['finished_trials']} trials "
+            f"(val {info['value']:.3f}): "
+            + ", ".join(f"{k} {v}" for k, v in sorted(info["overrides"].items()))
+        )
     res = run_study(
         cfg,
         variants,
@@ -49,6 +60,7 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
         args.label_fractions,
         launch_from_args(args),
         command_line(),
+        [h for item in args.hypotheses for h in item.split(",") if h] if args.hypotheses else None,
     )
     print(res["files"]["md"].read_text())
     print("files: " + ", ".join(str(f) for f in res["files"].values()))
@@ -86,11 +98,42 @@ def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
         launch_from_args(args),
         args.tasks,
         args.config,
+        args.tuned,
     )
     for tid, f in res["files"].items():
         if tid != "readme":
             print(f["md"].read_text())
     print(f"tables written to {args.out} in {res['wall_s']:.0f} s (see {res['files']['readme']})")
+    return 0
+
+
+def cmd_tune(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.tune import run_tune
+
+    overrides = {k: v for k, v in vars(args).items() if "." in k}
+    spaces = [x for item in args.space for x in item.split(",") if x]
+    res = run_tune(
+        spaces,
+        args.data,
+        args.seeds,
+        args.budget,
+        args.out,
+        args.trials,
+        overrides,
+        args.config,
+        launch_from_args(args),
+        args.storage,
+        args.pruner,
+        args.sampler_seed,
+        command_line(),
+    )
+    for name, info in res.items():
+        print(
+            f"{name}: best val {info['value']:.4f} (trial {info['trial']} of "
+            f"{info['finished_trials']} finished; {info['trial_s']:.0f} s of trials): "
+            + ", ".join(f"{k} {v}" for k, v in sorted(info["overrides"].items()))
+        )
+        print(f"  {Path(args.out) / name / 'best.yaml'} (train --config), best.json (--tuned)")
     return 0
 
 
@@ -151,6 +194,14 @@ def register(cmds: Commands) -> None:
         default=None,
         help="variant the others are paired against (default: the first)",
     )
+    p.add_argument(
+        "--hypotheses",
+        nargs="+",
+        default=None,
+        help="the claims tested, A-B each (comma- or space-separated), Holm-corrected as one "
+        "family; default: cec-no_cec, cec-learned, cec-random_frozen and cec_cheap-cec where "
+        "both are variants (none of those: every variant against the reference)",
+    )
     p.add_argument("--out", required=True, help="study directory (a rerun skips finished cells)")
     p.add_argument(
         "--label-fractions",
@@ -159,6 +210,12 @@ def register(cmds: Commands) -> None:
         default=[1.0],
         help="labelled shares of the training objects for Stage 2 (label efficiency), e.g. "
         "0.02 0.05 0.1 0.25 1; Stage 1 always sees every training pair",
+    )
+    p.add_argument(
+        "--tuned",
+        default=None,
+        help="a `convitac tune` space folder (OUT/SPACE) or its best.json: its tuned overrides "
+        "on top of the config, for every variant",
     )
     add_launch_args(p)
     p = command(
@@ -199,4 +256,56 @@ def register(cmds: Commands) -> None:
         "every column. A later run into the same --out reuses the finished cells",
     )
     p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")
+    p.add_argument(
+        "--tuned",
+        default=None,
+        help="a `convitac tune --out` folder: each row takes the tuned overrides of the space "
+        "of its family that fits it (equal trials required); README.md lists which",
+    )
+    add_launch_args(p)
+    p = command(
+        "tune",
+        "search hyperparameters on val with Optuna (seeded TPE, a pruner), the same number of "
+        "trials for every search space; best.yaml / best.json per space (resumable, shareable)",
+        cmd_tune,
+        (*ALL, "probe"),
+        None,
+    )
+    p.add_argument(
+        "--space",
+        nargs="+",
+        required=True,
+        help="search spaces: names in convitac/configs/tune (convitac, convitac_no_cec, vtfsa, "
+        "stam, calandra, mvitac, ...) or YAML paths, comma- or space-separated",
+    )
+    p.add_argument(
+        "--data", default="synthetic", help="the dataset of the cells, as for `convitac tables`"
+    )
+    p.add_argument("--budget", default="demo", help="the tables budget the trials start from")
+    p.add_argument(
+        "--seeds",
+        nargs="+",
+        type=int,
+        default=[0],
+        help="seeds of each trial; the objective is their mean val accuracy (test is never read)",
+    )
+    p.add_argument(
+        "--trials",
+        type=positive_int,
+        default=16,
+        help="finished (complete or pruned) trials per space: the equal budget",
+    )
+    p.add_argument(
+        "--pruner",
+        default="median",
+        help="median | hyperband | none: fed each epoch's val accuracy",
+    )
+    p.add_argument("--sampler-seed", type=int, default=0, help="the TPE sampler's seed")
+    p.add_argument(
+        "--storage",
+        default=None,
+        help="Optuna storage: an RDB URL (default sqlite:///OUT/tune.db; postgresql://..., "
+        "mysql://...) or journal:PATH (a journal file on a shared filesystem)",
+    )
+    p.add_argument("--out", required=True, help="output directory (a rerun resumes its studies)")
     add_launch_args(p)

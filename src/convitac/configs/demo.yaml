@@ -23,8 +23,7 @@ contrastive:
   temperature: 0.2
   augment: false  # the cross-modal pair is the view; SimCLR's augmentations stalled Stage 1 here
 train:
-  epochs: 20
-  patience: 5  # early stopping on val: the demo stops where val stops improving
+  epochs: 20  # the whole schedule runs (cosine to 0); best.ckpt is the best val epoch
   batch_size: 64
   lr: 0.001
 run:

@@ -25,8 +25,7 @@ contrastive:
   temperature: 0.2
   augment: false
 train:
-  epochs: 60
-  patience: 10
+  epochs: 60  # the whole schedule runs (no early stopping: it ended ViT runs at epoch 0-2)
   batch_size: 64
   lr: 0.001
 run:

@@ -19,8 +19,7 @@ contrastive:
   temperature: 0.2
   augment: false
 train:
-  epochs: 60  # a ceiling: early stopping on val ends every run (README: how it was set)
-  patience: 10  # val plateaus for several epochs before the camera side is learned (seen on val)
+  epochs: 60  # every cell runs the whole schedule, cosine to 0, and keeps its best val epoch
   batch_size: 64
   lr: 0.001
 run:

@@ -428,6 +428,27 @@ def check_divergence(
         )
 
 
+def patience_stop(
+    epoch: int, best_epoch: int, best_score: float, patience: int | None, min_epochs: int = 0
+) -> str | None:
+    """Why a run stops after ``epoch`` (0-based), or ``None``: opt-in early stopping.
+
+    With ``patience`` unset every epoch of the schedule runs. Otherwise the run stops once
+    ``patience`` epochs have passed without a better val score, counted from the later of the best
+    epoch and the end of epoch ``min_epochs`` (so a run never stops before ``min_epochs`` epochs,
+    and the patience starts there, not at epoch 0).
+    """
+    if patience is None or epoch + 1 < min_epochs:
+        return None
+    since = max(best_epoch, min_epochs - 1)
+    if epoch - since < patience:
+        return None
+    return (
+        f"val accuracy has not improved for {epoch - best_epoch} epochs (best {best_score:.3f} at "
+        f"epoch {best_epoch + 1}; train.patience {patience}, train.min_epochs {min_epochs})"
+    )
+
+
 StepFn = Callable[[dict[str, Any]], tuple[torch.Tensor, dict[str, float]]]
 
 
@@ -576,6 +597,7 @@ def fit(
                 fabric.clip_gradients(
                     model, optimizer, max_norm=grad_clip, error_if_nonfinite=False
                 )
+            step_lr = scheduler.get_last_lr()[0]  # the rate this step used
             optimizer.step()
             scheduler.step()
             global_step += 1
@@ -635,6 +657,9 @@ def fit(
             "step": global_step,
             "train_loss": sums["loss"] / max(sums["seen"], 1),
             **{k: v / max(seen, 1) for k, v in metric_sums.items()},
+            # the rate of the epoch's last step: the schedule spans the run when the last epoch's
+            # is near 0 (cosine) and every epoch ran
+            "lr": step_lr if seen else scheduler.get_last_lr()[0],
             "samples_per_s": local_seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
         check_divergence(summary, sums.get("start"), global_step, stage)

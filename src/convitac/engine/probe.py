@@ -100,13 +100,18 @@ def _pretrained_export(path: Path) -> Path:
 
 
 def probe(
-    cfg: Config, pretrained: str | Path, splits: dict[str, Any] | None = None
+    cfg: Config,
+    pretrained: str | Path,
+    splits: dict[str, Any] | None = None,
+    out_dir: str | Path | None = None,
 ) -> dict[str, Any]:
     """Fit the linear probe on a pretrained baseline; returns metrics and the output directory.
 
     Output: ``RUN/probe-<task>-<features>/`` with ``probe.json`` (settings, per-epoch val and test
     accuracy, the val-selected epoch, val and test metrics of the selected probe, and
     ``best_test_over_epochs``), ``eval.json`` and ``export/`` (encoders + probe, a normal model).
+    ``out_dir`` puts ``probe-.../`` there instead of beside the pretraining run (``tune``'s trials,
+    which probe one pretraining with several settings at once).
     """
     from convitac.models import create_model, param_mib
 
@@ -201,7 +206,13 @@ def probe(
             selected = epoch
     assert best_state is not None
     head.load_state_dict(best_state)
-    root = source.parent if source.name == "export" else source
+    root = (
+        Path(out_dir)
+        if out_dir is not None
+        else source.parent
+        if source.name == "export"
+        else source
+    )
     out = root / (
         f"probe-{task}-{s['features']}" + ("-random-trunk" if cfg.probe.trunk == "random" else "")
     )

@@ -46,6 +46,7 @@ from convitac.engine.loop import (
     autocast_dtype,
     build_optimizer,
     fit,
+    patience_stop,
     record_inputs,
     replacing,
     setup_fabric,
@@ -206,11 +207,19 @@ def record_stage1(cfg: Config, contrastive: Path, say: Any = print) -> None:
 
 
 def train(
-    cfg: Config, contrastive: str | Path | None = None, splits: dict[str, Any] | None = None
+    cfg: Config,
+    contrastive: str | Path | None = None,
+    splits: dict[str, Any] | None = None,
+    *,
+    on_val: Any = None,
+    score_test: bool = True,
 ) -> dict[str, Any]:
     """Run Stage 2 and evaluate on the test split.
 
     Returns ``{"run_dir", "test": metrics, "val": metrics or None, "params_mib", "spec"}``.
+    ``on_val(epoch, val_accuracy)`` is called after each epoch's validation (``convitac tune``'s
+    pruner; it may raise to stop the run). ``score_test=False`` never reads the test split (tuning
+    selects on val only): no test metrics, no ``eval.json``.
     """
     validate(cfg)
     if cfg.train.epochs < 1:
@@ -238,7 +247,9 @@ def train(
         )
     train_ds = splits["train"]
     record_inputs(cfg, train_ds[0], fabric.print)
-    if "test" not in splits:
+    if not score_test:
+        splits = {k: v for k, v in splits.items() if k != "test"}
+    elif "test" not in splits:
         fabric.print(
             f"warning: dataset {cfg.data.dataset!r} has no test split: this run is selected on "
             "val and never tested (eval.json will not be written)"
@@ -304,7 +315,7 @@ def train(
             v = pre.unit(fabric.to_device(batch["vision"]), "vision")
             tt = pre.unit(fabric.to_device(batch["touch"]), "touch")
             if t.augment:
-                v, tt = light_augment(v), light_augment(tt)
+                v, tt = light_augment(v, t.augment_strength), light_augment(tt, t.augment_strength)
             tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
             logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
             y = fabric.to_device(batch["labels"][task])
@@ -335,15 +346,16 @@ def train(
                         },
                         best_path,
                     )
+            if on_val is not None:
+                on_val(epoch, m["accuracy"])
             return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
 
         def stop_early(epoch: int) -> str | None:
-            """Early stopping on val: ``train.patience`` epochs without a better val accuracy."""
-            if t.patience is None or "val" not in splits or epoch - best["epoch"] < t.patience:
+            """Opt-in early stopping on val (:func:`~convitac.engine.loop.patience_stop`)."""
+            if "val" not in splits:
                 return None
-            return (
-                f"val accuracy has not improved for {t.patience} epochs (best "
-                f"{best['score']:.3f} at epoch {best['epoch'] + 1}; train.patience {t.patience})"
+            return patience_stop(
+                epoch, int(best["epoch"]), best["score"], t.patience, t.min_epochs
             )
 
         summary = fit(

@@ -15,6 +15,10 @@ from dataclasses import dataclass
 
 from scipy import stats as _scipy
 
+# A run whose best val epoch lies in the first tenth of the epochs it ran did not train: its
+# checkpoint is (close to) the initialisation, so it is marked wherever results are shown.
+UNTRAINED_SHARE = 0.1
+
 
 def t_quantile_975(df: int) -> float:
     """The 0.975 quantile of Student's t with ``df`` degrees of freedom (exact, any ``df``)."""
@@ -96,3 +100,21 @@ def holm(pvalues: Sequence[float]) -> list[float]:
         running = max(running, min(1.0, (m - rank) * p))
         out[i] = running
     return out
+
+
+def not_trained(best_epoch: object, epochs_run: object) -> bool:
+    """Whether a cell's best epoch (0-based) falls in the first :data:`UNTRAINED_SHARE` of the
+    epochs it ran (``False`` when either is unknown, e.g. a result from before they were kept)."""
+    if best_epoch in (None, "") or epochs_run in (None, ""):
+        return False
+    return float(best_epoch) < UNTRAINED_SHARE * float(epochs_run)  # type: ignore[arg-type]
+
+
+def holm_threshold(k: int, m: int, alpha: float = 0.05) -> float:
+    """The smallest |t| with which a paired comparison over ``k`` seeds can pass Holm at level
+    ``alpha`` in a family of ``m``: the first step of Holm needs p < alpha / m, i.e. |t| above the
+    ``1 - alpha / (2m)`` quantile of Student's t with ``k - 1`` degrees of freedom (``inf`` when
+    ``k < 2``: one seed has no test)."""
+    if k < 2 or m < 1:
+        return math.inf
+    return float(_scipy.t.ppf(1 - alpha / (2 * m), k - 1))

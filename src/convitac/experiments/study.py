@@ -37,7 +37,7 @@ from tqdm import tqdm
 from convitac.config import Config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.launch import Launch, execute, jobs_for
-from convitac.experiments.stats import holm, mean_std, paired
+from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
 # the design notes of the README on val.
@@ -58,6 +58,16 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "cec_stage1_aug": {"model.conditioning": "both", "contrastive.augment": True},
 }
 
+# The study's claims, each ``(a, b)`` read "a - b": the Holm family is these, where both variants
+# are in the study (``--hypotheses`` names others). With none of them present, the family is every
+# variant against the reference.
+HYPOTHESES: tuple[tuple[str, str], ...] = (
+    ("cec", "no_cec"),
+    ("cec", "learned"),
+    ("cec", "random_frozen"),
+    ("cec_cheap", "cec"),
+)
+
 COLUMNS = [
     "seed",
     "variant",
@@ -69,6 +79,7 @@ COLUMNS = [
     "test_chance",
     "best_epoch",
     "epochs_run",
+    "not_trained",
     "params_mib",
     "trainable_mib",
     "wall_s",
@@ -95,6 +106,35 @@ def parse_variant(text: str) -> tuple[str, dict[str, Any]]:
             raise UserError(f"variant {name!r}: expected section.key=value, got {item!r}")
         over[key.strip()] = value.strip()
     return name, over
+
+
+def parse_hypothesis(text: str, variants: Sequence[str]) -> tuple[str, str]:
+    """``A-B`` (or ``A:B``): the claim that variant A differs from variant B, both in ``variants``."""
+    text = text.strip()
+    splits = [(text[:i], text[i + 1 :]) for i, ch in enumerate(text) if ch in "-:"]
+    found = [
+        (a.strip(), b.strip()) for a, b in splits if a.strip() in variants and b.strip() in variants
+    ]
+    if len(found) != 1 or found[0][0] == found[0][1]:
+        raise UserError(
+            f"hypothesis {text!r}: expected A-B with two different variants of this study "
+            f"({', '.join(variants)})"
+        )
+    return found[0]
+
+
+def hypotheses_for(
+    variants: Sequence[str], reference: str, given: Sequence[str] | None = None
+) -> list[tuple[str, str]]:
+    """The study's Holm family: ``given`` (parsed), else the default claims whose variants are
+    present, else every variant against ``reference``."""
+    if given:
+        out = [parse_hypothesis(h, variants) for h in given]
+        if len(set(out)) != len(out):
+            raise UserError(f"--hypotheses lists a comparison twice: {list(given)}")
+        return out
+    present = [(a, b) for a, b in HYPOTHESES if a in variants and b in variants]
+    return present or [(v, reference) for v in variants if v != reference]
 
 
 def check_variant(cfg: Config, name: str, over: dict[str, Any]) -> None:
@@ -160,8 +200,12 @@ def run_study(
     label_fractions: Sequence[float] = (1.0,),
     launch: Launch | None = None,
     command: str | None = None,
+    hypotheses: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Run (or finish) the study; returns ``{"rows", "summary", "files"}``."""
+    """Run (or finish) the study; returns ``{"rows", "summary", "files"}``.
+
+    ``hypotheses`` (``A-B`` each) is the Holm family; by default :data:`HYPOTHESES` where present.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     parsed = dict(parse_variant(v) for v in variants)
@@ -171,6 +215,7 @@ def run_study(
     reference = reference or names[0]
     if reference not in parsed:
         raise UserError(f"reference {reference!r} is not one of the variants {names}")
+    family = hypotheses_for(names, reference, hypotheses)
     fractions = sorted({float(f) for f in label_fractions}, reverse=True)
     if not fractions or any(not 0 < f <= 1 for f in fractions):
         raise UserError(f"--label-fractions must be in (0, 1], got {list(label_fractions)}")
@@ -214,9 +259,12 @@ def run_study(
         r = store.get(key)
         assert r is not None, key  # execute() raised if any job is missing
         rows.append({**r, "seed": seed, "variant": name, "label_fraction": fraction, "cell": key})
+        rows[-1]["not_trained"] = int(not_trained(r.get("best_epoch"), r.get("epochs_run")))
     _write_results(out / "results.csv", rows)
-    summaries = {f: summarize([r for r in rows if r["label_fraction"] == f], names, reference)
-                 for f in fractions}  # fmt: skip
+    summaries = {
+        f: summarize([r for r in rows if r["label_fraction"] == f], names, reference)
+        for f in fractions
+    }
     (out / "results.md").write_text(
         "".join(
             format_summary(
@@ -224,11 +272,14 @@ def run_study(
                 [r for r in rows if r["label_fraction"] == f],
                 reference,
                 f if len(fractions) > 1 else None,
+                family,
             )
             for f in fractions
         )  # fmt: skip
     )
-    _write_meta(out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started)
+    _write_meta(
+        out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started, family
+    )
     full = [r for r in rows if r["label_fraction"] == fractions[0]]
     files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
     files["png"] = plot_study(full, names, out / "study.png")
@@ -237,6 +288,7 @@ def run_study(
     return {
         "rows": rows,
         "summary": summaries[fractions[0]],
+        "hypotheses": hypothesis_tests(full, family),
         "summaries": summaries,
         "files": files,
     }
@@ -252,6 +304,7 @@ def _write_meta(
     command: str | None,
     damaged: dict[str, str],
     started: tuple[str, str],
+    family: Sequence[tuple[str, str]] = (),
 ) -> None:
     """``study.json``: what was run, by which command and code, when."""
     import torch
@@ -269,6 +322,7 @@ def _write_meta(
         "seeds": list(seeds),
         "label_fractions": list(fractions),
         "reference": reference,
+        "hypotheses": [f"{a} - {b}" for a, b in family],
         "config": cfg.to_dict(),
         "damaged_cells": damaged,
     }
@@ -278,8 +332,9 @@ def _write_meta(
 def summarize(
     rows: Sequence[Mapping[str, Any]], variants: Sequence[str], reference: str
 ) -> dict[str, Any]:
-    """Per variant: mean/std of val and test metrics; the paired difference to ``reference`` on
-    test and val, with Holm-adjusted p-values over the family of comparisons to the reference."""
+    """Per variant: mean/std of val and test metrics, the best epoch and epochs run, how many
+    cells did not train, and the paired difference to ``reference`` on test and val (raw p,
+    descriptive: the study's tests are its hypotheses, :func:`hypothesis_tests`)."""
     by = {(int(r["seed"]), r["variant"]): r for r in rows}
     seeds = sorted({int(r["seed"]) for r in rows})
     out: dict[str, Any] = {}
@@ -288,9 +343,14 @@ def summarize(
         if not mine:
             continue
         entry: dict[str, Any] = {"k": len(mine)}
-        for metric in ("val_accuracy", "test_accuracy", "test_macro_f1", "wall_s", "epochs_run"):
-            vals = [float(r[metric]) for r in mine if r.get(metric) is not None]
+        for metric in (
+            "val_accuracy", "test_accuracy", "test_macro_f1", "wall_s", "epochs_run", "best_epoch",
+        ):  # fmt: skip
+            vals = [float(r[metric]) for r in mine if r.get(metric) not in (None, "")]
             entry[metric] = mean_std(vals) if vals else (math.nan, math.nan)
+        entry["not_trained"] = sum(
+            not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in mine
+        )
         entry["params_mib"] = float(mine[0]["params_mib"])
         pair = [s for s in seeds if (s, v) in by and (s, reference) in by]
         if v != reference and pair:
@@ -301,12 +361,36 @@ def summarize(
                 for m in ("test_accuracy", "val_accuracy")
             }
         out[v] = entry
-    for metric in ("test_accuracy", "val_accuracy"):
-        family = [v for v in out if "vs_reference" in out[v]]
-        adjusted = holm([out[v]["vs_reference"][metric].p for v in family])
-        for v, p in zip(family, adjusted, strict=True):
-            out[v].setdefault("holm", {})[metric] = p
     return out
+
+
+def hypothesis_tests(
+    rows: Sequence[Mapping[str, Any]], hypotheses: Sequence[tuple[str, str]]
+) -> list[dict[str, Any]]:
+    """The Holm family of the study: each hypothesis ``a - b`` paired over the seeds both have, on
+    test (and val, descriptive), Holm-adjusted over the hypotheses that have a paired seed; each
+    with the smallest |t| that could pass at its K and the family's m."""
+    by = {(int(r["seed"]), r["variant"]): r for r in rows}
+    seeds = sorted({int(r["seed"]) for r in rows})
+    found: list[dict[str, Any]] = []
+    for a, b in hypotheses:
+        both = [s for s in seeds if (s, a) in by and (s, b) in by]
+        if not both:
+            continue
+        d = {
+            m: paired([float(by[s, a][m]) for s in both], [float(by[s, b][m]) for s in both])
+            for m in ("test_accuracy", "val_accuracy")
+        }
+        found.append({"a": a, "b": b, "test": d["test_accuracy"], "val": d["val_accuracy"]})
+    adjusted = holm([h["test"].p for h in found])
+    m = len([h for h in found if not math.isnan(h["test"].p)])
+    for h, p in zip(found, adjusted, strict=True):
+        t = h["test"]
+        h["holm"] = p
+        h["t"] = t.mean / (t.std / math.sqrt(t.k)) if t.k > 1 and t.std > 0 else math.nan
+        h["t_needed"] = holm_threshold(t.k, m)
+        h["m"] = m
+    return found
 
 
 def _p(p: float) -> str:
@@ -320,37 +404,76 @@ def _ci(d: Any) -> str:
     return f"[{d.low:+.3f}, {d.high:+.3f}]"
 
 
+def _num(x: float, fmt: str = ".2f") -> str:
+    return "-" if math.isnan(x) or math.isinf(x) else format(x, fmt)
+
+
 def format_summary(
     summary: Mapping[str, Any],
     rows: Sequence[Mapping[str, Any]],
     reference: str,
     fraction: float | None = None,
+    hypotheses: Sequence[tuple[str, str]] | None = None,
 ) -> str:
     seeds = sorted({int(r["seed"]) for r in rows})
     title = f" (labels of {100 * fraction:g}% of the training objects)" if fraction else ""
+    family = (
+        list(hypotheses) if hypotheses is not None else hypotheses_for(list(summary), reference)
+    )
+    untrained = [r for r in rows if not_trained(r.get("best_epoch"), r.get("epochs_run"))]
     lines = [
         f"# Study: {len(summary)} variants x {len(seeds)} seeds ({', '.join(map(str, seeds))}){title}",
         "",
         "Selected on val (best.ckpt), tested once. Mean ± std over seeds.",
         "",
-        "| variant | K | val acc | test acc | test macro-F1 | epochs run | params MiB | train s/cell |",
-        "|---|---|---|---|---|---|---|---|",
+    ]
+    if untrained:
+        lines += [
+            f"**{len(untrained)} of {len(rows)} cells did not train** (best val epoch in the first "
+            "10% of the epochs run; marked † below). They are in the means and the comparisons, "
+            "which are not evidence where they rest on them.",
+            "",
+        ]
+    lines += [
+        "| variant | K | val acc | test acc | test macro-F1 | best epoch (1-based) | epochs run | not trained | params MiB | train s/cell |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for v, e in summary.items():
         lines.append(
             f"| {v} | {e['k']} | {e['val_accuracy'][0]:.3f} ± {e['val_accuracy'][1]:.3f} | "
             f"{e['test_accuracy'][0]:.3f} ± {e['test_accuracy'][1]:.3f} | "
             f"{e['test_macro_f1'][0]:.3f} ± {e['test_macro_f1'][1]:.3f} | "
-            f"{e['epochs_run'][0]:.1f} | {e['params_mib']:.2f} | {e['wall_s'][0]:.0f} |"
+            f"{_num(e['best_epoch'][0] + 1, '.1f')} | {e['epochs_run'][0]:.1f} | "
+            f"{e['not_trained']}/{e['k']} | {e['params_mib']:.2f} | {e['wall_s'][0]:.0f} |"
         )
+    found = hypothesis_tests(rows, family)
+    if found:
+        k = max(h["test"].k for h in found)
+        lines += [
+            "",
+            f"Hypotheses (the Holm family, m = {found[0]['m']}): per-seed difference a - b on test, "
+            "95% t interval over seeds, W/T/L, two-sided paired t test, Holm-adjusted over these "
+            f"hypotheses only. At K = {k} and m = {found[0]['m']} a difference needs |t| > "
+            f"{_num(holm_threshold(k, found[0]['m']))} to pass Holm at 0.05.",
+            "",
+            "| hypothesis | K | test acc diff | 95% CI | W/T/L | t | |t| needed | p | p (Holm) | val acc diff | val W/T/L |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for h in found:
+            t, va = h["test"], h["val"]
+            lines.append(
+                f"| {h['a']} - {h['b']} | {t.k} | {t.mean:+.3f} | {_ci(t)} | {t.wtl} | "
+                f"{_num(h['t'])} | {_num(h['t_needed'])} | {_p(t.p)} | {_p(h['holm'])} | "
+                f"{va.mean:+.3f} | {va.wtl} |"
+            )
     lines += [
         "",
         f"Paired against `{reference}` (per-seed difference, variant - {reference}; 95% t interval "
         "over seeds; W/T/L = seeds where the variant is ahead / level / behind; p: two-sided paired "
-        "t test, raw and Holm-adjusted over this table's comparisons):",
+        "t test, not corrected: the claims are the hypotheses above):",
         "",
-        "| variant | K | test acc diff | 95% CI | W/T/L | p | p (Holm) | val acc diff | val 95% CI | val W/T/L |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | K | test acc diff | 95% CI | W/T/L | p | val acc diff | val 95% CI | val W/T/L |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for v, e in summary.items():
         if "vs_reference" not in e:
@@ -358,7 +481,7 @@ def format_summary(
         t, va = e["vs_reference"]["test_accuracy"], e["vs_reference"]["val_accuracy"]
         lines.append(
             f"| {v} | {t.k} | {t.mean:+.3f} | {_ci(t)} | {t.wtl} | {_p(t.p)} | "
-            f"{_p(e['holm']['test_accuracy'])} | {va.mean:+.3f} | {_ci(va)} | {va.wtl} |"
+            f"{va.mean:+.3f} | {_ci(va)} | {va.wtl} |"
         )
     variants = list(summary)
     by = {(int(r["seed"]), r["variant"]): r for r in rows}
@@ -366,7 +489,7 @@ def format_summary(
         lines += [
             "",
             "Every pair (row - column), test accuracy: mean difference [95% t interval] W/T/L "
-            "(no multiplicity correction: read with the Holm column above):",
+            "(descriptive, no test):",
             "",
             "| row - column | " + " | ".join(variants[:-1]) + " |",
             "|---|" + "---|" * (len(variants) - 1),
@@ -384,15 +507,20 @@ def format_summary(
                 )
                 cells.append(f"{d.mean:+.3f} {_ci(d)} {d.wtl}")
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
-    lines += ["", "Per seed, test accuracy:", ""]
+    lines += ["", "Per seed, test accuracy (best epoch / epochs run; † not trained):", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
     lines.append("|---|" + "---|" * len(variants))
     for s in seeds:
-        cells = [
-            f"{float(by[s, v]['test_accuracy']):.3f}" if (s, v) in by else "-" for v in variants
-        ]
+        cells = [_seed_cell(by[s, v]) if (s, v) in by else "-" for v in variants]
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n"
+
+
+def _seed_cell(r: Mapping[str, Any]) -> str:
+    text = f"{float(r['test_accuracy']):.3f}"
+    if r.get("best_epoch") not in (None, "") and r.get("epochs_run") not in (None, ""):
+        text += f" ({int(float(r['best_epoch'])) + 1}/{int(float(r['epochs_run']))})"
+    return text + (" †" if not_trained(r.get("best_epoch"), r.get("epochs_run")) else "")
 
 
 def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path: Path) -> Path:
@@ -414,6 +542,13 @@ def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path:
         vals = [by[s, v] for s in seeds if (s, v) in by]
         means.append(sum(vals) / len(vals) if vals else float("nan"))
     ax.plot(x, means, "k_", ms=28, mew=2.5, label="mean")
+    bad = [
+        (variants.index(r["variant"]), float(r["test_accuracy"]))
+        for r in rows
+        if r["variant"] in variants and not_trained(r.get("best_epoch"), r.get("epochs_run"))
+    ]
+    if bad:  # a cell that did not train is marked, not left to read as a result
+        ax.plot(*zip(*bad, strict=True), "x", color="red", ms=10, mew=2, label="not trained")
     ax.set_xticks(x, variants)
     ax.set_ylabel("test accuracy (best.ckpt on val)")
     ax.set_title(f"{len(seeds)} seeds: a line joins one seed's variants")
@@ -441,19 +576,28 @@ def plot_label_efficiency(
     fig, ax = plt.subplots(figsize=(5.4, 3.8), dpi=110)
     for v in variants:
         xs, ys, lo, hi = [], [], [], []
+        marks = []
         for f in fractions:
-            vals = [float(r["test_accuracy"]) for r in rows
-                    if r["variant"] == v and float(r["label_fraction"]) == f]  # fmt: skip
+            cells = [r for r in rows if r["variant"] == v and float(r["label_fraction"]) == f]
+            vals = [float(r["test_accuracy"]) for r in cells]
             if not vals:
                 continue
+            bad = sum(not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in cells)
+            if bad:  # the mean rests on cells that did not train: say how many
+                marks.append((f, bad, len(cells)))
             m, s = mean_std(vals)
             half = t_quantile_975(len(vals) - 1) * s / math.sqrt(len(vals)) if len(vals) > 1 else 0
             xs.append(f)
             ys.append(m)
             lo.append(m - half)
             hi.append(m + half)
-        ax.plot(xs, ys, "o-", label=v)
+        (line,) = ax.plot(xs, ys, "o-", label=v)
         ax.fill_between(xs, lo, hi, alpha=0.15)
+        for f, bad, n in marks:
+            y = ys[xs.index(f)]
+            ax.plot([f], [y], "x", color="red", ms=9, mew=2)
+            ax.annotate(f"{bad}/{n} not trained", (f, y), fontsize=6, color=line.get_color(),
+                        xytext=(4, -10), textcoords="offset points")  # fmt: skip
     ax.set_xscale("log")
     ax.set_xticks(fractions, [f"{100 * f:g}%" for f in fractions])
     ax.set_xlabel("labelled share of the training objects (Stage 2)")

@@ -24,8 +24,12 @@ Identical cells of different tables (Table I's ConViTac is Table III's DINO row)
 every cell and Stage 1 is a job keyed by the hash of its resolved config
 (:mod:`~convitac.experiments.launch`) whose result lands in the store ``DIR/cells/``
 (:mod:`~convitac.experiments.store`); a rerun computes only what is missing, and jobs may run in
-parallel processes or as cluster jobs. Every cell trains to convergence (the budget's
-``train.patience``: early stopping on val), and the epochs it ran are recorded. Output per table:
+parallel processes or as cluster jobs. Every cell trains the budget's whole schedule
+(``train.epochs``, the learning-rate schedule spanning it; early stopping only when a budget or an
+override sets ``train.patience``) and keeps its best-val checkpoint; its best epoch and the epochs
+it ran are recorded, and a cell whose best epoch falls in the first tenth of its run is marked
+"not trained" (†) in the Markdown and hatched in the plot. The self-supervised probes keep their
+published schedule (``probe.*``: 100 epochs for MViTac's). Output per table:
 ``table_N.csv`` (seed x row x column), ``table_N.md``, ``table_N.png``; and ``DIR/README.md``
 with the command, versions, seeds and wall time.
 """
@@ -48,7 +52,7 @@ from tqdm import tqdm
 from convitac.config import Config, build_config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.launch import Launch, execute, jobs_for
-from convitac.experiments.stats import holm, mean_std, paired
+from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
 from convitac.experiments.store import ResultStore
 
 TABLE_IDS = (1, 2, 3, 4, 5)
@@ -74,6 +78,7 @@ CSV_COLUMNS = [
     "best_test_over_epochs",
     "best_epoch",
     "epochs_run",
+    "not_trained",
     "wall_s",
     "cell",
 ]
@@ -166,6 +171,32 @@ def cell_config(
     return c
 
 
+def base_config(
+    data: str, budget: dict[str, Any], preset: str | None, overrides: dict[str, Any] | None
+) -> tuple[Config, str, dict[str, Any]]:
+    """The config every cell of ``data`` starts from under ``budget`` (``tables`` and ``tune``):
+    the preset (default ``demo`` on the synthetic world, else the dataset's), the budget's
+    schedule, the dataset's split protocol and ``overrides``. Returns ``(config, preset name, the
+    overrides applied)``."""
+    if data not in DATASETS:
+        raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
+    base_name = preset or ("demo" if data == "synthetic" else data)
+    over = dict(budget.get("overrides") or {})
+    if data == "synthetic" and preset is None:
+        over.update(budget.get("synthetic") or {})
+    over.update(PROTOCOLS.get(data, {}))
+    over.update(overrides or {})
+    over = {k: v for k, v in over.items() if v is not None or k.startswith(("probe.", "train."))}
+    base = build_config(base_name, over)
+    if base.data.dataset != data:
+        raise UserError(
+            f"--config {base_name} is a {base.data.dataset} config (data.dataset), but --data is "
+            f"{data}"
+        )
+    base.run.progress = False
+    return base, base_name, over
+
+
 def run_tables(
     tables: Sequence[int | str],
     data: str,
@@ -178,6 +209,7 @@ def run_tables(
     launch: Launch | None = None,
     tasks: Sequence[str] | None = None,
     preset: str | None = None,
+    tuned: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``.
 
@@ -186,7 +218,9 @@ def run_tables(
     ``preset`` is the config the cells start from (a preset name or YAML path; default ``demo``
     on the synthetic world, else the dataset's preset), e.g. ``sim`` for the sim world. The
     budget's schedule applies on top of it; the budget's ``synthetic`` sizes (the demo world's)
-    only when no preset is given, since a preset brings its own world.
+    only when no preset is given, since a preset brings its own world. ``tuned`` (a ``convitac
+    tune --out`` folder) gives each row the tuned overrides of the space that fits it
+    (:func:`~convitac.experiments.tune.match_space`); the README lists which and the untuned rows.
     """
     if data not in DATASETS:
         raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
@@ -212,20 +246,13 @@ def run_tables(
             )
     if not runnable:
         raise UserError(f"none of the tables {list(tables)} has a column on {data}")
-    base_name = preset or ("demo" if data == "synthetic" else data)
-    over = dict(budget.get("overrides") or {})
-    if data == "synthetic" and preset is None:
-        over.update(budget.get("synthetic") or {})
-    over.update(PROTOCOLS.get(data, {}))
-    over.update(overrides or {})
-    over = {k: v for k, v in over.items() if v is not None or k.startswith(("probe.", "train."))}
-    base = build_config(base_name, over)
-    if base.data.dataset != data:
-        raise UserError(
-            f"--config {base_name} is a {base.data.dataset} config (data.dataset), but --data is "
-            f"{data}"
-        )
-    base.run.progress = False
+    base, base_name, over = base_config(data, budget, preset, overrides)
+    spaces: list[dict[str, Any]] = []
+    if tuned is not None:
+        from convitac.experiments.tuned import tuned_spaces
+
+        spaces = tuned_spaces(tuned)
+    used: dict[str, str | None] = {}  # row name -> the tuned space it took
 
     # Every cell, in order: (table spec, row, column, seed, cell key); and the jobs behind them.
     cells = []
@@ -234,7 +261,10 @@ def run_tables(
         for seed in seeds:
             for row in s["rows"]:
                 for col in s["columns"][data]:
-                    c = validate(cell_config(base, row, col, budget, seed))
+                    c = cell_config(base, row, col, budget, seed)
+                    if spaces:
+                        c = with_tuned(c, row, spaces, used)
+                    c = validate(c)
                     js = jobs_for(c, f"seed{seed}/{_slug(row['name'])}-{col['task']}")
                     jobs += js
                     cells.append((s, row, col, seed, js[-1].key))
@@ -266,6 +296,7 @@ def run_tables(
                     "dataset": data,
                     **{k: r.get(k) for k in CSV_COLUMNS[5:] if k != "cell"},
                     "task": col["task"],
+                    "not_trained": int(not_trained(r.get("best_epoch"), r.get("epochs_run"))),
                     "cell": key,
                 }
             )
@@ -280,11 +311,54 @@ def run_tables(
             "png": plot_table(s, summary, data, stem.with_suffix(".png")),
         }
     readme = out / "README.md"
-    readme.write_text(
-        _readme(runnable, data, seeds, budget_name, budget, base_name, over, wall, store, command)
+    text = _readme(
+        runnable, data, seeds, budget_name, budget, base_name, over, wall, store, command
     )
+    if tuned is not None:
+        text += _tuned_note(tuned, spaces, used)
+    readme.write_text(text)
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}
+
+
+def with_tuned(
+    cfg: Config, row: dict[str, Any], spaces: list[dict[str, Any]], used: dict[str, str | None]
+) -> Config:
+    """``cfg`` with the tuned overrides of the space that fits ``row`` (the row's own overrides
+    applied again after them: they define the row)."""
+    from convitac.experiments.tuned import apply, match_space
+
+    info = match_space(spaces, row["model"], cfg)
+    used[row["name"]] = info["space"] if info else None
+    if info is None:
+        return cfg
+    apply(cfg, info["overrides"])
+    for key, value in (row.get("overrides") or {}).items():
+        override(cfg, key, value)
+    return cfg
+
+
+def _tuned_note(
+    tuned: str | Path, spaces: list[dict[str, Any]], used: dict[str, str | None]
+) -> str:
+    lines = ["", f"Tuned configurations from `{tuned}` (`convitac tune`, val only):", ""]
+    for s in spaces:
+        lines.append(
+            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials, best val "
+            f"{s['value']:.3f} (trial {s['trial']}): "
+            + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
+        )
+    took = {r: sp for r, sp in used.items() if sp}
+    lines.append("")
+    lines.append(
+        "Rows and the space they took: "
+        + ("; ".join(f"{r}: `{sp}`" for r, sp in took.items()) or "none")
+    )
+    untuned = [r for r, sp in used.items() if not sp]
+    if untuned:
+        lines.append("")
+        lines.append("Untuned rows (no tuned space of their family): " + "; ".join(untuned))
+    return "\n".join(lines) + "\n"
 
 
 def _slug(name: str) -> str:
@@ -325,12 +399,74 @@ def _paired_family(
     return [(a, b, d, p_adj) for (a, b, d), p_adj in zip(found, adjusted, strict=True)]
 
 
+RESULT_KEYS = (
+    "val_accuracy",
+    "test_accuracy",
+    "test_macro_f1",
+    "best_epoch",
+    "best_test_over_epochs",
+)
+
+
+def same_controls(
+    spec: dict[str, Any], by: dict[tuple[str, str, int], dict[str, Any]], task: str
+) -> dict[str, str]:
+    """Rows that are one control computed more than once, mapped to the first of them.
+
+    Two rows are the same control when they set the same (non-empty) overrides and their results
+    are identical on every seed of the column (e.g. the random-frozen-trunk probes of VT CMC, SSVTP
+    and MViTac where the three share one trunk architecture): shown once, counted once.
+    """
+
+    def results(name: str) -> tuple[Any, ...] | None:
+        cells = sorted((s, by[n, t, s]) for n, t, s in by if n == name and t == task)
+        if not cells:
+            return None
+        return tuple((s, *(r.get(k) for k in RESULT_KEYS)) for s, r in cells)
+
+    alias: dict[str, str] = {}
+    kept: list[dict[str, Any]] = []
+    for row in spec["rows"]:
+        over = row.get("overrides") or {}
+        mine = results(row["name"]) if over else None
+        first = next(
+            (k for k in kept if (k.get("overrides") or {}) == over and results(k["name"]) == mine),
+            None,
+        ) if mine is not None else None  # fmt: skip
+        if first is not None and row["name"] != spec["reference"]:
+            alias[row["name"]] = first["name"]
+        else:
+            kept.append(row)
+    return alias
+
+
+def column_family(
+    spec: dict[str, Any], alias: dict[str, str]
+) -> tuple[list[tuple[str, str]], list[tuple[str, str]]]:
+    """One column's comparisons, each once: every row (a control once) against the reference,
+    then the table's ``pairs`` that are not already in it (a pair naming a repeated control is
+    read with its first row). Returns ``(versus reference, other pairs)``."""
+    ref = spec["reference"]
+    versus = [(r["name"], ref) for r in spec["rows"] if r["name"] != ref and r["name"] not in alias]
+    seen = {frozenset(p) for p in versus}
+    others = []
+    for a, b in spec.get("pairs") or []:
+        a, b = alias.get(a, a), alias.get(b, b)
+        if a == b or frozenset((a, b)) in seen:
+            continue
+        seen.add(frozenset((a, b)))
+        others.append((a, b))
+    return versus, others
+
+
 def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str) -> dict[str, Any]:
-    """Per (row, column): mean ± std over seeds and the paired difference to the reference row."""
+    """Per (row, column): mean ± std over seeds, the best epochs, the cells that did not train, and
+    the paired differences. Each column is one Holm family: every row against the reference and
+    the table's other pairs, each comparison once, a repeated control once (:func:`same_controls`)."""
     by = {(r["row"], r["column"], int(r["seed"])): r for r in rows}
     seeds = sorted({int(r["seed"]) for r in rows})
     ref = spec["reference"]
-    out: dict[str, Any] = {"cells": {}, "chance": {}, "seeds": seeds}
+    out: dict[str, Any] = {"cells": {}, "chance": {}, "seeds": seeds, "alias": {}, "family": {}}
     for col in spec["columns"][data]:
         task = col["task"]
         chance = [float(by[k]["test_chance"]) for k in by if k[1] == task and k[0] == ref]
@@ -346,17 +482,27 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
                 "val": mean_std([float(r["val_accuracy"]) for r in mine])
                 if all(r.get("val_accuracy") is not None for r in mine)
                 else None,
+                "not_trained": sum(
+                    not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in mine
+                ),
+                "epochs": [(r.get("best_epoch"), r.get("epochs_run")) for r in mine],
             }
             over = [r.get("best_test_over_epochs") for r in mine]
             if all(v is not None for v in over):
                 entry["best_test_over_epochs"] = mean_std([float(v) for v in over])  # type: ignore[arg-type]
             out["cells"][name, task] = entry
-        # the rows against the reference, and the table's own ``pairs``: Holm within each family
-        versus = [(r["name"], ref) for r in spec["rows"] if r["name"] != ref]
-        for a, _, d, p_adj in _paired_family(by, seeds, task, versus):
-            out["cells"][a, task].update(vs_reference=d, holm=p_adj)
-        for a, b, d, p_adj in _paired_family(by, seeds, task, spec.get("pairs") or []):
-            out.setdefault("pairs", {})[a, b, task] = {"diff": d, "holm": p_adj}
+        alias = same_controls(spec, by, task)
+        out["alias"][task] = alias
+        versus, others = column_family(spec, alias)
+        found = _paired_family(by, seeds, task, versus + others)
+        m = sum(d.p == d.p for _, _, d, _ in found)  # a nan p (one seed) is not a test
+        k = max((d.k for _, _, d, _ in found), default=0)
+        out["family"][task] = {"m": m, "k": k, "t_needed": holm_threshold(k, m)}
+        for a, b, d, p_adj in found:
+            if (a, b) in versus:
+                out["cells"][a, task].update(vs_reference=d, holm=p_adj)
+            else:
+                out.setdefault("pairs", {})[a, b, task] = {"diff": d, "holm": p_adj}
     return out
 
 
@@ -379,12 +525,18 @@ def _paper(spec: dict[str, Any], row: str, column: dict[str, Any]) -> str:
     return f"{value:.1f}" if value is not None else "-"
 
 
+def _mean_cell(e: dict[str, Any]) -> str:
+    text = f"{100 * e['test'][0]:.1f} ± {100 * e['test'][1]:.1f}"
+    return text + (f" †{e['not_trained']}/{e['k']}" if e.get("not_trained") else "")
+
+
 def format_table(
     spec: dict[str, Any], summary: dict[str, Any], data: str, budget: str, seeds: Sequence[int]
 ) -> str:
     cols = spec["columns"][data]
     ref = spec["reference"]
     k = len(summary["seeds"])
+    alias = summary.get("alias", {})
     lines = [
         f"# {spec['title']}",
         "",
@@ -394,6 +546,15 @@ def format_table(
         "shown for the ordering, not for the value.",
         "",
     ]
+    bad = sum(e.get("not_trained", 0) for e in summary["cells"].values())
+    cells_n = sum(e["k"] for e in summary["cells"].values())
+    if bad:
+        lines += [
+            f"**{bad} of {cells_n} cells did not train** (best val epoch in the first 10% of the "
+            "epochs run): marked †n/K (n of the K seeds), listed under *Convergence*; they are in "
+            "the means and the comparisons, which are not evidence where they rest on them.",
+            "",
+        ]
     head = "| Method |"
     rule = "|---|"
     for c in cols:
@@ -410,14 +571,23 @@ def format_table(
         cells = ""
         for c in cols:
             e = summary["cells"].get((row["name"], c["task"]))
-            cells += f" {100 * e['test'][0]:.1f} ± {100 * e['test'][1]:.1f} |" if e else " - |"
+            same = alias.get(c["task"], {}).get(row["name"])
+            cells += f" = {same} |" if same else f" {_mean_cell(e)} |" if e else " - |"
             cells += f" {_paper(spec, row['name'], c)} |"
         lines.append(f"| {row['name']} |" + cells)
+    fam = summary.get("family", {})
+    need = "; ".join(
+        f"{c['task']}: m = {fam[c['task']]['m']}, |t| > {_t(fam[c['task']]['t_needed'])}"
+        for c in cols
+        if c["task"] in fam
+    )
     lines += [
         "",
         f"Paired against **{ref}** (row - {ref}, test accuracy points; 95% t interval over seeds; "
         "W/T/L = seeds where the row is ahead / level / behind; p: paired t test, Holm-adjusted "
-        "over the rows of the column):",
+        "over the column's family: these comparisons and the other pairs below, each once, a "
+        "repeated control once). A comparison needs at least this |t| to pass Holm at 0.05 "
+        f"(K = {k}): {need or '-'}.",
         "",
         "| Method |" + "".join(f" {c['task']} |" for c in cols),
         "|---|" + "---|" * len(cols),
@@ -427,25 +597,47 @@ def format_table(
             continue
         cells = ""
         for c in cols:
+            same = alias.get(c["task"], {}).get(row["name"])
             e = summary["cells"].get((row["name"], c["task"]))
             d = e.get("vs_reference") if e else None
-            cells += " - |" if d is None else f" {_diff(d, e.get('holm', float('nan')))} |"
+            if same:
+                cells += f" = {same} (counted once) |"
+            else:
+                cells += " - |" if d is None else f" {_diff(d, e.get('holm', float('nan')))} |"
         lines.append(f"| {row['name']} |" + cells)
-    if summary.get("pairs"):
+    pairs: list[tuple[str, str]] = []
+    for a, b, _ in summary.get("pairs") or {}:
+        if (a, b) not in pairs:
+            pairs.append((a, b))
+    if pairs:
         lines += [
             "",
             "The table's other comparisons (first - second, test accuracy points, the same "
-            "statistics; Holm over these pairs per column):",
+            "statistics; in the column's Holm family above):",
             "",
             "| Comparison |" + "".join(f" {c['task']} |" for c in cols),
             "|---|" + "---|" * len(cols),
         ]
-        for a, b in spec.get("pairs") or []:
+        for a, b in pairs:
             cells = ""
             for c in cols:
                 e = summary["pairs"].get((a, b, c["task"]))
                 cells += f" {_diff(e['diff'], e['holm'])} |" if e else " - |"
             lines.append(f"| {a} - {b} |" + cells)
+    lines += [
+        "",
+        "Convergence: best val epoch / epochs run per seed (1-based; † best epoch in the first 10% "
+        "of the run: not trained):",
+        "",
+        "| Method |" + "".join(f" {c['task']} |" for c in cols),
+        "|---|" + "---|" * len(cols),
+    ]
+    for row in spec["rows"]:
+        cells = ""
+        for c in cols:
+            e = summary["cells"].get((row["name"], c["task"]))
+            cells += " " + (", ".join(_epochs(b, n) for b, n in e["epochs"]) if e else "-") + " |"
+        lines.append(f"| {row['name']} |" + cells)
     over = [
         (row["name"], c["task"], summary["cells"][row["name"], c["task"]]["best_test_over_epochs"])
         for row in spec["rows"]
@@ -473,6 +665,17 @@ def format_table(
     return "\n".join(lines) + "\n"
 
 
+def _t(x: float) -> str:
+    return "-" if x != x or x == float("inf") else f"{x:.2f}"
+
+
+def _epochs(best: Any, run: Any) -> str:
+    if best in (None, "") or run in (None, ""):
+        return "?"
+    mark = " †" if not_trained(best, run) else ""
+    return f"{int(float(best)) + 1}/{int(float(run))}{mark}"
+
+
 def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: Path) -> Path:
     """Grouped bars (one group per column, one bar per row), error bars = std over seeds."""
     import matplotlib
@@ -487,16 +690,19 @@ def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: P
     bars_w = 1.0 + 0.5 * len(cols) * max(1, len(rows)) * 0.45
     fig, ax = plt.subplots(figsize=(bars_w + 3.2, 3.8), dpi=110)
     for i, name in enumerate(rows):
-        xs, ys, es = [], [], []
+        xs, ys, es, hatch = [], [], [], []
         for j, task in enumerate(cols):
             e = summary["cells"].get((name, task))
             if e:
                 xs.append(j + (i - (len(rows) - 1) / 2) * width)
                 ys.append(100 * e["test"][0])
                 es.append(100 * e["test"][1])
+                hatch.append("xx" if e.get("not_trained") else "")
         # tab10 repeats after 10 rows (Table V has 12): then tab20, one colour per row
         colour = plt.get_cmap("tab10" if len(rows) <= 10 else "tab20")(i % 20)
-        ax.bar(xs, ys, width, yerr=es, capsize=2, label=name, color=colour)
+        bars = ax.bar(xs, ys, width, yerr=es, capsize=2, label=name, color=colour)
+        for bar, h in zip(bars, hatch, strict=True):  # cells that did not train: hatched
+            bar.set_hatch(h)
     for j, task in enumerate(cols):
         ch = summary["chance"].get(task)
         if ch:
@@ -505,7 +711,9 @@ def plot_table(spec: dict[str, Any], summary: dict[str, Any], data: str, path: P
     ax.set_ylabel("test accuracy % (val-selected)")
     title = textwrap.fill(spec["title"], width=max(40, int(14 * bars_w)))
     ax.set_title(
-        f"{title}\n{data}, K={len(summary['seeds'])} seeds, dotted: majority class", fontsize=8
+        f"{title}\n{data}, K={len(summary['seeds'])} seeds, dotted: majority class, hatched: "
+        "not trained on some seed",
+        fontsize=8,
     )
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     ax.grid(axis="y", alpha=0.3)

@@ -24,7 +24,7 @@ smoke:
     synthetic.num_samples: 240
     synthetic.num_objects: 40
 demo:
-  description: numbers worth reading on the synthetic world (world v3, trained to convergence on val); hours of cell time per seed on 2 CPU cores
+  description: numbers worth reading on the synthetic world (world v3, every cell the whole 40-epoch schedule, best epoch on val); hours of cell time per seed on 2 CPU cores
   size: micro
   convitac: convitac_micro
   encoders: {dino: dino_vit_micro, vit: vit_micro, cnn: resnet_micro}
@@ -33,8 +33,7 @@ demo:
     data.image_size: 64
     data.vision_frames: 3
     data.touch_frames: 3
-    train.epochs: 40  # at most: early stopping on val ends each cell (epochs_run is recorded)
-    train.patience: 5
+    train.epochs: 40  # every cell runs all 40 (no early stopping); best_epoch is recorded
     train.batch_size: 64
     contrastive.epochs: 15
     contrastive.batch_size: 128

@@ -1,0 +1,87 @@
+"""What ``convitac tune`` wrote, read back: ``best.json`` for ``study --tuned`` and ``tables
+--tuned``, and how a tuned space's overrides land on a config (:func:`apply`).
+
+Kept apart from :mod:`~convitac.experiments.tune` (which builds its trials from ``tables``' cells)
+so that ``tables`` can read tuned results without importing the tuner or Optuna.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from convitac.config import Config, override
+from convitac.errors import UserError
+
+
+def apply(cfg: Config, overrides: dict[str, Any]) -> Config:
+    """Dotted overrides on ``cfg``; ``model.kwargs.NAME`` sets one factory argument."""
+    for key, value in overrides.items():
+        if key.startswith("model.kwargs."):
+            cfg.model.kwargs = {**cfg.model.kwargs, key[len("model.kwargs.") :]: value}
+        else:
+            override(cfg, key, value)
+    return cfg
+
+
+def read_best(path: str | Path) -> dict[str, Any]:
+    """A tune result: ``OUT/SPACE/best.json``, its folder, or the ``best.yaml`` beside it."""
+    path = Path(path)
+    file = path / "best.json" if path.is_dir() else path.with_name("best.json")
+    if not file.is_file():
+        raise UserError(f"--tuned {path}: no best.json there (written by `convitac tune`)")
+    try:
+        info = json.loads(file.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"--tuned {file}: not a readable best.json ({e})") from None
+    if not isinstance(info, dict) or "overrides" not in info or "family" not in info:
+        raise UserError(f"--tuned {file}: not written by `convitac tune` (no family/overrides)")
+    return info
+
+
+def tuned_spaces(folder: str | Path) -> list[dict[str, Any]]:
+    """Every space tuned into ``folder`` (``OUT/*/best.json``), all with the same number of
+    finished trials (an equal budget), or an error that names the budgets."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise UserError(f"--tuned {folder}: not a directory (a `convitac tune --out` folder)")
+    found = [read_best(f) for f in sorted(folder.glob("*/best.json"))]
+    if not found:
+        raise UserError(f"--tuned {folder}: no */best.json (written by `convitac tune`)")
+    budgets = {i["space"]: i["finished_trials"] for i in found}
+    if len(set(budgets.values())) > 1:
+        raise UserError(
+            f"--tuned {folder}: the spaces had unequal tuning budgets ({budgets} finished "
+            "trials): rerun `convitac tune` with one --trials for all of them"
+        )
+    return found
+
+
+def match_space(
+    spaces: Sequence[dict[str, Any]], family: str, cfg: Config
+) -> dict[str, Any] | None:
+    """The tuned space a row of ``family`` whose cell config is ``cfg`` takes: the same family,
+    every override of the space equal in ``cfg``, the most such overrides winning (so a row
+    without conditioning takes the ``model.conditioning: none`` space, its CEC rows and their
+    controls the other); ``None`` when no space fits."""
+    from convitac.config import iter_fields
+
+    values = {key: value for key, _, value, _ in iter_fields(cfg)}
+    fits = [
+        s for s in spaces
+        if s["family"] == family
+        and all(values.get(k, object()) == v for k, v in (s.get("space_overrides") or {}).items())
+    ]  # fmt: skip
+    if not fits:
+        return None
+    fits.sort(key=lambda s: -len(s.get("space_overrides") or {}))
+    if len(fits) > 1 and len(fits[0].get("space_overrides") or {}) == len(
+        fits[1].get("space_overrides") or {}
+    ):
+        raise UserError(
+            f"--tuned: spaces {fits[0]['space']} and {fits[1]['space']} both fit a {family} row "
+            "equally: keep one of them in the folder"
+        )
+    return fits[0]

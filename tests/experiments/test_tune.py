@@ -1,0 +1,207 @@
+"""convitac tune: trials on val only, resumable after kill -9, shared by workers, best.yaml true."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+optuna = pytest.importorskip("optuna")
+
+from convitac.config import build_config  # noqa: E402
+from convitac.experiments.tune import load_space, run_tune  # noqa: E402
+from convitac.experiments.tuned import match_space, read_best, tuned_spaces  # noqa: E402
+
+SPACE = {
+    "family": "convitac",
+    "overrides": {"model.conditioning": "none"},
+    "params": {
+        "train.lr": {"type": "float", "low": 1e-4, "high": 3e-3, "log": True},
+        "train.augment": {"type": "categorical", "choices": [False, True]},
+        "train.augment_strength": {
+            "type": "float", "low": 0.05, "high": 0.4, "when": {"train.augment": True},
+        },
+        "train.epochs": {"type": "int", "low": 2, "high": 3},
+    },
+}  # fmt: skip
+SMALL = {"synthetic.num_samples": 192, "synthetic.num_objects": 24, "run.progress": False}
+
+
+def _space(tmp_path, spec=SPACE, name="tiny"):
+    path = tmp_path / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def _study(out, name="tiny"):
+    storage = optuna.storages.RDBStorage(f"sqlite:///{out / 'tune.db'}")
+    (summary,) = [
+        s for s in optuna.get_all_study_summaries(storage) if s.study_name.startswith(name)
+    ]
+    return optuna.load_study(study_name=summary.study_name, storage=storage)
+
+
+def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeypatch):
+    from convitac.engine import evaluate
+
+    space = _space(tmp_path)
+    out = tmp_path / "out"
+    scored = []
+    real_score = evaluate.score
+
+    def spy(model, ds, *a, **k):
+        scored.append(len(ds))
+        return real_score(model, ds, *a, **k)
+
+    monkeypatch.setattr("convitac.engine.train.score", spy)
+    res = run_tune([str(space)], "synthetic", [0], "smoke", out, 3, SMALL)
+    info = res["tiny"]
+    assert info["finished_trials"] == 3 and info["trials"] == 3
+    study = _study(out)
+    assert len(scored) == 3  # one split scored per trial, val (train scores val and test)
+    for t in study.trials:  # the pruner saw every epoch's val accuracy
+        assert t.state.name == "COMPLETE" and len(t.intermediate_values) == t.params["train.epochs"]
+        if not t.params["train.augment"]:
+            assert "train.augment_strength" not in t.params  # a conditional parameter
+    for f in ("best.yaml", "best.json", "trials.csv", "history.png", "importances.png"):
+        assert (out / "tiny" / f).stat().st_size > 0, f
+    from convitac.engine.train import train
+
+    cfg = build_config(str(out / "tiny" / "best.yaml"), {"run.out_dir": str(tmp_path / "again")})
+    again = train(cfg)
+    assert again["val"]["accuracy"] == pytest.approx(info["value"], abs=1e-12)
+    assert read_best(out / "tiny")["overrides"] == info["overrides"]
+    # a rerun finds the study finished and trains nothing
+    monkeypatch.setattr("convitac.experiments.tune.run_trial", lambda *a: pytest.fail("reran"))
+    assert (
+        run_tune([str(space)], "synthetic", [0], "smoke", out, 3, SMALL)["tiny"]["trial"]
+        == (info["trial"])
+    )
+
+
+def _states(out):
+    """The trials' states, read with sqlite3 alone (an Optuna storage would race the tune process
+    creating the schema)."""
+    import sqlite3
+
+    if not (out / "tune.db").exists():
+        return []
+    try:
+        with sqlite3.connect(f"file:{out / 'tune.db'}?mode=ro", uri=True, timeout=5) as db:
+            return [s for (s,) in db.execute("SELECT state FROM trials ORDER BY number")]
+    except sqlite3.Error:  # not created yet
+        return []
+
+
+def _tune_cmd(space, out, trials, *extra):
+    return [
+        sys.executable, "-m", "convitac", "tune", "--space", str(space), "--budget", "smoke",
+        "--trials", str(trials), "--out", str(out), "--synthetic.num_samples", "384",
+        "--synthetic.num_objects", "24", "--run.progress", "false", *extra,
+    ]  # fmt: skip
+
+
+SLOW = {
+    **SPACE,
+    "params": {**SPACE["params"], "train.epochs": {"type": "int", "low": 6, "high": 8}},
+}
+
+
+def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
+    space = _space(tmp_path, SLOW)
+    out = tmp_path / "out"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(_tune_cmd(space, out, 3), env=env, stdout=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+        states = _states(out)
+        if states.count("COMPLETE") == 1 and states.count("RUNNING") == 1:
+            os.kill(proc.pid, signal.SIGKILL)
+            break
+    proc.wait()
+    assert proc.returncode == -signal.SIGKILL, "the tune finished before it could be killed"
+    before = {
+        t.number: t.datetime_complete for t in _study(out).trials if t.state.name == "COMPLETE"
+    }
+    killed = [t for t in _study(out).trials if t.state.name == "RUNNING"]
+    assert len(before) == 1 and len(killed) == 1
+    subprocess.run(_tune_cmd(space, out, 3), env=env, check=True, stdout=subprocess.DEVNULL)
+    trials = _study(out).trials
+    complete = [t for t in trials if t.state.name == "COMPLETE"]
+    assert len(complete) == 3  # none lost
+    for number, when in before.items():  # the finished one was not computed again
+        assert trials[number].datetime_complete == when
+    dead = trials[killed[0].number]
+    assert dead.state.name == "FAIL" and dead.user_attrs["error"] == "its process died"
+    retry = [t for t in complete if t.user_attrs.get("retry_of") == dead.number]
+    assert len(retry) == 1 and retry[0].params == dead.params  # queued again, run once
+    assert len(trials) == 4  # 3 complete + the killed one: nothing else ran
+
+
+def test_two_workers_share_one_sqlite_study(tmp_path):
+    space = _space(tmp_path, SLOW)
+    out = tmp_path / "out"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    subprocess.run(
+        _tune_cmd(space, out, 6, "--jobs", "2", "--threads", "1"),
+        env=env, check=True, stdout=subprocess.DEVNULL,
+    )  # fmt: skip
+    trials = _study(out).trials
+    # exactly the budget, no surplus: 6 finished (the median pruner may stop some after 4)
+    assert len(trials) == 6 and {t.state.name for t in trials} <= {"COMPLETE", "PRUNED"}
+    pids = {t.user_attrs["pid"] for t in trials}
+    assert len(pids) == 2  # both workers took trials of the one study
+    info = json.loads((out / "tiny" / "best.json").read_text())
+    best = max(t.value for t in trials if t.state.name == "COMPLETE")
+    assert info["finished_trials"] == 6 and info["value"] == best
+
+
+def test_spaces_are_checked_before_anything_runs(tmp_path):
+    bad = dict(SPACE, params={"train.lr": {"type": "float", "low": 0.0, "high": 1.0, "log": True}})
+    with pytest.raises(ValueError, match="low > 0 with log"):
+        load_space(_space(tmp_path, bad, "bad"))
+    with pytest.raises(ValueError, match="must be a parameter above it"):
+        load_space(
+            _space(
+                tmp_path,
+                dict(
+                    SPACE, params={"a.b": {"type": "int", "low": 1, "high": 2, "when": {"c.d": 1}}}
+                ),
+                "when",
+            )  # fmt: skip
+        )
+    with pytest.raises(ValueError, match="unknown search space"):
+        load_space("nope")
+    for name in ("convitac", "convitac_no_cec", "vtfsa", "stam", "calandra", "mvitac"):
+        assert load_space(name)["params"]  # every shipped space loads
+
+
+def test_tables_take_the_fitting_space_and_refuse_unequal_budgets(tmp_path):
+    def best(name, over, trials):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "best.json").write_text(json.dumps({
+            "space": name, "family": "convitac", "space_overrides": over,
+            "overrides": {"train.lr": 0.002}, "finished_trials": trials, "value": 0.5, "trial": 1,
+        }))  # fmt: skip
+
+    best("cec", {"model.conditioning": "both"}, 16)
+    best("no_cec", {"model.conditioning": "none"}, 16)
+    spaces = tuned_spaces(tmp_path)
+    none = build_config(None, {"model.conditioning": "none"})
+    both = build_config(
+        None, {"model.conditioning": "both", "model.conditioning_source": "learned"}
+    )
+    assert match_space(spaces, "convitac", none)["space"] == "no_cec"
+    assert match_space(spaces, "convitac", both)["space"] == "cec"
+    assert match_space(spaces, "vtfsa", none) is None
+    best("vtfsa", {}, 12)
+    (tmp_path / "vtfsa" / "best.json").write_text(
+        (tmp_path / "vtfsa" / "best.json").read_text().replace('"convitac"', '"vtfsa"')
+    )
+    with pytest.raises(ValueError, match="unequal tuning budgets"):
+        tuned_spaces(tmp_path)
