@@ -105,6 +105,10 @@ class ModelConfig:
     cec_shared_proj: bool = True  # one query projection for both modalities (false: one each)
     cec_frames: int | None = None  # E^c on the last k frames of each modality only (null: all)
     cec_image_size: int | None = None  # E^c on frames resized to this side (null: data's size)
+    cec_pool_residual: bool = (
+        False  # remedy: the fusion's pooled per-modality features beside CEC's
+    )
+    cec_attend: str = "joint"  # joint (Eq. 6) | per_modality: one softmax over each modality's keys
     token_grid: int | None = None  # sqrt(P): patch tokens per side after pooling (preset: 4)
     embed_dim: int | None = None  # ViT width per modality (preset default when null)
     depth: int | None = None  # ViT blocks per modality (preset default when null)
@@ -158,6 +162,10 @@ class TrainConfig:
     augment: bool = False  # light batched augmentation (brightness / contrast) in stage 2
     augment_strength: float = 0.15  # with train.augment: the jitter's relative amplitude
     cache_contrastive: bool = True  # precompute frozen E^c tokens once when not augmenting
+    modality_dropout: float = 0.0  # remedy: share of samples with one modality's tokens masked
+    aux_heads: float = 0.0  # remedy: loss weight of a unimodal head per encoder (0: none)
+    ogm_alpha: float = 0.0  # remedy: OGM-GE's modulation strength (0: off; needs train.aux_heads)
+    ogm_noise: bool = True  # with train.ogm_alpha: OGM-GE's Gaussian noise on the modulated grads
 
 
 @dataclass
@@ -401,6 +409,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "train.grad_clip": (0, math.inf, False, True),
     "train.label_smoothing": (0, 1, True, False),
     "train.augment_strength": (0, 1, True, True),
+    "train.modality_dropout": (0, 1, True, False),
+    "train.aux_heads": (0, math.inf, True, False),
+    "train.ogm_alpha": (0, math.inf, True, False),
     "probe.epochs": (1, math.inf, True, True),
     "probe.lr": (0, math.inf, False, True),
     "probe.batch_size": (1, math.inf, True, True),
@@ -415,6 +426,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
     "model.cec_tokens": ("patch", "pooled"),
+    "model.cec_attend": ("joint", "per_modality"),
     "model.touch_format": ("auto", "sparsh", "t3", "tvl", "timm"),
     "train.optimizer": ("adamw", "adam", "sgd"),
     "train.schedule": ("cosine", "constant"),
@@ -459,6 +471,11 @@ def validate(cfg: Config) -> Config:
     if cfg.run.resume not in (None, "last") and not Path(str(cfg.run.resume)).is_file():
         problems.append(
             f"run.resume must be 'last' or a checkpoint file; {cfg.run.resume!r} is neither"
+        )
+    if cfg.train.ogm_alpha > 0 and cfg.train.aux_heads <= 0:
+        problems.append(
+            "train.ogm_alpha needs train.aux_heads > 0: OGM-GE compares the modalities' own "
+            "predictions, which the auxiliary unimodal heads give"
         )
     if cfg.train.min_epochs > cfg.train.epochs:
         problems.append(

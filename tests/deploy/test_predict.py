@@ -11,7 +11,6 @@ from PIL import Image
 import convitac
 from convitac.cli import main
 from convitac.config import build_config
-from convitac.deploy.predict import Prediction
 from convitac.engine.train import train
 from convitac.errors import DataError, UserError
 from tests.engine.test_engine import TINY
@@ -391,24 +390,17 @@ def test_int8_of_a_weight_two_gemms_share(tmp_path):
     assert np.abs(got - want).max() < 0.1 * np.abs(want).max()
 
 
-def test_modality_reliance_rebuilds_the_run_and_swaps_one_modality(
-    trained, monkeypatch, load_benchmark
+def test_modality_reliance_rebuilds_the_run_and_gives_its_eval_json_numbers(
+    trained, load_benchmark
 ):
+    import json
+
     _, res, _ = trained
     mod = load_benchmark("modality_reliance")
     s = mod.scores(res["run_dir"], seed=0)
     # the run's own world, split and export: the true pairs give the recorded test accuracy
-    assert s["true pairs"] == pytest.approx(res["test"]["accuracy"], abs=1e-6)
-
-    # a predictor that reads only the camera frames (a lookup from each test sample's camera
-    # frames to its label) keeps its accuracy when touch is swapped, and loses it when vision is
-    batch, labels = mod.test_batch(res["run_dir"])
-    truth = {v.tobytes(): int(y) for v, y in zip(batch["vision"].numpy(), labels, strict=True)}
-
-    def vision_only(self, vision, touch, top_k=3):
-        return [Prediction(truth[v.tobytes()], "", 1.0, []) for v in vision]
-
-    monkeypatch.setattr(convitac.Predictor, "predict_batch", vision_only)
-    s = mod.scores(res["run_dir"], seed=0)
-    assert s["true pairs"] == 1.0 and s["touch from another sample"] == 1.0
-    assert s["vision from another sample"] < 1.0
+    assert s["true"] == pytest.approx(res["test"]["accuracy"], abs=1e-6)
+    # and the swaps the numbers the run recorded in eval.json (the library function, seed 0)
+    rel = json.loads((res["run_dir"] / "eval.json").read_text())["reliance"]
+    for key in ("touch_swapped", "vision_swapped", "touch_mean", "vision_mean"):
+        assert s[key] == pytest.approx(rel[key]["accuracy"], abs=1e-6)

@@ -43,6 +43,10 @@ def test_tiny_study_writes_files_and_statistics_match_a_hand_computation(tmp_pat
     rows = _hand_check(tmp_path, variants, "no_cec")
     assert len(rows) == 6
     assert all(float(r["val_accuracy"]) >= 0 for r in rows)
+    # modality use travels with every cell: test accuracy with each stream swapped or averaged
+    for key in ("touch_swapped", "vision_swapped", "touch_mean", "vision_mean"):
+        assert all(0 <= float(r[f"{key}_accuracy"]) <= 1 for r in rows)
+    assert "Modality use (test" in (tmp_path / "results.md").read_text()
     # one Stage 1 per seed, shared by the variants that need it
     assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1
     # resumable: a rerun finds every cell done and trains nothing

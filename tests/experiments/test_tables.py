@@ -82,6 +82,7 @@ def test_tables_write_every_file_with_hand_checked_statistics_and_resume(tmp_pat
         f"{e.wtl} p(Holm) " in md
     )
     assert all(r["epochs_run"] for r in rows)  # every cell records how far it trained
+    assert all(r["touch_swapped_accuracy"] and r["vision_mean_accuracy"] for r in rows)
     assert "| STAM |" in md and "52.6" in md and "paper (their data: TaG)" in md
     ssl = [r for r in rows if r["row"] == "SSVTP"]
     assert (

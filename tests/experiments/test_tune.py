@@ -139,7 +139,8 @@ def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
     dead = trials[killed[0].number]
     assert dead.state.name == "FAIL" and dead.user_attrs["error"] == "its process died"
     retry = [t for t in complete if t.user_attrs.get("retry_of") == dead.number]
-    assert len(retry) == 1 and retry[0].params == dead.params  # queued again, run once
+    # queued again and run once, with the parameters it had drawn (none if killed before)
+    assert len(retry) == 1 and all(retry[0].params[k] == v for k, v in dead.params.items())
     assert len(trials) == 4  # 3 complete + the killed one: nothing else ran
 
 

@@ -93,6 +93,11 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
         print(format_scores(res["scores"]))
     else:
         print("no ground-truth contact in this data: pictures only")
+    for row in res.get("attention_mass") or []:
+        print(
+            f"CEC attention of {row['model']} over {row['n']} samples: vision keys "
+            f"{row['attention_vision']:.3f}, touch keys {row['attention_touch']:.3f}"
+        )
     print("wrote " + ", ".join(str(f) for f in res["files"]))
     return 0
 

@@ -67,6 +67,23 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
         "cuda" if torch.cuda.is_available() else "cpu",
         precision_dtype(precision),
     )
+    from convitac.engine.modality import reliance, reliance_line
+
+    split = splits[args.split]
+    rel = (
+        reliance(
+            model,
+            split,
+            spec["task"],
+            spec["num_classes"],
+            "cuda" if torch.cuda.is_available() else "cpu",
+            precision_dtype(precision),
+            args.reliance_seed,
+            m,
+        )
+        if len(split) > 1
+        else None
+    )
     if args.out:  # written before anything is printed: a closed pipe cannot lose it
         report = eval_report(
             spec["task"],
@@ -76,6 +93,7 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
             m,
             dataset=cfg.data.dataset,
             precision=precision or "32-true",
+            reliance=rel,
         )
         Path(args.out).write_text(json.dumps(report, indent=2))
     print(
@@ -87,6 +105,8 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     )
     print("confusion matrix (rows: true class, columns: predicted)")
     print(format_confusion(m["confusion"], spec.get("class_names")))
+    if rel is not None:
+        print(reliance_line(rel))
     return 0
 
 
@@ -122,3 +142,10 @@ def register(cmds: Commands) -> None:
     )
 
     p.add_argument("--out", default=None, help="also write the metrics as JSON here")
+    p.add_argument(
+        "--reliance-seed",
+        type=int,
+        default=0,
+        help="seed of the derangement that gives each sample another sample's frames (modality "
+        "use: accuracy with touch or vision swapped, or replaced by the split's mean frame)",
+    )

@@ -490,6 +490,7 @@ def fit(
     extra_state: Callable[[], dict[str, Any]] | None = None,
     on_epoch_end: Callable[[int], dict[str, float]] | None = None,
     stop_early: Callable[[int], str | None] | None = None,
+    after_backward: Callable[[], dict[str, float]] | None = None,
 ) -> dict[str, Any]:
     """Train ``model`` for ``epochs``; returns the last epoch's summary.
 
@@ -499,7 +500,8 @@ def fit(
     ``(epoch, step_in_epoch)`` and RNG states; ``resume`` is ``"last"`` or a checkpoint path.
     ``stop_early(epoch)`` (after ``on_epoch_end``) returns a reason to stop after that epoch, or
     ``None``; a stopped run's checkpoint says so, so a resume of it trains no further. The summary
-    has ``epochs_run``.
+    has ``epochs_run``. ``after_backward()`` returns metrics read from the gradients (before
+    clipping), logged and averaged like the step's own (e.g. each encoder's gradient norm).
     """
     steps_per_epoch = len(loader)
     total = steps_per_epoch * epochs
@@ -593,6 +595,8 @@ def fit(
             loss, metrics = step_fn(batch)
             optimizer.zero_grad(set_to_none=True)
             fabric.backward(loss)
+            if after_backward is not None:
+                metrics = {**metrics, **after_backward()}
             if grad_clip:
                 fabric.clip_gradients(
                     model, optimizer, max_norm=grad_clip, error_if_nonfinite=False

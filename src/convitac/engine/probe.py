@@ -244,6 +244,12 @@ def probe(
     for name in ("val", "test"):
         if name in splits:
             result[name] = score(model, splits[name], task, num_classes, device)
+    if result["test"] is not None and len(splits["test"]) > 1:
+        from convitac.engine.modality import reliance
+
+        result["reliance"] = reliance(
+            model, splits["test"], task, num_classes, device, None, cfg.run.seed, result["test"]
+        )
     from convitac.engine.checkpoint import write_model_card
 
     write_model_card(out / "export", spec, result["val"], result["test"])
@@ -269,8 +275,9 @@ def probe(
         from convitac.engine.evaluate import eval_report, write_eval
 
         report_test = eval_report(
-            task, "test", out / "export", names, result["test"], best_epoch=selected
-        )
+            task, "test", out / "export", names, result["test"], best_epoch=selected,
+            reliance=result.get("reliance"),
+        )  # fmt: skip
         write_eval(out, report_test, f"probe {pre_spec['name']}, {task}, test")
         print(
             f"probe {pre_spec['name']} {task} ({s['features']} features, {cfg.probe.preset} protocol, "

@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -53,6 +54,16 @@ from convitac.engine.loop import (
     speed_options,
     training_loader,
 )
+from convitac.engine.modality import (
+    attention_mass,
+    encoder_pair,
+    grad_norms,
+    modality_drop_codes,
+    modulate,
+    ogm_coefficients,
+    reliance,
+    reliance_line,
+)
 from convitac.errors import UserError
 from convitac.models import create_contrastive_encoder, create_model, param_mib
 
@@ -65,11 +76,15 @@ CONVITAC_KEYS = (
     "cec_shared_proj",
     "cec_frames",
     "cec_image_size",
+    "cec_pool_residual",
+    "cec_attend",
     "token_grid",
     "embed_dim",
     "depth",
 )
 WEIGHT_KEYS = ("vision_weights", "touch_weights")
+TRAINING_ONLY = ("mask_tokens", "aux_heads")  # model kwargs / state of training-only parts
+REMEDY_KEYS = ("modality_dropout", "aux_heads", "ogm_alpha")  # train.* remedies, ConViTac only
 TOUCH_KEYS = ("freeze_touch", "touch_offset")  # the touch encoder's options, for every family
 
 
@@ -105,6 +120,18 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
         raise UserError(f"--model.touch_format {m.touch_format} needs --model.touch_weights FILE")
     if not baseline:
         kw.update(freeze_touch=m.freeze_touch, touch_offset=m.touch_offset)
+        # the training-only parts of the modality-use remedies (absent from the export)
+        if cfg.train.modality_dropout > 0:
+            kw["mask_tokens"] = True
+        if cfg.train.aux_heads > 0:
+            kw["aux_heads"] = True
+    else:
+        used = [k for k in REMEDY_KEYS if getattr(cfg.train, k)]
+        if used:
+            raise UserError(
+                f"train.{used[0]} is a ConViTac option (its encoders' tokens and heads); baseline "
+                f"{m.name!r} has no such route"
+            )
     for key in (*CONVITAC_KEYS, "drop_rate"):
         value = getattr(m, key)
         if baseline and key in CONVITAC_KEYS:
@@ -142,8 +169,14 @@ def input_spec(kwargs: dict[str, Any], pre: Any = None) -> dict[str, Any]:
 
 
 def spec_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
-    """Model kwargs without local weight files: an export must rebuild without them."""
-    return {k: v for k, v in kwargs.items() if k not in WEIGHT_KEYS}
+    """Model kwargs without local weight files and training-only parts: an export must rebuild
+    without them."""
+    return {k: v for k, v in kwargs.items() if k not in WEIGHT_KEYS + TRAINING_ONLY}
+
+
+def inference_state(model: Any) -> dict[str, Any]:
+    """The state dict of what inference uses (training-only parts left out), on the CPU."""
+    return {k: v.cpu() for k, v in model.state_dict().items() if not k.startswith(TRAINING_ONLY)}
 
 
 def write_weights_report(model: Any, run_dir: Path) -> None:
@@ -311,16 +344,53 @@ def train(
 
         loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 
+        remedies = t.modality_dropout > 0 or t.aux_heads > 0  # the step's own forward
+        if remedies:
+            model.mark_forward_method("forward_train")  # under DDP too
+        drop_codes: dict[int, np.ndarray] = {}  # epoch -> per-sample codes (modality dropout)
+        last_aux: dict[str, Any] = {}  # the step's unimodal logits and labels, for OGM-GE
+
         def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
             v = pre.unit(fabric.to_device(batch["vision"]), "vision")
             tt = pre.unit(fabric.to_device(batch["touch"]), "touch")
             if t.augment:
                 v, tt = light_augment(v, t.augment_strength), light_augment(tt, t.augment_strength)
             tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
-            logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
             y = fabric.to_device(batch["labels"][task])
+            if not remedies:
+                logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
+                loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
+                return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
+            drop = None
+            extra: dict[str, float] = {}
+            if t.modality_dropout > 0:
+                epoch = loader.epoch
+                if epoch not in drop_codes:
+                    drop_codes.clear()
+                    drop_codes[epoch] = modality_drop_codes(
+                        len(train_ds), t.modality_dropout, cfg.run.seed, epoch
+                    )
+                drop = fabric.to_device(torch.as_tensor(drop_codes[epoch][batch["index"].numpy()]))
+                extra["dropped"] = float((drop > 0).float().mean())
+            logits, aux = model.forward_train(
+                pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens, drop
+            )
             loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
-            return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
+            for m, out in aux.items():
+                aux_loss = F.cross_entropy(out.float(), y)
+                loss = loss + t.aux_heads * aux_loss
+                extra[f"aux_loss_{m}"] = float(aux_loss.detach())
+            last_aux.update(aux=aux, y=y)
+            return loss, {"train_acc": float((logits.argmax(1) == y).float().mean()), **extra}
+
+        def after_backward() -> dict[str, float]:
+            assert pair is not None
+            out = grad_norms(pair)  # what reached each encoder, before any modulation
+            if t.ogm_alpha > 0 and last_aux.get("aux"):
+                coeffs = ogm_coefficients(last_aux["aux"], last_aux["y"], t.ogm_alpha)
+                modulate(pair, coeffs, t.ogm_noise)
+                out.update({f"ogm_coeff_{m}": c for m, c in coeffs.items()})
+            return out
 
         best = {"score": -1.0, "epoch": -1}
         best_path = run_dir.path / "best.ckpt"
@@ -328,18 +398,21 @@ def train(
             kept = load_checkpoint(best_path)
             best.update(score=float(kept.get("val_accuracy", -1.0)), epoch=int(kept["epoch"]))
 
+        pair = encoder_pair(model)  # the gradient that reaches each modality, per step
+
         def on_epoch_end(epoch: int) -> dict[str, float]:
             if "val" not in splits:
                 return {}
             m = evaluate(
                 model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp
             )
+            mass = attention_mass(model, splits["val"], device, amp, caches.get("val"))
             if m["accuracy"] > best["score"]:  # every rank keeps the score (and so stops alike)
                 best.update(score=m["accuracy"], epoch=epoch)
                 if fabric.is_global_zero:
                     atomic_save(
                         {
-                            "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                            "model": inference_state(model),
                             "spec": spec,
                             "epoch": epoch,
                             "val_accuracy": m["accuracy"],
@@ -348,15 +421,13 @@ def train(
                     )
             if on_val is not None:
                 on_val(epoch, m["accuracy"])
-            return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"]}
+            return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"], **(mass or {})}
 
         def stop_early(epoch: int) -> str | None:
             """Opt-in early stopping on val (:func:`~convitac.engine.loop.patience_stop`)."""
             if "val" not in splits:
                 return None
-            return patience_stop(
-                epoch, int(best["epoch"]), best["score"], t.patience, t.min_epochs
-            )
+            return patience_stop(epoch, int(best["epoch"]), best["score"], t.patience, t.min_epochs)
 
         summary = fit(
             fabric,
@@ -377,13 +448,14 @@ def train(
             extra_state=lambda: {"spec": spec},
             on_epoch_end=on_epoch_end,
             stop_early=stop_early,
+            after_backward=after_backward if pair is not None else None,
         )
         if (
             "val" not in splits and fabric.is_global_zero
         ):  # no validation split: best is the last epoch
             atomic_save(
                 {
-                    "model": {k: v.cpu() for k, v in model.state_dict().items()},
+                    "model": inference_state(model),
                     "spec": spec,
                     "epoch": t.epochs - 1,
                 },
@@ -403,6 +475,8 @@ def train(
             # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split
             # is scored once, with the function `convitac eval best.ckpt` uses.
             raw = model.module if hasattr(model, "module") else model
+            if hasattr(raw, "strip_training_parts"):  # the export has no mask tokens, aux heads
+                raw.strip_training_parts()
             best_ckpt = load_checkpoint(best_path)
             raw.load_state_dict(best_ckpt["model"])
             result["best_epoch"] = int(best_ckpt["epoch"])
@@ -410,6 +484,17 @@ def train(
             for name in ("val", "test"):
                 if name in splits:
                     result[name] = score(raw, splits[name], task, num_classes, device, amp)
+            if result["test"] is not None and len(splits["test"]) > 1:
+                result["reliance"] = reliance(
+                    raw,
+                    splits["test"],
+                    task,
+                    num_classes,
+                    device,
+                    amp,
+                    cfg.run.seed,
+                    result["test"],
+                )
             if result["test"] is not None:
                 val = {k: v for k, v in (result["val"] or {}).items() if k != "confusion"} or None
                 report = eval_report(
@@ -420,6 +505,7 @@ def train(
                     result["test"],
                     best_epoch=result["best_epoch"],
                     val=val,
+                    reliance=result.get("reliance"),
                 )
                 write_eval(run_dir.path, report, f"{spec['name']}, {task}, test (best.ckpt)")
                 fabric.print(
@@ -428,5 +514,7 @@ def train(
                     f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
                 )
                 fabric.print(format_confusion(result["test"]["confusion"], names))
+                if result.get("reliance"):
+                    fabric.print(reliance_line(result["reliance"]))
             write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
         return result

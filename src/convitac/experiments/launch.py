@@ -152,6 +152,8 @@ def _splits(cfg: Config) -> dict[str, Any]:
 
 
 def _metrics(res: dict[str, Any]) -> dict[str, Any]:
+    from convitac.engine.modality import reliance_columns
+
     return {
         "val_accuracy": res["val"]["accuracy"] if res.get("val") else None,
         "val_macro_f1": res["val"]["macro_f1"] if res.get("val") else None,
@@ -163,6 +165,7 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
         "params_mib": res.get("params_mib"),
         "trainable_mib": res.get("trainable_mib"),
         "best_test_over_epochs": res.get("best_test_over_epochs"),
+        **reliance_columns(res.get("reliance")),
     }
 
 

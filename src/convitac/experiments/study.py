@@ -80,6 +80,10 @@ COLUMNS = [
     "best_epoch",
     "epochs_run",
     "not_trained",
+    "touch_swapped_accuracy",
+    "vision_swapped_accuracy",
+    "touch_mean_accuracy",
+    "vision_mean_accuracy",
     "params_mib",
     "trainable_mib",
     "wall_s",
@@ -456,7 +460,7 @@ def format_summary(
             f"hypotheses only. At K = {k} and m = {found[0]['m']} a difference needs |t| > "
             f"{_num(holm_threshold(k, found[0]['m']))} to pass Holm at 0.05.",
             "",
-            "| hypothesis | K | test acc diff | 95% CI | W/T/L | t | |t| needed | p | p (Holm) | val acc diff | val W/T/L |",
+            "| hypothesis | K | test acc diff | 95% CI | W/T/L | t | t needed (abs) | p | p (Holm) | val acc diff | val W/T/L |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for h in found:
@@ -507,6 +511,7 @@ def format_summary(
                 )
                 cells.append(f"{d.mean:+.3f} {_ci(d)} {d.wtl}")
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
+    lines += _modality_lines(summary, rows)
     lines += ["", "Per seed, test accuracy (best epoch / epochs run; † not trained):", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
     lines.append("|---|" + "---|" * len(variants))
@@ -514,6 +519,41 @@ def format_summary(
         cells = [_seed_cell(by[s, v]) if (s, v) in by else "-" for v in variants]
         lines.append(f"| {s} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n"
+
+
+RELIANCE = {
+    "touch_swapped_accuracy": "touch from another sample",
+    "vision_swapped_accuracy": "vision from another sample",
+    "touch_mean_accuracy": "touch: its mean frame",
+    "vision_mean_accuracy": "vision: its mean frame",
+}
+
+
+def _modality_lines(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Modality use on test: mean accuracy with each modality changed, and the change."""
+    have = [r for r in rows if r.get("touch_swapped_accuracy") not in (None, "")]
+    if not have:
+        return []
+    lines = [
+        "",
+        "Modality use (test, mean over seeds: accuracy with one modality's frames taken from "
+        "another test sample, a seeded derangement, or replaced by the split's mean frame; in "
+        "brackets the change from the true pairs):",
+        "",
+        "| variant | test acc | " + " | ".join(RELIANCE.values()) + " |",
+        "|---|---|" + "---|" * len(RELIANCE),
+    ]
+    for v in summary:
+        mine = [r for r in have if r["variant"] == v]
+        if not mine:
+            continue
+        true = sum(float(r["test_accuracy"]) for r in mine) / len(mine)
+        cells = []
+        for key in RELIANCE:
+            x = sum(float(r[key]) for r in mine) / len(mine)
+            cells.append(f"{x:.3f} ({x - true:+.3f})")
+        lines.append(f"| {v} | {true:.3f} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _seed_cell(r: Mapping[str, Any]) -> str:
@@ -532,7 +572,12 @@ def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path:
 
     by = {(int(r["seed"]), r["variant"]): float(r["test_accuracy"]) for r in rows}
     seeds = sorted({s for s, _ in by})
-    fig, ax = plt.subplots(figsize=(1.6 + 1.3 * len(variants), 3.6), dpi=110)
+    use = [r for r in rows if r.get("touch_swapped_accuracy") not in (None, "")]
+    width = 1.6 + 1.3 * len(variants)
+    fig, axes = plt.subplots(
+        1, 2 if use else 1, figsize=(2 * width if use else width, 3.6), dpi=110, squeeze=False
+    )
+    ax = axes[0][0]
     x = list(range(len(variants)))
     for s in seeds:
         xs = [i for i, v in enumerate(variants) if (s, v) in by]
@@ -554,6 +599,29 @@ def plot_study(rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path:
     ax.set_title(f"{len(seeds)} seeds: a line joins one seed's variants")
     ax.grid(axis="y", alpha=0.3)
     ax.legend(fontsize=7, ncol=2, loc="best")
+    if use:  # modality use: what swapping each stream costs, per seed and on average
+        ax2 = axes[0][1]
+        for j, (key, colour) in enumerate(
+            (("touch_swapped_accuracy", "tab:orange"), ("vision_swapped_accuracy", "tab:blue"))
+        ):
+            lost: dict[int, list[float]] = {}
+            for r in use:
+                if r["variant"] in variants:
+                    d = float(r["test_accuracy"]) - float(r[key])
+                    lost.setdefault(variants.index(r["variant"]), []).append(d)
+            label = "touch" if key.startswith("touch") else "vision"
+            shift = (j - 0.5) * 0.25
+            px = [float(i) + shift for i, ds in lost.items() for _ in ds]
+            py = [d for ds in lost.values() for d in ds]
+            ax2.plot(px, py, "o", color=colour, alpha=0.6, label=f"{label} from another sample")
+            for i, ds in lost.items():
+                ax2.plot([i + shift], [sum(ds) / len(ds)], "_", color="k", ms=14, mew=2)
+        ax2.axhline(0, color="k", lw=0.6)
+        ax2.set_xticks(x, variants)
+        ax2.set_ylabel("test accuracy lost")
+        ax2.set_title("modality use: accuracy lost when a stream is swapped", fontsize=9)
+        ax2.grid(axis="y", alpha=0.3)
+        ax2.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)

@@ -79,6 +79,10 @@ CSV_COLUMNS = [
     "best_epoch",
     "epochs_run",
     "not_trained",
+    "touch_swapped_accuracy",
+    "vision_swapped_accuracy",
+    "touch_mean_accuracy",
+    "vision_mean_accuracy",
     "wall_s",
     "cell",
 ]

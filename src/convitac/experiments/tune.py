@@ -260,13 +260,16 @@ def _alive(pid: int) -> bool:
 
 
 def requeue_dead(study: Any) -> list[int]:
-    """Trials left RUNNING by a dead process of this host: marked failed, parameters queued again."""
+    """Trials left RUNNING by a dead process of this host: marked failed, parameters queued
+    again. Call it holding :func:`locked`."""
     optuna = optuna_module()
     host = socket.gethostname()
     requeued = []
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         pid = t.user_attrs.get("pid")
-        if t.user_attrs.get("host") != host or pid is None or _alive(int(pid)):
+        # a worker asks for a trial and records its host and pid under the lock this caller
+        # holds: a running trial without them lost its process inside that step
+        if pid is not None and (t.user_attrs.get("host") != host or _alive(int(pid))):
             continue
         study._storage.set_trial_user_attr(t._trial_id, "error", "its process died")
         study._storage.set_trial_state_values(t._trial_id, optuna.trial.TrialState.FAIL)

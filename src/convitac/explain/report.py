@@ -146,6 +146,13 @@ def explain(
             for key, maps in _maps(model, batch, dev).items():
                 kept.setdefault((name, key), []).extend(np.asarray(maps, np.float32))
     files = _figures(pictures, ds, show, out, contact_radius, size, has_truth)
+    mass_rows = attention_masses(entries, ds, m_total, dev, batch_size)
+    if mass_rows:
+        with (out / "attention_mass.csv").open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["model", "n", "attention_vision", "attention_touch"])
+            w.writeheader()
+            w.writerows(mass_rows)
+        files.append(out / "attention_mass.csv")
     files.append(_pca_figure(features, np.concatenate(labels), out / "pca.png", class_names))
     score_rows = [score_maps(name, key, maps, masks, areas) for (name, key), maps in kept.items()]
     if score_rows:
@@ -154,7 +161,36 @@ def explain(
             w.writeheader()
             w.writerows(score_rows)
         files.append(out / "scores.csv")
-    return {"files": files, "scores": score_rows}
+    return {"files": files, "scores": score_rows, "attention_mass": mass_rows}
+
+
+class _First:
+    """The first ``n`` samples of an indexed dataset (``get_batch`` only)."""
+
+    def __init__(self, ds: Any, n: int) -> None:
+        self.ds, self.n = ds, n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def get_batch(self, idx: np.ndarray) -> dict[str, Any]:
+        return self.ds.get_batch(idx)
+
+
+def attention_masses(
+    entries: Sequence[tuple[str, nn.Module]], ds: Any, n: int, device: torch.device, batch_size: int
+) -> list[dict[str, Any]]:
+    """Per model with CEC over ``concat`` fusion: the mean share of its attention on the vision
+    and on the touch keys over the first ``n`` samples (:func:`~convitac.engine.modality.
+    attention_mass`); models without such keys are left out."""
+    from convitac.engine.modality import attention_mass
+
+    rows = []
+    for name, model in entries:
+        mass = attention_mass(model, _First(ds, n), device, None, None, batch_size)
+        if mass is not None:
+            rows.append({"model": name, "n": n, **mass})
+    return rows
 
 
 def score_maps(

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from convitac.engine.modality import derangement  # noqa: F401  (re-exported for explain)
+
 
 def energy_share(cam: np.ndarray, mask: np.ndarray) -> float:
     """Share of the map's total (non-negative) mass inside ``mask``; 0 for an all-zero map."""
@@ -37,13 +39,3 @@ def centred_prior(cam: np.ndarray) -> np.ndarray:
     cy, cx = (cam * yy).sum() / total, (cam * xx).sum() / total
     var = max(float((cam * ((yy - cy) ** 2 + (xx - cx) ** 2)).sum() / total / 2), 0.25)
     return np.exp(-(((yy - (h - 1) / 2) ** 2 + (xx - (w - 1) / 2) ** 2) / (2 * var)))
-
-
-def derangement(n: int, seed: int = 0) -> np.ndarray:
-    """A permutation of ``range(n)`` that moves every index (``n >= 2``): the shuffled baseline
-    scores sample ``i``'s region with another sample's map."""
-    rng = np.random.default_rng(seed)
-    order = rng.permutation(n)
-    out = np.empty(n, dtype=np.int64)
-    out[order] = np.roll(order, 1)
-    return out

@@ -109,6 +109,10 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         image_size: run ``E^c`` on frames resized to this side (``None``: as given); its tokens are
             pooled to the same grid (or interpolated up to it), so the attention is unchanged in
             shape and ``E^c``'s cost falls with the square of the size.
+        attend: ``joint`` (Eq. 6: one softmax over every fused token) or ``per_modality``: the
+            queries attend to the first half of the keys (vision, ``concat`` fusion) and to the
+            second half (touch) in separate softmaxes, and the two pooled outputs are
+            concatenated, ``(B, 2D)``: each modality keeps a route to the head.
     """
 
     def __init__(
@@ -124,8 +128,12 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         shared_proj: bool = True,
         frames: int | None = None,
         image_size: int | None = None,
+        attend: str = "joint",
     ) -> None:
         super().__init__()
+        if attend not in ("joint", "per_modality"):
+            raise UserError(f"cec attend must be joint or per_modality, got {attend!r}")
+        self.attend = attend
         if frames is not None and frames < 1:
             raise UserError(f"--model.cec_frames must be >= 1 (or null for all), got {frames}")
         if image_size is not None and image_size < 8:
@@ -270,6 +278,21 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         spans = {"vision": tokens[:, :nv], "touch": tokens[:, nv:]}
         proj = {m: self.query_proj["shared" if self.shared_proj else m] for m in self.modalities}
         q = torch.cat([proj[m](spans[m]) for m in self.modalities], 1)  # (B, Lq, D)
+        if self.attend == "per_modality":  # one softmax over each modality's own keys
+            half = fused.shape[1] // 2
+            outs: list[torch.Tensor] = []
+            ws: list[torch.Tensor] = []
+            for part in (fused[:, :half], fused[:, half:]):
+                kv = part.mean(1, keepdim=True) if self.cec_tokens == "pooled" else part
+                res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
+                a, w = res if return_attention else (res, None)
+                outs.append((q + a if self.residual else a).mean(1))
+                if w is not None:
+                    ws.append(w)
+            out = torch.cat(outs, -1)  # (B, 2D)
+            if not return_attention:
+                return out
+            return out, torch.cat(ws, -1)  # type: ignore[return-value]  # each half sums to 1
         kv = fused.mean(1, keepdim=True) if self.cec_tokens == "pooled" else fused  # (B, Lk, D)
         res = self.attn(self.norm_q(q), self.norm_kv(kv), return_attention=return_attention)
         a, w = res if return_attention else (res, None)

@@ -50,6 +50,9 @@ class ConViTac(nn.Module):
         fusion: Fusion,
         head: ClassifierHead,
         cec: ContrastiveEmbeddingConditioning | None = None,
+        pool_residual: bool = False,
+        mask_tokens: nn.Parameter | None = None,
+        aux_heads: nn.ModuleDict | None = None,
     ) -> None:
         super().__init__()
         self.vision_encoder = vision_encoder
@@ -58,6 +61,18 @@ class ConViTac(nn.Module):
         self.cec = cec
         self.head = head
         self.num_classes = head.num_classes
+        # the modality-use remedies (docs/training.md): the fusion's pooled features beside CEC's,
+        # the tokens that replace a dropped modality, the unimodal heads of the auxiliary loss
+        self.pool_residual = pool_residual and cec is not None
+        self.mask_tokens = mask_tokens  # (2, D): vision, touch; training only
+        self.aux_heads = aux_heads  # {"vision", "touch"}: Linear(D, classes); training only
+
+    def strip_training_parts(self) -> ConViTac:
+        """Remove what only training uses (mask tokens, auxiliary heads): an export has neither,
+        and its logits do not depend on them."""
+        self.mask_tokens = None
+        self.aux_heads = None
+        return self
 
     @property
     def conditioning(self) -> str:
@@ -101,18 +116,60 @@ class ConViTac(nn.Module):
     ) -> Any:
         """The model after its per-frame work: (B, Nv, P, D), (B, Nt, P, D) frame tokens of the two
         ViTs and the ``E^c`` query tokens -> (B, D). What a stream calls with kept tokens."""
-        fused = self.fusion(
-            self.vision_encoder.combine(vision_tokens), self.touch_encoder.combine(touch_tokens)
-        )  # (B, L, D)
+        feats, attn, _ = self._features(vision_tokens, touch_tokens, tokens, None, return_attention)
+        return (feats, attn) if return_attention else feats
+
+    def _features(
+        self,
+        vision_tokens: torch.Tensor,
+        touch_tokens: torch.Tensor,
+        tokens: torch.Tensor | None,
+        drop: torch.Tensor | None = None,
+        return_attention: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, dict[str, torch.Tensor]]:
+        """Features, CEC's attention (or ``None``) and each modality's pooled tokens (B, D).
+
+        ``drop`` (B,) replaces a sample's vision (1) or touch (2) tokens by the learned mask
+        token before fusion (modality dropout, training only; 0 keeps both)."""
+        v = self.vision_encoder.combine(vision_tokens)  # (B, P, D)
+        t = self.touch_encoder.combine(touch_tokens)
+        if drop is not None and self.mask_tokens is not None:
+            m = self.mask_tokens.to(v.dtype)
+            v = torch.where((drop == 1)[:, None, None], m[0].expand_as(v), v)
+            t = torch.where((drop == 2)[:, None, None], m[1].expand_as(t), t)
+        parts = {"vision": v.mean(1), "touch": t.mean(1)}
+        fused = self.fusion(v, t)  # (B, L, D)
         if self.cec is None:
-            feats = self.fusion.pool(fused)  # type: ignore[operator]
-            return (feats, None) if return_attention else feats
+            return self.fusion.pool(fused), None, parts  # type: ignore[operator]
         if tokens is None:
             raise ValueError("features_from_frame_tokens needs the E^c tokens when CEC is on")
         nv = self.cec.num_vision_tokens(
             tokens.shape[1], vision_tokens.shape[1], touch_tokens.shape[1]
         )
-        return self.cec(fused, tokens, nv, return_attention=return_attention)
+        res = self.cec(fused, tokens, nv, return_attention=return_attention)
+        feats, attn = res if return_attention else (res, None)
+        if self.pool_residual:  # the fusion's own pooled path kept beside CEC's
+            feats = torch.cat([feats, self.fusion.pool(fused)], -1)  # type: ignore[operator]
+        return feats, attn, parts
+
+    def forward_train(
+        self,
+        vision: torch.Tensor,
+        touch: torch.Tensor,
+        tokens: torch.Tensor | None = None,
+        drop: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Logits and, with auxiliary heads, each modality's unimodal logits (``{}`` without):
+        the training step's forward (``drop``: see :meth:`_features`)."""
+        if self.cec is not None and tokens is None:
+            tokens = self.cec.encode(vision, touch)
+        feats, _, parts = self._features(
+            self.vision_encoder.frames(vision), self.touch_encoder.frames(touch), tokens, drop
+        )
+        aux = {}
+        if self.aux_heads is not None:
+            aux = {m: self.aux_heads[m](parts[m]) for m in ("vision", "touch")}
+        return self.forward_head(feats), aux
 
     def forward_head(self, x: torch.Tensor, pre_logits: bool = False) -> torch.Tensor:
         return self.head(x, pre_logits=pre_logits)
@@ -166,6 +223,10 @@ def create_convitac(
     touch_layout: dict[str, Any] | None = None,
     freeze_touch: bool = False,
     touch_offset: int = 5,
+    cec_pool_residual: bool = False,
+    cec_attend: str = "joint",
+    mask_tokens: bool = False,
+    aux_heads: bool = False,
 ) -> ConViTac:
     """Build ConViTac from keyword hyperparameters (timm style).
 
@@ -181,12 +242,30 @@ def create_convitac(
     :func:`~convitac.models.tactile.describe` dict) makes the touch encoder a tactile foundation
     encoder (Sparsh, T3, TVL) of that architecture, loaded from ``touch_weights`` when given and
     frozen with ``freeze_touch``; ``touch_offset`` is Sparsh's frame offset.
+
+    The modality-use remedies: ``cec_pool_residual`` concatenates the fusion's own pooled
+    features to CEC's output; ``cec_attend="per_modality"`` gives the vision and the touch keys a
+    softmax each (``concat`` fusion only); ``mask_tokens`` adds the learned tokens that modality
+    dropout puts in place of a modality, ``aux_heads`` a unimodal head per encoder (both only
+    for training: :meth:`ConViTac.strip_training_parts`).
     """
     if conditioning not in CONDITIONING:
         raise UserError(f"conditioning must be one of {CONDITIONING}, got {conditioning!r}")
     if conditioning_source not in CONDITIONING_SOURCES:
         raise UserError(
             f"conditioning_source must be one of {CONDITIONING_SOURCES}, got {conditioning_source!r}"
+        )
+    if cec_attend not in ("joint", "per_modality"):
+        raise UserError(f"--model.cec_attend must be joint or per_modality, got {cec_attend!r}")
+    if cec_attend == "per_modality" and fusion != "concat":
+        raise UserError(
+            f"--model.cec_attend per_modality needs --model.fusion concat: {fusion} fusion's "
+            "tokens mix both modalities, so there are no vision keys and touch keys to split"
+        )
+    if (cec_pool_residual or cec_attend != "joint") and conditioning == "none":
+        raise UserError(
+            "--model.cec_pool_residual and --model.cec_attend per_modality change CEC; with "
+            "--model.conditioning none there is no CEC"
         )
     if cec_frames is not None and cec_frames > max(vision_frames, touch_frames):
         raise UserError(
@@ -268,17 +347,38 @@ def create_convitac(
                 shared_proj=cec_shared_proj,
                 frames=cec_frames,
                 image_size=cec_image_size,
+                attend=cec_attend,
             )
 
         cec = seeded(3, build_cec)
-    head_dim = fuse.pooled_dim if cec is None else embed_dim
+    head_dim = fuse.pooled_dim if cec is None else embed_dim * (2 if cec_attend != "joint" else 1)
+    if cec is not None and cec_pool_residual:
+        head_dim += fuse.pooled_dim
     head = seeded(4, lambda: ClassifierHead(head_dim, num_classes, drop_rate))
+    # training-only parts draw their own seeds after the others, and only when asked for, so the
+    # default model's initial weights and the RNG state after it are unchanged
+    masks = heads = None
+    if mask_tokens or aux_heads:
+        more = torch.randint(2**62, (2,)).tolist()
+        if mask_tokens:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(more[0])
+                masks = nn.Parameter(nn.init.trunc_normal_(torch.zeros(2, embed_dim), std=0.02))
+        if aux_heads:
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(more[1])
+                heads = nn.ModuleDict(
+                    {m: nn.Linear(embed_dim, num_classes) for m in ("vision", "touch")}
+                )
     return ConViTac(
         vision_encoder=vision_encoder,
         touch_encoder=touch_encoder,
         fusion=fuse,
         head=head,
         cec=cec,
+        pool_residual=cec_pool_residual,
+        mask_tokens=masks,
+        aux_heads=heads,
     )
 
 

@@ -18,7 +18,9 @@ def _pyplot() -> Any:
 
 
 def plot_curves(metrics_file: str | Path, out: str | Path) -> Path | None:
-    """``curves.png``: per-epoch training loss (left) and every accuracy / F1 logged (right).
+    """``curves.png``: per-epoch training loss (left), every accuracy / F1 logged (middle) and,
+    where logged, modality use (right): the share of CEC's attention on the touch keys and the
+    touch / vision encoder gradient-norm ratio.
 
     Reads the epoch rows of ``metrics.jsonl`` (those with ``train_loss``); ``None`` when there are
     none yet.
@@ -30,8 +32,10 @@ def plot_curves(metrics_file: str | Path, out: str | Path) -> Path | None:
     plt = _pyplot()
     x = [r["epoch"] + 1 for r in epochs]
     scores = sorted({k for r in epochs for k in r if k.endswith(("acc", "accuracy", "f1"))})
-    fig, axes = plt.subplots(1, 2 if scores else 1, figsize=(9 if scores else 4.5, 3.2))
-    axes = axes if scores else [axes]
+    use = [k for k in ("attention_touch", "grad_ratio_touch_vision") if any(k in r for r in epochs)]
+    n = 1 + bool(scores) + bool(use)
+    fig, axes = plt.subplots(1, n, figsize=(4.5 * n, 3.2))
+    axes = list(axes) if n > 1 else [axes]
     axes[0].plot(x, [r["train_loss"] for r in epochs], marker="o", ms=3)
     axes[0].set(xlabel="epoch", ylabel="training loss", title=f"{epochs[0]['stage']}: loss")
     if scores:
@@ -40,6 +44,19 @@ def plot_curves(metrics_file: str | Path, out: str | Path) -> Path | None:
             axes[1].plot(*zip(*pts, strict=True), marker="o", ms=3, label=k)
         axes[1].set(xlabel="epoch", ylabel="score", ylim=(0, 1.02), title="accuracy / F1")
         axes[1].legend(fontsize=7)
+    if use:
+        ax = axes[-1]
+        labels = {
+            "attention_touch": "CEC attention on touch keys (val)",
+            "grad_ratio_touch_vision": "grad norm touch / vision (train)",
+        }
+        for k in use:
+            pts = [(r["epoch"] + 1, r[k]) for r in epochs if k in r]
+            ax.plot(*zip(*pts, strict=True), marker="o", ms=3, label=labels[k])
+        ax.axhline(1.0 if "grad_ratio_touch_vision" in use else 0.5, color="k", lw=0.6, ls=":")
+        ax.set(xlabel="epoch", title="modality use")
+        ax.set_ylim(bottom=0)
+        ax.legend(fontsize=7)
     for a in axes:
         a.grid(alpha=0.3)
     fig.tight_layout()
