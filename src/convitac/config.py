@@ -192,7 +192,9 @@ class RunConfig:
     accelerator: str = "auto"  # auto | cpu | cuda | mps
     devices: str = "1"  # count, list or "auto"
     num_nodes: int = 1
-    strategy: str = "auto"  # auto | ddp | ddp_spawn (fsdp is refused: docs, "Running on a cluster")
+    strategy: str = (
+        "auto"  # auto | ddp (fsdp and ddp_spawn are refused: docs, "Running on a cluster")
+    )
     sync_batchnorm: bool = False  # DDP: BatchNorm statistics over every rank's batch (GPU only)
     precision: str = "auto"  # auto | 32-true | bf16-mixed | 16-mixed
     attention: str = "auto"  # auto | sdpa | math: attention kernel (auto: per device, dtype, phase)
@@ -459,6 +461,9 @@ def validate(cfg: Config) -> Config:
     for key, _, value, _ in iter_fields(cfg):
         if value is None:
             continue
+        if isinstance(value, float) and not math.isfinite(value):
+            problems.append(f"{key} must be a finite number, got {value!r}")
+            continue
         if key in RANGES:
             low, high, cl, ch = RANGES[key]
             ok = (value >= low if cl else value > low) and (value <= high if ch else value < high)
@@ -468,6 +473,15 @@ def validate(cfg: Config) -> Config:
             problems.append(f"synthetic.version must be 2 or 3, got {value!r}")
         if key in CHOICES and value not in CHOICES[key]:
             problems.append(f"{key} must be one of {', '.join(CHOICES[key])}; got {value!r}")
+    devices = str(cfg.run.devices).strip()
+    if devices != "auto" and not (
+        (devices.isdigit() and int(devices) >= 1)
+        or ("," in devices and all(x.strip().isdigit() for x in devices.split(",") if x.strip()))
+    ):
+        problems.append(
+            f"run.devices must be auto, a count >= 1 or a list of device indices such as 0,1; "
+            f"got {cfg.run.devices!r}"
+        )
     if cfg.run.resume not in (None, "last") and not Path(str(cfg.run.resume)).is_file():
         problems.append(
             f"run.resume must be 'last' or a checkpoint file; {cfg.run.resume!r} is neither"

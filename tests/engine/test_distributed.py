@@ -54,9 +54,10 @@ def _losses(run: Path) -> list[float]:
     return [r["loss"] for r in rows if "loss" in r and "train_loss" not in r]
 
 
-@pytest.mark.slow
-def test_two_processes_of_half_the_batch_train_what_one_process_trains(tmp_path):
-    out = ["--run.out_dir", str(tmp_path), "--train.epochs", "5"]
+def _parity(tmp_path, extra, epochs):
+    """One process at batch 16 against two gloo processes at batch 8: the per-step loss and the
+    final weights agree within float tolerance."""
+    out = ["--run.out_dir", str(tmp_path), "--train.epochs", str(epochs), *extra]
     assert main(["train", *T, *out, "--run.name", "one", "--train.batch_size", "16"]) == 0
     torchrun = Path(sys.executable).with_name("torchrun")
     cmd = [str(torchrun), "--nproc_per_node", "2", "-m", "convitac", "train", *T, *out,
@@ -68,7 +69,7 @@ def test_two_processes_of_half_the_batch_train_what_one_process_trains(tmp_path)
     one, two = tmp_path / "one", tmp_path / "two"
     assert json.loads((two / "run.json").read_text())["world_size"] == 2
     la, lb = _losses(one), _losses(two)
-    assert len(la) == len(lb) > 10
+    assert len(la) == len(lb) >= 2 * epochs
     diff = np.abs(np.array(la) - np.array(lb))
     print(f"per-step loss, 1x16 vs 2x8: max |difference| {diff.max():.2e} over {len(la)} steps")
     assert diff.max() < 1e-4
@@ -82,12 +83,35 @@ def test_two_processes_of_half_the_batch_train_what_one_process_trains(tmp_path)
     eb = json.loads((two / "eval.json").read_text())
     for key in ("accuracy", "macro_f1", "confusion", "n", "best_epoch"):
         assert ea[key] == eb[key], key
+    return one, two, out
+
+
+@pytest.mark.slow
+def test_two_processes_of_half_the_batch_train_what_one_process_trains(tmp_path):
+    _, two, out = _parity(tmp_path, [], 5)
     # a resume under another world size is refused, naming both
     args = ["train", *T, *out, "--run.name", "two", "--train.batch_size", "8"]
     state = torch.load(two / "last.ckpt", weights_only=False)
     state["epoch"] = 4  # as if killed before its last epoch
     torch.save(state, two / "last.ckpt")
     assert main([*args, "--run.resume", "last"]) == 2
+
+
+# ConViTac with CEC (a frozen E^c: random weights stand in for Stage 1's, same code path), its
+# tokens cached once per split or computed every step: the paper's model under DDP
+CEC = ["--model.conditioning", "both", "--model.conditioning_source", "random_frozen",
+       "--model.cec_frames", "null", "--model.cec_image_size", "null",
+       "--contrastive.encoder", "test_vit", "--model.token_grid", "2"]  # fmt: skip
+
+
+@pytest.mark.parametrize("cache", ["true", "false"])
+def test_ddp_parity_with_cec_cached_and_uncached_tokens(tmp_path, cache):
+    _parity(tmp_path, [*CEC, "--train.cache_contrastive", cache], 1)
+
+
+def test_ddp_spawn_is_refused_with_the_reason(capsys):
+    assert main(["train", *T, "--run.strategy", "ddp_spawn", "--run.devices", "2"]) == 2
+    assert "ddp_spawn is refused" in capsys.readouterr().err
 
 
 def test_fsdp_and_cpu_sync_batchnorm_are_refused_with_the_reason(tmp_path, capsys):

@@ -205,3 +205,56 @@ def test_a_restored_store_reruns_a_stage1_only_for_a_cell_that_needs_its_missing
     launch.execute([s1, done, new], tmp_path)
     assert ran == ["s1-a", "cell-new"]
     assert Path(ResultStore(tmp_path).get("s1-a")["path"]).exists()
+
+
+def test_a_killed_parent_takes_its_workers_with_it(tmp_path):
+    """kill -9 of `convitac study --jobs 2`: its worker processes die with it (no orphans)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    def children(pid):
+        out = []
+        for d in os.listdir("/proc"):
+            if d.isdigit():
+                try:
+                    fields = open(f"/proc/{d}/stat").read().rsplit(")", 1)[1].split()
+                except OSError:
+                    continue
+                if int(fields[1]) == pid:
+                    out.append(int(d))
+        return out
+
+    def alive(pid):
+        try:
+            state = open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            return False
+        return state != "Z"
+
+    cmd = [sys.executable, "-m", "convitac", "study", "--variants", "no_cec,learned",
+           "--seeds", "0", "1", "--out", str(tmp_path / "s"), "--jobs", "2",
+           "--synthetic.num_samples", "1500", "--synthetic.num_objects", "60",
+           "--data.image_size", "32", "--data.vision_frames", "2", "--data.touch_frames", "2",
+           "--model.name", "test_convitac", "--train.epochs", "50", "--run.progress", "false"]  # fmt: skip
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    workers = []
+    while time.time() < deadline and proc.poll() is None:
+        workers = [c for c in children(proc.pid) if "python" in open(f"/proc/{c}/cmdline").read()]
+        if len(workers) >= 2:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None and len(workers) >= 2, "the study did not start its workers"
+    time.sleep(1.0)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    deadline = time.time() + 20
+    while time.time() < deadline and any(alive(w) for w in workers):
+        time.sleep(0.2)
+    left = [w for w in workers if alive(w)]
+    for w in left:  # clean up before failing
+        os.kill(w, signal.SIGKILL)
+    assert not left, f"orphan workers {left} kept running after their parent was killed"

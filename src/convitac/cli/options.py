@@ -109,14 +109,14 @@ def positive_int(text: str) -> int:
     return value
 
 
-SLURM_OPTIONS = {
+SLURM_OPTIONS: dict[str, tuple[Any, str]] = {
     "partition": (str, "SLURM partition"),
     "account": (str, "SLURM account"),
     "qos": (str, "SLURM quality of service"),
-    "gpus_per_node": (int, "GPUs per job"),
-    "cpus_per_task": (int, "CPU cores per job"),
-    "mem_gb": (int, "memory per job, GB"),
-    "timeout_min": (int, "wall-clock limit per job, minutes"),
+    "gpus_per_node": (positive_int, "GPUs per job"),
+    "cpus_per_task": (positive_int, "CPU cores per job"),
+    "mem_gb": (positive_int, "memory per job, GB"),
+    "timeout_min": (positive_int, "wall-clock limit per job, minutes"),
 }
 
 
@@ -138,6 +138,7 @@ def add_launch_args(p: argparse.ArgumentParser) -> None:
     )
     g.add_argument(
         "--cluster",
+        choices=["slurm", "local", "debug"],
         default=None,
         help="submitit executor: slurm, local or debug (default: slurm where sbatch exists)",
     )

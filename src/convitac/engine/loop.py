@@ -101,6 +101,12 @@ def setup_fabric(run: RunConfig) -> Fabric:
             "--accelerator mps: Apple's Metal backend is not available on this machine (use "
             "--accelerator cpu or auto)"
         )
+    if run.strategy == "ddp_spawn":
+        raise UserError(
+            "--run.strategy ddp_spawn is refused: it needs the whole training run as one function "
+            "to spawn, and convitac's commands launch their processes first (torchrun, SLURM, or "
+            "--run.devices N with --run.strategy ddp, which starts the other processes itself)"
+        )
     if run.strategy == "fsdp":
         raise UserError(
             "--run.strategy fsdp is refused: convitac writes checkpoints and exports from rank 0's "
@@ -667,6 +673,19 @@ def fit(
             "samples_per_s": local_seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
         }
         check_divergence(summary, sums.get("start"), global_step, stage)
+        bad = next(
+            (
+                n
+                for n, p in model.named_parameters()
+                if p.requires_grad and not bool(torch.isfinite(p).all())
+            ),
+            None,
+        )  # a finite loss can hide weights that already overflowed (e.g. a huge learning rate)
+        if bad is not None:
+            raise UserError(
+                f"{stage}: parameter {bad} is not finite after epoch {epoch + 1} (the run "
+                "diverged): lower the learning rate; no checkpoint of this epoch was written"
+            )
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
         reason = stop_early(epoch) if stop_early is not None else None

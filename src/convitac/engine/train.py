@@ -145,6 +145,18 @@ def model_kwargs(cfg: Config, num_classes: int, sample: dict[str, Any]) -> dict[
             continue
         if value is not None:
             kw[key] = value
+    if m.kwargs and not baseline:  # a baseline's factory checks its own (check_arguments)
+        import inspect
+
+        from convitac.models.convitac import create_convitac
+
+        known = set(inspect.signature(create_convitac).parameters)
+        unknown = sorted(set(m.kwargs) - known)
+        if unknown:
+            raise UserError(
+                f"--model.kwargs: {m.name} takes no argument {', '.join(map(repr, unknown))}; "
+                f"its arguments: {', '.join(sorted(known - {'contrastive_encoder'}))}"
+            )
     kw.update(m.kwargs)
     return kw
 
@@ -340,7 +352,8 @@ def train(
         if model.cec is not None and model.cec.cacheable and t.cache_contrastive and not t.augment:
             for name in ("train", "val"):
                 if name in splits:
-                    caches[name] = cache_tokens(model, splits[name], device, amp)
+                    # on the module itself: a frozen encoder's forward, nothing for DDP to sync
+                    caches[name] = cache_tokens(model.module, splits[name], device, amp)
 
         loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
 

@@ -310,15 +310,43 @@ def _tick(done: list[int], total: int, progress: Callable[[int, int], None] | No
         progress(done[0], total)
 
 
-def _run_processes(todo: list[Job], out: Path, launch: Launch, tick: Callable[[], None]) -> None:
-    """``launch.jobs`` spawned processes, each with an equal share of this machine's threads."""
+def die_with_parent(parent: int) -> None:
+    """A worker process's initializer: on Linux the kernel kills it when its parent dies (a
+    ``kill -9`` of ``study``, ``tables`` or ``tune`` leaves no orphan computing on); elsewhere it
+    exits at once if the parent is already gone."""
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        PR_SET_PDEATHSIG = 1
+        libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    if os.getppid() != parent:  # the parent died before the line above took effect
+        os._exit(1)
+
+
+def worker_pool(workers: int) -> Any:
+    """``workers`` spawned processes that die with this one (:func:`die_with_parent`)."""
     import concurrent.futures
     import multiprocessing
 
+    return concurrent.futures.ProcessPoolExecutor(
+        workers,
+        mp_context=multiprocessing.get_context("spawn"),
+        initializer=die_with_parent,
+        initargs=(os.getpid(),),
+    )
+
+
+def _run_processes(todo: list[Job], out: Path, launch: Launch, tick: Callable[[], None]) -> None:
+    """``launch.jobs`` spawned processes, each with an equal share of this machine's threads."""
+    import concurrent.futures
+
     workers = launch.jobs
     threads = launch.threads or max(1, (os.cpu_count() or workers) // workers)
-    ctx = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with worker_pool(workers) as pool:
         futures = [pool.submit(run_one, j, str(out), threads) for j in todo]
         for f in concurrent.futures.as_completed(futures):
             f.result()  # a failed job fails the run (its error, its traceback)

@@ -472,11 +472,11 @@ def _workers(setting: Setting, launch: Launch) -> None:
         work(setting, 0, launch.threads)
     else:
         import concurrent.futures
-        import multiprocessing
+
+        from convitac.experiments.launch import worker_pool
 
         threads = launch.threads or max(1, (os.cpu_count() or launch.jobs) // launch.jobs)
-        ctx = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(launch.jobs, mp_context=ctx) as pool:
+        with worker_pool(launch.jobs) as pool:
             futures = [pool.submit(work, setting, w, threads) for w in range(launch.jobs)]
             for f in concurrent.futures.as_completed(futures):
                 f.result()

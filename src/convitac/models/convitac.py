@@ -255,6 +255,15 @@ def create_convitac(
         raise UserError(
             f"conditioning_source must be one of {CONDITIONING_SOURCES}, got {conditioning_source!r}"
         )
+    checks = [("num_heads", num_heads)] + (
+        [("cec_heads", cec_heads)] if conditioning != "none" else []
+    )
+    for name, n_heads in checks:
+        if embed_dim % n_heads:
+            raise UserError(
+                f"--model.embed_dim {embed_dim} must be divisible by the attention heads "
+                f"({name} {n_heads}): e.g. {n_heads * max(1, round(embed_dim / n_heads))}"
+            )
     if cec_attend not in ("joint", "per_modality"):
         raise UserError(f"--model.cec_attend must be joint or per_modality, got {cec_attend!r}")
     if cec_attend == "per_modality" and fusion != "concat":
