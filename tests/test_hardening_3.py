@@ -59,3 +59,105 @@ def test_a_run_whose_weights_overflow_stops_at_any_step_count(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "diverged" in err and "lower the learning rate" in err
     assert not (tmp_path / "x" / "export").exists()  # nothing exported from a diverged run
+
+
+def test_a_latin1_manifest_is_named_with_its_line_and_byte(tmp_path, tiny_data):
+    import numpy as np
+
+    from convitac.data.formats.folder import MANIFEST, FolderDataset, write_folder
+    from convitac.data.splits import split_by_group
+    from convitac.errors import DataError
+
+    ds = tiny_data.subset(np.arange(12))
+    write_folder(ds, tmp_path / "f", split_by_group(ds.object_ids, 0.3, 0.0, seed=0))
+    manifest = tmp_path / "f" / MANIFEST
+    lines = manifest.read_text(encoding="utf-8").splitlines()
+    lines[2] = lines[2] + "é"
+    manifest.write_bytes("\n".join(lines).encode("latin-1"))
+    with pytest.raises(
+        DataError, match=r"manifest .*manifest.csv: not UTF-8 text: byte 0xe9 at line 3"
+    ):
+        FolderDataset(tmp_path / "f")
+    # the same file with a UTF-8 byte-order mark reads
+    manifest.write_bytes(b"\xef\xbb\xbf" + "\n".join(lines[:2] + lines[3:]).encode("utf-8"))
+    assert len(FolderDataset(tmp_path / "f")) == 11
+
+
+def test_text_and_json_readers_name_the_file(tmp_path):
+    from convitac.errors import DataError, MissingFileError, read_json, read_text
+
+    bad = tmp_path / "r.json"
+    bad.write_text('{"a": 1,\n "b": }')
+    with pytest.raises(DataError, match=r"r.json: not valid JSON at line 2, column 7"):
+        read_json(bad)
+    with pytest.raises(MissingFileError, match="no such file"):
+        read_text(tmp_path / "nope.yaml", "--config ")
+    (tmp_path / "l.yaml").write_bytes(b"a: caf\xe9\n")
+    with pytest.raises(DataError, match=r"l.yaml: not UTF-8 text: byte 0xe9 at line 1, column 7"):
+        read_text(tmp_path / "l.yaml")
+
+
+@pytest.mark.parametrize("content", [b"", b"x", b"hello, not tensors\n"])
+@pytest.mark.parametrize("option", ["--model.touch_weights", "--model.vision_weights"])
+def test_a_bad_weights_file_is_one_line_naming_it(tmp_path, capsys, option, content):
+    suffix = ".safetensors" if content != b"hello, not tensors\n" else ".pt"
+    f = tmp_path / f"w{suffix}"
+    f.write_bytes(content)
+    out = ["--run.out_dir", str(tmp_path), "--run.name", "x"]
+    assert main(["train", *T, *out, option, str(f)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and str(f) in err and "\n" not in err
+    assert "expected" in err or "empty" in err
+
+
+PATH_CASES = [
+    ["eval", "RUN", "--out", "F/x.json"],
+    ["explain", "RUN", "--out", "F/x"],
+    ["export", "RUN", "--out", "F"],
+    ["predict", "RUN", "--out", "F/p.csv", "--vision", "a.png", "--touch", "b.png"],
+    ["data", "show", "synthetic", "--out", "F/x.png"],
+    ["data", "synth", "--out", "F/x"],
+    ["bench", "--out", "F/x.csv"],
+    ["study", "--variants", "no_cec", "--seeds", "0", "--out", "F/x"],
+    ["tables", "--out", "F"],
+    ["tune", "--space", "vtfsa", "--out", "F/x"],
+    ["train", *T, "--run.out_dir", "F"],
+    ["train", *T, "--synthetic.cache", "F/c"],
+    ["pretrain", *T, "--run.out_dir", "F/r"],
+]
+
+
+@pytest.mark.parametrize(
+    "argv", PATH_CASES, ids=[" ".join(c[:2]) + " " + c[-1] for c in PATH_CASES]
+)
+def test_an_output_at_or_beneath_a_file_is_refused_before_any_work(tmp_path, capsys, argv):
+    f = tmp_path / "afile"
+    f.write_text("not a directory")
+    run = tmp_path / "no-run"  # never read: the path check comes first
+    argv = [str(f) + a[1:] if a.startswith("F") else str(run) if a == "RUN" else a for a in argv]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and str(f) in err
+    assert "is a file" in err
+    assert f.read_text() == "not a directory"
+
+
+def test_threads_follow_run_threads_then_omp_then_the_affinity(monkeypatch):
+    import os
+
+    import torch
+
+    from convitac.cli.options import apply_threads, available_cpus
+    from convitac.config import build_config
+
+    before = torch.get_num_threads()
+    try:
+        assert apply_threads(build_config(None, {"run.threads": 1})) == 1
+        assert torch.get_num_threads() == 1
+        monkeypatch.setenv("OMP_NUM_THREADS", "1")
+        assert apply_threads(build_config(None, {})) is None  # the user's OMP_NUM_THREADS stands
+        monkeypatch.delenv("OMP_NUM_THREADS")
+        assert apply_threads(build_config(None, {})) == len(os.sched_getaffinity(0))
+        assert available_cpus() == len(os.sched_getaffinity(0))
+    finally:
+        torch.set_num_threads(before)

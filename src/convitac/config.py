@@ -19,7 +19,7 @@ from typing import Any, Union
 
 import yaml
 
-from convitac.errors import MissingFileError, UserError
+from convitac.errors import MissingFileError, UserError, read_text
 
 TASKS = ("material", "hardness", "roughness", "grasp")
 # What `convitac demo --quick` sets: a smoke test in seconds, not a result.
@@ -200,6 +200,9 @@ class RunConfig:
     attention: str = "auto"  # auto | sdpa | math: attention kernel (auto: per device, dtype, phase)
     compile: bool = False  # torch.compile the model in place (README: measured, off by default)
     progress: bool = True
+    threads: int | None = (
+        None  # torch CPU threads (null: OMP_NUM_THREADS, else this process's cores)
+    )
     log_every: int = 20  # steps between metrics.jsonl rows
     ckpt_every: int = 0  # also checkpoint every N steps (0: only at epoch ends)
     resume: str | None = None  # "last" or a checkpoint path
@@ -325,7 +328,7 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
     """Read a shipped preset by name (``demo``) or any YAML file by path."""
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") and path.exists():
-        text, source = path.read_text(), str(path)
+        text, source = read_text(path), str(path)
     elif name_or_path in preset_names():
         text = resources.files("convitac.configs").joinpath(f"{name_or_path}.yaml").read_text()
         source = f"preset {name_or_path}"
@@ -418,6 +421,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "probe.lr": (0, math.inf, False, True),
     "probe.batch_size": (1, math.inf, True, True),
     "run.num_nodes": (1, math.inf, True, True),
+    "run.threads": (1, math.inf, True, True),
     "run.log_every": (1, math.inf, True, True),
     "run.ckpt_every": (0, math.inf, True, True),
 }

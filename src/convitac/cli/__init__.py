@@ -19,7 +19,13 @@ import traceback
 from collections.abc import Sequence
 
 from convitac.cli import data, experiments, inspect, predict, train
-from convitac.cli.options import Commands, config_from_args, help_config
+from convitac.cli.options import (
+    Commands,
+    apply_threads,
+    check_output_paths,
+    config_from_args,
+    help_config,
+)
 from convitac.config import Config
 from convitac.errors import UserError
 
@@ -71,6 +77,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = config_from_args(args, extra)
         if getattr(args, "skip_missing", False):
             cfg.data.skip_missing = True
+        check_output_paths(args, cfg)
+        if "run" in getattr(args, "sections", ()):
+            apply_threads(cfg)
         return int(args.handler(args, cfg) or 0)
     except UserError as e:
         if debug:

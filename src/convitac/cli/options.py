@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from convitac.config import Config, build_config, iter_fields, override, preset_names, validate
@@ -216,3 +217,60 @@ class Commands:
                 )
         p.set_defaults(handler=handler, sections=tuple(sections))
         return p
+
+
+# Which commands' --out is one file (the others write a directory there).
+FILE_OUTPUTS = ("cmd_eval", "cmd_predict", "cmd_data_show", "cmd_bench")
+# Commands that write run directories under run.out_dir even when it is not given.
+RUN_WRITERS = ("cmd_pretrain", "cmd_train", "cmd_demo")
+
+
+def check_output_paths(args: argparse.Namespace, cfg: Config) -> None:
+    """One policy for every command that writes: before any work, an output location that is a
+    file where a directory is meant (or a directory where a file is meant), or that lies beneath
+    a file, is refused with the path and the reason. Caches are outputs too."""
+    handler = getattr(getattr(args, "handler", None), "__name__", "")
+    wanted: list[tuple[str, str | None, bool]] = []  # (option, path, is a directory)
+    out = getattr(args, "out", None)
+    if out:
+        wanted.append(("--out", out, handler not in FILE_OUTPUTS))
+    if getattr(args, "run.out_dir", None) is not None or handler in RUN_WRITERS:
+        wanted.append(("--run.out_dir", cfg.run.out_dir, True))
+    for option, value in (("--synthetic.cache", cfg.synthetic.cache),):
+        if value:
+            wanted.append((option, value, True))
+    for option, value, is_dir in wanted:
+        path = Path(str(value))
+        for parent in path.parents:
+            if parent.exists() and not parent.is_dir():
+                raise UserError(f"{option} {path}: {parent} is a file, not a directory")
+        if is_dir and path.exists() and not path.is_dir():
+            raise UserError(f"{option} {path}: is a file; expected a directory to write into")
+        if not is_dir and path.is_dir():
+            raise UserError(f"{option} {path}: is a directory; expected a file path")
+
+
+def available_cpus() -> int:
+    """The cores this process may run on (its CPU affinity, e.g. under taskset or a cgroup's
+    cpuset), not the machine's count."""
+    import os
+
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # not Linux
+        return os.cpu_count() or 1
+
+
+def apply_threads(cfg: Config) -> int | None:
+    """torch's CPU threads for this command: ``--run.threads N``; else ``OMP_NUM_THREADS`` as
+    set (left to torch); else the cores this process may use. Returns the count set, if any."""
+    import os
+
+    if cfg.run.threads is None and os.environ.get("OMP_NUM_THREADS"):
+        return None
+    n = cfg.run.threads or available_cpus()
+    import torch
+
+    if torch.get_num_threads() != n:
+        torch.set_num_threads(n)
+    return n

@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from convitac.data.transforms import MEAN, STD
-from convitac.errors import UserError
+from convitac.errors import UserError, read_text
 
 MODES = ("none", "first", "file")
 
@@ -205,6 +205,6 @@ def cache_stats(cache: str | Path, mode: str) -> tuple[dict[str, Any], str] | No
     path = Path(cache) / STATS_FILE
     if not path.is_file():
         return None
-    record = json.loads(path.read_text())
+    record = json.loads(read_text(path))
     stats = record["modes"].get(mode)
     return (stats, record["source"]) if stats else None

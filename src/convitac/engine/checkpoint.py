@@ -17,11 +17,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 from torch import nn
 
-from convitac.errors import MissingFileError, UserError
+from convitac.errors import MissingFileError, UserError, read_text
 
 PREFIXES = ("module.", "_forward_module.", "_orig_mod.")
 
@@ -239,16 +238,15 @@ def load_model_and_spec(path: str | os.PathLike[str]) -> tuple[nn.Module, dict[s
             if not f.is_file():
                 raise MissingFileError(f"export directory {path} lacks {f.name}")
         try:
-            spec = json.loads(cfg_file.read_text())
+            spec = json.loads(read_text(cfg_file))
         except json.JSONDecodeError as e:
             raise UserError(f"{cfg_file} is not valid JSON ({e}): a damaged export?") from None
         if not isinstance(spec, dict) or "name" not in spec or "kwargs" not in spec:
             raise UserError(f"{cfg_file} is not a convitac model config (no 'name' and 'kwargs')")
         model = build_from_spec(spec)
-        try:
-            state = load_file(str(weights))
-        except (SafetensorError, OSError) as e:
-            raise UserError(f"cannot read {weights}: {e} (a truncated or damaged file?)") from None
+        from convitac.models.weights import read_weights_file
+
+        state = read_weights_file(weights, "exported model")
     else:
         ckpt = load_checkpoint(path)
         if "spec" not in ckpt:
@@ -286,11 +284,10 @@ def load_encoder(path: str | Path) -> Any:
             raise MissingFileError(
                 f"contrastive encoder: no such file {f} (written by `convitac pretrain`)"
             )
-    cfg = json.loads(layout.read_text())
+    cfg = json.loads(read_text(layout))
     encoder = ContrastiveEncoder(cfg.pop("arch"), cfg.pop("timm_name"), **cfg)
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError) as e:
-        raise UserError(f"cannot read contrastive encoder {path}: {e}") from None
+    from convitac.models.weights import read_weights_file
+
+    state = read_weights_file(path, "contrastive encoder")
     encoder.load_state_dict(filter_state_dict(state, encoder))
     return encoder

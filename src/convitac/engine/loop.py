@@ -29,7 +29,7 @@ from convitac.config import Config, RunConfig
 from convitac.data.loader import BatchLoader
 from convitac.engine.checkpoint import atomic_save, load_checkpoint, rng_state, set_rng_state
 from convitac.engine.evaluate import precision_dtype
-from convitac.errors import UserError
+from convitac.errors import UserError, read_text
 from convitac.version import __version__
 
 
@@ -218,7 +218,7 @@ def check_run_dir(cfg: Config, path: Path) -> None:
             "before its first one, or never ran): start it again without --run.resume"
         )
     if cfg.run.resume and saved_file.is_file():
-        saved = yaml.safe_load(saved_file.read_text()) or {}
+        saved = yaml.safe_load(read_text(saved_file)) or {}
         diff = config_differences(saved, cfg.to_dict())
         if diff:
             raise UserError(

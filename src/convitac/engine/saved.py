@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from convitac.config import Config, config_from_dict, override
-from convitac.errors import MissingFileError, UserError
+from convitac.errors import MissingFileError, UserError, read_text
 
 DATA_SECTIONS = ("data", "synthetic")
 
@@ -24,7 +24,7 @@ def run_config(checkpoint: Path) -> dict[str, Any]:
     for folder in (base, base.parent):
         f = folder / "config.yaml"
         if f.is_file():
-            return yaml.safe_load(f.read_text()) or {}
+            return yaml.safe_load(read_text(f)) or {}
     return {}
 
 

@@ -50,7 +50,7 @@ import yaml
 from tqdm import tqdm
 
 from convitac.config import Config, build_config, override, validate
-from convitac.errors import UserError
+from convitac.errors import UserError, read_text
 from convitac.experiments.launch import Launch, execute, jobs_for
 from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
 from convitac.experiments.store import ResultStore
@@ -96,7 +96,7 @@ def _read_yaml(name: str) -> dict[str, Any]:
 def load_table(table: int | str | Path) -> dict[str, Any]:
     """A table definition: a shipped number (1-5) or the path of a YAML file of the same form."""
     path = Path(str(table))
-    spec = yaml.safe_load(path.read_text()) if path.suffix in (".yaml", ".yml") else None
+    spec = yaml.safe_load(read_text(path)) if path.suffix in (".yaml", ".yml") else None
     if spec is None:
         if not str(table).isdigit() or int(str(table)) not in TABLE_IDS:
             raise UserError(

@@ -46,7 +46,7 @@ from einops import rearrange
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
-from convitac.errors import MissingFileError, UserError
+from convitac.errors import UserError
 from convitac.models.encoders import pool_tokens
 
 LAYOUTS = ("auto", "sparsh", "t3", "tvl", "timm")
@@ -56,21 +56,12 @@ SPARSH_PREFIXES = ("teacher_encoder.backbone.", "target_encoder.", "encoder.", "
 def read_layout_file(path: str | Path) -> dict[str, torch.Tensor]:
     """The tensors of a tactile encoder file (safetensors, a state dict, or a training checkpoint
     whose only non-tensor object is an ``argparse.Namespace``), unwrapped from ``model``."""
-    path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"touch encoder weights: no such file {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
+    from convitac.models.weights import read_weights_file
 
-        return load_file(str(path))
-    try:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            obj: Any = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001  (any unreadable file gets the same message)
-        raise UserError(
-            f"touch encoder weights {path}: not a plain-tensor checkpoint "
-            f"({type(e).__name__}: {str(e)[:120]})"
-        ) from None
+    path = Path(path)
+    obj: Any = read_weights_file(path, "touch encoder weights", allow=[argparse.Namespace])
+    if path.suffix == ".safetensors":
+        return dict(obj)
     if isinstance(obj, dict) and isinstance(obj.get("model"), dict):
         obj = obj["model"]
     elif isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):

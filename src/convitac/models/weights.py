@@ -33,22 +33,42 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def read_weights_file(path: str | Path, what: str = "weights", allow: Any = ()) -> Any:
+    """The one reader of a weights file: ``.safetensors`` through safetensors, anything else as a
+    torch checkpoint with ``weights_only=True`` (``allow``: extra safe globals). A missing, empty,
+    truncated or foreign file is a :class:`~convitac.errors.UserError` naming the file and what
+    was expected, not a raw ``SafetensorError`` or unpickling traceback."""
+    path = Path(path)
+    if not path.is_file():
+        raise MissingFileError(f"{what}: no such file {path}")
+    if path.stat().st_size == 0:
+        raise UserError(f"{what} {path}: the file is empty (0 bytes): an interrupted copy?")
+    if path.suffix == ".safetensors":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path))
+        except (SafetensorError, OSError, ValueError) as e:
+            raise UserError(
+                f"{what} {path}: not a readable safetensors file ({e}); expected the tensors of a "
+                "model, as `safetensors.torch.save_file` writes them"
+            ) from None
+    try:
+        with torch.serialization.safe_globals(list(allow)):
+            return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (any unreadable file gets the same message)
+        raise UserError(
+            f"{what} {path}: not a plain-tensor torch checkpoint ({type(e).__name__}: "
+            f"{str(e)[:120]}); expected a .safetensors file or a state dict that "
+            "torch.load(weights_only=True) reads"
+        ) from None
+
+
 def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     """Tensors of a ``.safetensors`` or ``weights_only`` torch file, unwrapped and de-prefixed."""
     path = Path(path)
-    if not path.is_file():
-        raise MissingFileError(f"weights: no such file {path}")
-    if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
-        state: Any = load_file(str(path))
-    else:
-        try:
-            state = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001  (any unreadable file gets the same message)
-            raise UserError(
-                f"weights {path}: not a plain-tensor checkpoint ({type(e).__name__})"
-            ) from None
+    state: Any = read_weights_file(path, "weights")
     for key in WRAPPERS:
         if isinstance(state, dict) and isinstance(state.get(key), dict):
             state = state[key]

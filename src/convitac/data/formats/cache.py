@@ -29,7 +29,7 @@ from convitac.data.decode import optional_module, read_image
 from convitac.data.formats.index import Entry, Frame, group_units, labels_array
 from convitac.data.preprocess import STATS_FILE, write_cache_stats
 from convitac.data.sample import ArrayDataset
-from convitac.errors import DataError
+from convitac.errors import DataError, read_text
 
 FORMAT = 1
 
@@ -149,14 +149,14 @@ def prepare_cache(
     }
     done: set[str] = set()
     if (out / "cache.json").is_file():
-        old = json.loads((out / "cache.json").read_text())
+        old = json.loads(read_text(out / "cache.json"))
         if old != header:
             diff = {k: (old.get(k), header[k]) for k in header if old.get(k) != header[k]}
             raise DataError(
                 f"cache {out} was built from other data or parameters {diff} (was, now); use another --out or delete it"
             )
         if (out / "done.json").is_file():
-            done = set(json.loads((out / "done.json").read_text()))
+            done = set(json.loads(read_text(out / "done.json")))
     out.mkdir(parents=True, exist_ok=True)
     shape_v = (len(entries), nv, 3, image_size, image_size)
     shape_t = (len(entries), nt, 3, image_size, image_size)
@@ -247,7 +247,7 @@ def load_cache(
         raise DataError(
             f"no prepared cache at {path} (expected {head_file}; run `convitac data prepare`)"
         )
-    head = json.loads(head_file.read_text())
+    head = json.loads(read_text(head_file))
     if dataset is not None and head["dataset"] != dataset:
         raise DataError(f"cache {path} holds {head['dataset']!r}, not {dataset!r}")
     for key, value in (expect or {}).items():
@@ -255,8 +255,8 @@ def load_cache(
             raise DataError(
                 f"cache {path} was prepared with {key}={head['params'].get(key)!r}, but {value!r} is asked"
             )
-    done = json.loads((path / "done.json").read_text()) if (path / "done.json").is_file() else []
-    index = json.loads((path / "index.json").read_text())
+    done = json.loads(read_text(path / "done.json")) if (path / "done.json").is_file() else []
+    index = json.loads(read_text(path / "index.json"))
     if len(done) != head["units"]:
         raise DataError(
             f"cache {path} is incomplete ({len(done)} of {head['units']} units); rerun `convitac data prepare` to finish it"

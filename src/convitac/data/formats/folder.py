@@ -37,7 +37,7 @@ from PIL import Image
 from convitac.config import TASKS
 from convitac.data.decode import optional_module, read_image
 from convitac.data.sample import BINARY_NAMES, UNKNOWN, ArrayDataset, Sample, make_sample
-from convitac.errors import DataError
+from convitac.errors import DataError, read_text
 
 MANIFEST = "manifest.csv"
 CLASSES = "classes.json"
@@ -52,7 +52,11 @@ def open_manifest(path: Path, required: Sequence[str]) -> tuple[csv.DictReader[s
         raise DataError(
             f"{path} is empty (0 bytes): expected a header row, e.g. {','.join(REQUIRED)}"
         )
-    fh = path.open(newline="", encoding="utf-8-sig")
+    import io
+
+    from convitac.errors import read_text
+
+    fh = io.StringIO(read_text(path, "manifest "), newline="")  # decoded first: a clear error
     reader = csv.DictReader(fh)
     fields = list(reader.fieldnames or [])
     missing_cols = [c for c in required if c not in fields]
@@ -278,7 +282,7 @@ class FolderDataset:
         file = self.root / CLASSES
         if file.is_file():
             try:
-                spec = json.loads(file.read_text())
+                spec = json.loads(read_text(file))
             except json.JSONDecodeError as e:
                 raise DataError(f"{file}: not valid JSON ({e})") from None
             if not isinstance(spec, dict) or set(spec) - set(TASKS):

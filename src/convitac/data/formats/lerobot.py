@@ -54,7 +54,7 @@ import numpy as np
 from convitac.config import DataConfig
 from convitac.data.decode import optional_module
 from convitac.data.formats.index import Entry, Frame, Problem
-from convitac.errors import DataError, UserError
+from convitac.errors import DataError, UserError, read_text
 
 VERSIONS = ("v3.0", "v2.1")
 
@@ -97,7 +97,7 @@ class Layout:
 
 def _json(path: Path) -> Any:
     try:
-        return json.loads(path.read_text())
+        return json.loads(read_text(path))
     except FileNotFoundError:
         raise DataError(f"not a LeRobot dataset: {path} is missing") from None
     except json.JSONDecodeError as e:
@@ -108,7 +108,7 @@ def _jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         raise DataError(f"LeRobot v2.1 dataset: {path} is missing")
     out = []
-    for n, line in enumerate(path.read_text().splitlines(), 1):
+    for n, line in enumerate(read_text(path).splitlines(), 1):
         if line.strip():
             try:
                 out.append(json.loads(line))
@@ -315,10 +315,10 @@ def _read_map(path: str | None) -> dict[str, str] | None:
     if p.suffix in (".yaml", ".yml"):
         import yaml
 
-        obj = yaml.safe_load(p.read_text())
+        obj = yaml.safe_load(read_text(p))
     else:
         try:
-            obj = json.loads(p.read_text())
+            obj = json.loads(read_text(p))
         except json.JSONDecodeError as e:
             raise DataError(f"--data.label_map {p}: not valid JSON ({e})") from None
     if not isinstance(obj, dict):
@@ -329,7 +329,11 @@ def _read_map(path: str | None) -> dict[str, str] | None:
 def _read_csv(path: Path) -> tuple[dict[int, dict[str, str]], list[str]]:
     if not path.is_file():
         raise UserError(f"--data.labels {path}: no such file (task, feature:NAME or a CSV file)")
-    with path.open(newline="", encoding="utf-8-sig") as f:
+    import io
+
+    from convitac.errors import read_text
+
+    with io.StringIO(read_text(path, "--data.labels "), newline="") as f:
         reader = csv.DictReader(f)
         cols = list(reader.fieldnames or [])
         if "episode_index" not in cols:

@@ -20,7 +20,7 @@ from typing import Any
 from convitac.config import DataConfig
 from convitac.data.decode import optional_module
 from convitac.data.formats.index import Entry, Frame, Problem
-from convitac.errors import DataError
+from convitac.errors import DataError, read_text
 
 VISION_KEY = "kinectA_rgb_during"
 TOUCH_KEYS = ("gelsightA_during", "gelsightB_during")
@@ -108,7 +108,7 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
 
 def read_object_lists(path: Path) -> dict[str, list[str]]:
     """A protocol file ``{"train": [object names], "test": [...]}``."""
-    lists = json.loads(path.read_text())
+    lists = json.loads(read_text(path))
     if not isinstance(lists, dict) or not all(isinstance(v, list) for v in lists.values()):
         raise DataError(f"{path}: expected {{'train': [object names], 'test': [...]}}")
     return {k: [str(x) for x in v] for k, v in lists.items()}

@@ -25,7 +25,7 @@ from typing import Any
 
 from convitac.config import DataConfig
 from convitac.data.formats.index import Entry, Frame, Problem, check_images
-from convitac.errors import DataError
+from convitac.errors import DataError, read_text
 
 MATERIALS = ("Ceramic", "Glass", "Wood", "Plastic", "Iron", "Polycarbonate", "Steel")
 VIDEO_EXT = (".mp4", ".avi", ".mov", ".mkv")
@@ -120,7 +120,7 @@ def _benchmark(
     table: dict[str, int] = {}
     label_file = root / "label.json"
     if label_file.is_file():
-        raw = json.loads(label_file.read_text())
+        raw = json.loads(read_text(label_file))
         items = raw.items() if isinstance(raw, dict) else enumerate(raw)
         for obj, value in items:
             try:
@@ -136,7 +136,7 @@ def _benchmark(
     split_of: dict[tuple[str, str], str] = {}
     split_file = Path(data.split_file) if data.split_file else root / "split.json"
     if split_file.is_file():
-        for split, pairs in json.loads(split_file.read_text()).items():
+        for split, pairs in json.loads(read_text(split_file)).items():
             for pair in pairs:
                 split_of[(str(pair[0]), Path(str(pair[1])).stem)] = split
     elif data.protocol == "benchmark":

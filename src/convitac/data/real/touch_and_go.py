@@ -24,7 +24,7 @@ from typing import Any
 
 from convitac.config import DataConfig
 from convitac.data.formats.index import Entry, Frame, Problem, check_images
-from convitac.errors import DataError
+from convitac.errors import DataError, read_text
 
 MATERIALS = (
     "Concrete",
@@ -75,7 +75,7 @@ def read_split_list(
 ) -> list[tuple[str, int, int]]:
     """``[(dir, frame, label)]`` from one list; bad lines become problems, -1 labels are skipped."""
     rows = []
-    for n, line in enumerate(path.read_text().splitlines(), start=1):
+    for n, line in enumerate(read_text(path).splitlines(), start=1):
         if not line.strip():
             continue
         m = _LINE.match(line)
