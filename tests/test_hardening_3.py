@@ -161,3 +161,30 @@ def test_threads_follow_run_threads_then_omp_then_the_affinity(monkeypatch):
         assert available_cpus() == len(os.sched_getaffinity(0))
     finally:
         torch.set_num_threads(before)
+
+
+def test_a_run_killed_between_best_ckpt_and_its_first_last_ckpt_starts_again(tmp_path, capsys):
+    out = ["--run.out_dir", str(tmp_path), "--run.name", "r"]
+    assert main(["train", *T, *out]) == 0
+    run = tmp_path / "r"
+    for name in ("last.ckpt", "eval.json"):
+        (run / name).unlink()
+    import shutil
+
+    shutil.rmtree(run / "export")  # as if killed right after epoch 1's best.ckpt
+    assert main(["train", *T, *out, "--run.resume", "last"]) == 2
+    assert "start it again without --run.resume" in capsys.readouterr().err
+    assert main(["train", *T, *out]) == 0  # a plain rerun starts it over
+    assert (run / "last.ckpt").is_file() and (run / "export").is_dir()
+
+
+def test_a_resume_keeps_the_runs_record_and_appends_its_own(tmp_path):
+    import json
+
+    out = ["--run.out_dir", str(tmp_path), "--run.name", "r"]
+    assert main(["train", *T, *out]) == 0
+    first = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert main(["train", *T, *out, "--run.resume", "last"]) == 0  # finished: trains no further
+    again = json.loads((tmp_path / "r" / "run.json").read_text())
+    assert {k: again[k] for k in first} == first  # world_size, started, ... unchanged
+    assert len(again["resumes"]) == 1 and again["resumes"][0]["command"] == "train"

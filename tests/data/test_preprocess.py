@@ -152,3 +152,42 @@ def test_predict_on_an_export_trained_with_background_subtraction_gives_training
     out = res["run_dir"].parent / "eval.json"
     assert main(["eval", str(export), "--out", str(out)]) == 0
     assert json.loads(out.read_text())["accuracy"] == pytest.approx(res["test"]["accuracy"])
+
+
+def test_the_export_states_the_statistics_the_model_applies(trained_with_background):
+    from convitac.data.transforms import MEAN
+
+    _, res = trained_with_background
+    spec = json.loads((res["run_dir"] / "export" / "config.json").read_text())
+    stats = spec["input"]["preprocess"]["stats"]
+    assert spec["input"]["mean"] == {m: stats[m][0] for m in ("vision", "touch")}
+    assert spec["input"]["std"] == {m: stats[m][1] for m in ("vision", "touch")}
+    assert spec["input"]["mean"]["vision"] != list(MEAN)  # not ImageNet's, as the card said
+    card = (res["run_dir"] / "export" / "README.md").read_text()
+    assert str(stats["vision"][0][0])[:6] in card
+
+
+def test_statistics_of_a_cache_without_a_published_split_are_not_used(tmp_path):
+    from convitac.data.formats.cache import prepare_cache
+    from convitac.data.formats.index import Entry, Frame
+
+    rng = np.random.default_rng(1)
+    entries = []
+    for i in range(6):
+        paths = []
+        for k in range(2):
+            p = tmp_path / "src" / f"{i}_{k}.png"
+            p.parent.mkdir(exist_ok=True)
+            Image.fromarray(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)).save(p)
+            paths.append(Frame("file", p))
+        entries.append(
+            Entry(str(i), paths[:1], paths[1:], {"material": i % 2}, {"object_id": str(i)})
+        )
+    out = prepare_cache(entries, tmp_path / "cache", "demo", tmp_path, 8, {}, progress=False)
+    assert "no published split" in json.loads((out / "stats.json").read_text())["source"]
+    assert cache_stats(out, "none") is None  # measured on every sample, val and test included
+    ds, _ = load_cache(out)
+    train_rows = [ds[i] for i in range(3)]
+    data = build_config(None, {"data.normalize": "dataset", "data.cache": str(out)}).data
+    pre = from_config(data, train_rows)
+    assert pre.stats_source == "training split, 3 samples"

@@ -258,3 +258,43 @@ def test_a_killed_parent_takes_its_workers_with_it(tmp_path):
     for w in left:  # clean up before failing
         os.kill(w, signal.SIGKILL)
     assert not left, f"orphan workers {left} kept running after their parent was killed"
+
+
+def test_a_second_run_waits_for_the_cells_another_process_computes(tmp_path, monkeypatch, capsys):
+    import json
+    import socket
+    import subprocess
+    import threading
+    import time
+
+    from convitac.experiments import launch
+    from convitac.experiments.launch import Job, Launch, wait_for_others
+    from convitac.experiments.store import ResultStore
+
+    store = ResultStore(tmp_path)
+    job = Job("k1", "train", {})
+    other = subprocess.Popen(["sleep", "60"])
+    try:
+        claim = store._claim_file("k1")
+        claim.parent.mkdir(parents=True, exist_ok=True)
+        claim.write_text(
+            json.dumps({"host": socket.gethostname(), "pid": other.pid, "time": time.time()})
+        )
+        monkeypatch.setattr(launch, "WAIT_POLL_S", 0.05)
+        ran = []
+        monkeypatch.setattr(launch, "run_one", lambda j, out, threads=None: ran.append(j.key))
+        threading.Timer(0.5, lambda: store.put("k1", {"test_accuracy": 0.5})).start()
+        wait_for_others(store, [job], tmp_path, Launch())
+        assert "k1" in store and not ran  # waited; computed nothing itself
+        assert "being computed by another process" in capsys.readouterr().out
+        # a claim whose process is gone: this process computes the job itself
+        job2 = Job("k2", "train", {})
+        store._claim_file("k2").write_text(
+            json.dumps({"host": socket.gethostname(), "pid": other.pid, "time": time.time()})
+        )
+        other.kill()
+        other.wait()
+        wait_for_others(store, [job2], tmp_path, Launch())
+        assert ran == []  # nobody holds it: nothing to wait for, execute() computes it as usual
+    finally:
+        other.kill()

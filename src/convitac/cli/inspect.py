@@ -36,7 +36,7 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
 
         res = explain_study(
             args.model,
-            args.variants,
+            [v for item in args.variants for v in item.split(",") if v],  # spaces or commas
             args.out,
             args.split,
             args.max_score,
@@ -162,7 +162,8 @@ def register(cmds: Commands) -> None:
         "--variants",
         nargs="+",
         default=["no_cec", "cec"],
-        help="with a study directory: the variants whose cells are scored over its seeds",
+        help="with a study directory: the variants whose cells are scored over its seeds, comma- "
+        "or space-separated (as for `convitac study`)",
     )
     p.add_argument("--split", default="test", help="which split to explain and score")
     p.add_argument("--n", type=positive_int, default=16, help="samples in the pictures")

@@ -191,6 +191,7 @@ def write_cache_stats(out: Path, ds: Any, split: list[str]) -> dict[str, Any]:
     )
     record = {
         "source": source,
+        "train_only": len(rows) < len(split),
         "modes": {m: dataset_stats(part, Preprocess(m)) for m in ("none", "first")},
     }
     tmp = out / f".{STATS_FILE}.tmp"
@@ -201,10 +202,14 @@ def write_cache_stats(out: Path, ds: Any, split: list[str]) -> dict[str, Any]:
 
 def cache_stats(cache: str | Path, mode: str) -> tuple[dict[str, Any], str] | None:
     """The statistics ``data prepare`` stored for background ``mode`` in ``cache``, with where they
-    came from; None when it stored none (a cache from before they were recorded)."""
+    came from; None when it stored none (a cache from before they were recorded) or when they were
+    measured on every sample (a dataset without a published split, e.g. LeRobot): the run's own
+    training split is measured then, so val and test never shape the normalisation."""
     path = Path(cache) / STATS_FILE
     if not path.is_file():
         return None
     record = json.loads(read_text(path))
+    if not record.get("train_only", "published train split" in str(record.get("source"))):
+        return None
     stats = record["modes"].get(mode)
     return (stats, record["source"]) if stats else None

@@ -149,3 +149,35 @@ class ArrayDataset:
     @property
     def object_ids(self) -> list[Any]:
         return list(self.meta.get("object_id", range(len(self))))
+
+
+def classes_of_values(task: str, values: list[str], where: str) -> list[str]:
+    """The classes a column of label values declares, the one rule every format shares: class
+    names (sorted) when the values are names; for integers, ``hardness``, ``roughness`` and
+    ``grasp`` are binary (0 and 1, their usual names) and ``material`` has ``0..max``. A column
+    that mixes names and integers, a negative integer, or a binary task's integer above 1 is a
+    :class:`~convitac.errors.DataError` naming ``where`` and the value."""
+    from convitac.errors import DataError
+
+    ints = [v for v in values if v.lstrip("-").isdigit()]
+    if ints and len(ints) < len(values):
+        names = sorted({v for v in values if v not in ints})[:3]
+        raise DataError(
+            f"{where}: {task} mixes class names ({', '.join(map(repr, names))}) and integers "
+            f"({', '.join(sorted(set(ints))[:3])}): give every label as a name or every one as an integer"
+        )
+    if not ints:
+        return sorted(set(values))
+    bad = [v for v in ints if int(v) < 0]
+    if bad:
+        raise DataError(f"{where}: {task} label {bad[0]} is negative (labels are 0..K-1)")
+    top = max(int(v) for v in ints)
+    if task in BINARY_NAMES:
+        if top > 1:
+            raise DataError(
+                f"{where}: {task} is binary (0 {BINARY_NAMES[task][0]}, 1 "
+                f"{BINARY_NAMES[task][1]}), got label {top}: give it as 0/1, or name more classes "
+                "with --data.label_map"
+            )
+        return list(BINARY_NAMES[task])
+    return [f"{task}_{i}" for i in range(top + 1)]

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from convitac.config import TASKS, Config
-from convitac.data.sample import BINARY_NAMES, ArrayDataset
+from convitac.data.sample import BINARY_NAMES, ArrayDataset, classes_of_values  # noqa: F401
 from convitac.errors import UserError
 
 

@@ -151,8 +151,16 @@ RESUMABLE_CHANGES = ("run.", "data.num_workers")
 IDENTITY_RUN_KEYS = ("run.seed",)
 # What makes a directory hold a previous run: something a run produced that took time to make.
 RUN_PRODUCTS = ("last.ckpt", "best.ckpt", "contrastive_encoder.safetensors", "export")
-# What a run writes before its first checkpoint (removed when such a run is started again).
-RUN_PREAMBLE = ("config.yaml", "run.json", "weights.json", "metrics.jsonl", "metrics.csv")
+# What a run writes before its first checkpoint (removed when such a run is started again; a
+# lone best.ckpt is one: its epoch never reached last.ckpt).
+RUN_PREAMBLE = (
+    "config.yaml",
+    "run.json",
+    "weights.json",
+    "metrics.jsonl",
+    "metrics.csv",
+    "best.ckpt",
+)
 
 
 def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[str]:
@@ -170,8 +178,13 @@ def config_differences(saved: dict[str, Any], wanted: dict[str, Any]) -> list[st
 
 
 def holds_run(path: Path) -> bool:
-    """Whether ``path`` holds a previous run's products (a checkpoint, an encoder, an export)."""
-    return any((path / name).exists() for name in RUN_PRODUCTS)
+    """Whether ``path`` holds a previous run's products (a checkpoint, an encoder, an export).
+
+    A ``best.ckpt`` alone is not one: a run killed (or out of disk) between its first epoch's
+    best checkpoint and that epoch's ``last.ckpt`` has nothing to resume from, and is started
+    again like a run that never reached a checkpoint."""
+    found = [name for name in RUN_PRODUCTS if (path / name).exists()]
+    return bool(found) and found != ["best.ckpt"]
 
 
 def aside_path(path: Path) -> Path:
@@ -215,7 +228,8 @@ def check_run_dir(cfg: Config, path: Path) -> None:
     if cfg.run.resume == "last" and not (path / "last.ckpt").is_file():
         raise UserError(
             f"--run.resume last: {path} holds no checkpoint to continue from (the run stopped "
-            "before its first one, or never ran): start it again without --run.resume"
+            "before its first last.ckpt, or never ran): start it again without --run.resume, "
+            "which starts it over"
         )
     if cfg.run.resume and saved_file.is_file():
         saved = yaml.safe_load(read_text(saved_file)) or {}
@@ -307,7 +321,16 @@ class RunDir:
                 "world_size": fabric.world_size if fabric else 1,
                 "precision": str(getattr(fabric._precision, "precision", "")) if fabric else "",
             }
-            (self.path / "run.json").write_text(json.dumps(meta, indent=2))
+            record = self.path / "run.json"
+            if cfg.run.resume and record.is_file():  # the run's own record stays; resumes append
+                before: Any = None
+                try:
+                    before = json.loads(record.read_text(encoding="utf-8"))
+                except (json.JSONDecodeError, UnicodeDecodeError):
+                    pass
+                if isinstance(before, dict):
+                    meta = {**before, "resumes": [*before.get("resumes", []), meta]}
+            record.write_text(json.dumps(meta, indent=2))
         if fabric is not None:
             fabric.barrier()  # the other ranks read and write in the directory rank 0 made
 

@@ -167,6 +167,12 @@ def input_spec(kwargs: dict[str, Any], pre: Any = None) -> dict[str, Any]:
     from convitac.data.transforms import MEAN, STD
 
     extra = {"preprocess": pre.describe()} if pre is not None else {}
+    mean: Any = list(MEAN)
+    std: Any = list(STD)
+    if pre is not None:  # the statistics the model applies, per modality (not ImageNet's)
+        stats = pre.describe()["stats"]
+        mean = {m: list(stats[m][0]) for m in ("vision", "touch")}
+        std = {m: list(stats[m][1]) for m in ("vision", "touch")}
     return {
         **extra,
         "image_size": int(kwargs["img_size"]),
@@ -174,8 +180,8 @@ def input_spec(kwargs: dict[str, Any], pre: Any = None) -> dict[str, Any]:
         "touch_frames": int(kwargs["touch_frames"]),
         "channels": "RGB",
         "dtype": "uint8 frames, scaled to [0, 1] then normalised",
-        "mean": list(MEAN),
-        "std": list(STD),
+        "mean": mean,
+        "std": std,
         "resize": "bilinear, to image_size x image_size (PIL)",
     }
 

@@ -294,6 +294,9 @@ def execute(
             _run_processes(todo, out, launch, lambda: _tick(done, total, progress))
         missing = [j.key for j in phase if pending(j)]
         if missing:
+            wait_for_others(store, [j for j in phase if pending(j)], out, launch)
+            missing = [j.key for j in phase if pending(j)]
+        if missing:
             raise UserError(
                 f"{len(missing)} job(s) did not finish (e.g. {missing[0]}); rerun the same command "
                 "to compute only what is missing"
@@ -302,6 +305,33 @@ def execute(
         if progress:
             progress(done[0], total)
     return store
+
+
+WAIT_POLL_S = 5.0
+
+
+def wait_for_others(store: ResultStore, jobs: list[Job], out: Path, launch: Launch) -> None:
+    """Jobs another live process has claimed (a second ``study`` on the same ``--out``): wait for
+    them, saying so, and compute any whose claim goes stale meanwhile; nothing is computed twice."""
+    held = {j.key: store.holder(j.key) for j in jobs}
+    if not any(h is not None for h in held.values()):
+        return
+    owners = sorted({f"{h.get('host', '?')}:{h.get('pid', '?')}" for h in held.values() if h})
+    print(
+        f"{sum(h is not None for h in held.values())} job(s) in {out} are being computed by "
+        f"another process ({', '.join(owners)}): waiting for them (Ctrl-C is safe; a rerun "
+        "picks up whatever is finished)"
+    )
+    while True:
+        left = [j for j in jobs if j.key not in store]
+        if not left:
+            return
+        free = [j for j in left if store.holder(j.key) is None]
+        if len(free) == len(left):  # nobody holds what is left: this process computes it
+            for j in free:
+                run_one(j, out, launch.threads)
+            return
+        time.sleep(WAIT_POLL_S)
 
 
 def _tick(done: list[int], total: int, progress: Callable[[int, int], None] | None) -> None:
@@ -359,6 +389,12 @@ def _run_submitit(todo: list[Job], out: Path, launch: Launch) -> None:
 
     submitit = optional_module("submitit", "cluster", "--launcher submitit")
     executor = submitit.AutoExecutor(folder=str(out / "submitit" / "%j"), cluster=launch.cluster)
+    if launch.cluster is None and executor.cluster != "slurm":
+        print(
+            f"note: --launcher submitit found no SLURM here (no sbatch): the jobs run on this "
+            f"machine with submitit's {executor.cluster!r} executor, at most {max(1, launch.jobs)} "
+            "at a time (--cluster slurm to insist on SLURM)"
+        )
     params = {k: v for k, v in launch.slurm.items() if v is not None}
     timeout = params.pop("timeout_min", None)
     if timeout is None and executor.cluster in ("local", "debug"):

@@ -183,6 +183,22 @@ class ResultStore:
         finally:
             tmp.unlink(missing_ok=True)
 
+    def holder(self, key: str) -> dict[str, Any] | None:
+        """The live process that holds ``key``'s claim (``{"host", "pid", ...}``), or ``None``
+        when nobody does or the claim is stale."""
+        path = self._claim_file(key)
+        try:
+            text, age = path.read_text(), time.time() - path.stat().st_mtime
+        except FileNotFoundError:
+            return None
+        if self._stale(text, age):
+            return None
+        try:
+            owner = json.loads(text)
+        except json.JSONDecodeError:
+            return {}
+        return owner if isinstance(owner, dict) else {}
+
     def release(self, key: str) -> None:
         """Remove this process's claim of ``key`` (never another process's)."""
         path = self._claim_file(key)

@@ -454,6 +454,11 @@ def _workers(setting: Setting, launch: Launch) -> None:
         executor = submitit.AutoExecutor(
             folder=str(Path(setting.out) / "submitit" / "%j"), cluster=launch.cluster
         )
+        if launch.cluster is None and executor.cluster != "slurm":
+            print(
+                f"note: --launcher submitit found no SLURM here: the {launch.jobs} worker(s) run on "
+                f"this machine with submitit's {executor.cluster!r} executor"
+            )
         params = {k: v for k, v in launch.slurm.items() if v is not None}
         timeout = params.pop("timeout_min", None)
         if executor.cluster in ("local", "debug") and timeout is None:

@@ -51,8 +51,8 @@ def read_weights_file(path: str | Path, what: str = "weights", allow: Any = ()) 
             return load_file(str(path))
         except (SafetensorError, OSError, ValueError) as e:
             raise UserError(
-                f"{what} {path}: not a readable safetensors file ({e}); expected the tensors of a "
-                "model, as `safetensors.torch.save_file` writes them"
+                f"{what} {path}: not a readable safetensors file ({e}): a truncated or damaged "
+                "file? expected the tensors of a model, as `safetensors.torch.save_file` writes them"
             ) from None
     try:
         with torch.serialization.safe_globals(list(allow)):

@@ -144,7 +144,7 @@ def test_label_sources_task_map_feature_and_csv():
     rows, _ = lerobot.index(csv)
     assert lerobot.class_names(csv) == {
         "material": ["metal", "sponge", "wood"],
-        "hardness": ["hardness_0", "hardness_1"],
+        "hardness": ["soft", "hard"],  # integers 0/1 of a binary task: its usual names
     }
     assert {e.meta["object_id"] for e in rows} == {f"object_{i}" for i in range(6)}
     assert {(e.meta["object_id"], e.labels["hardness"]) for e in rows if e.meta["frame"] == 1} == {
@@ -225,3 +225,44 @@ def test_train_then_eval_reproduces_eval_json(tmp_path, root, touch):
     again = json.loads((tmp_path / "ev.json").read_text())
     for key in ("accuracy", "macro_f1", "confusion", "n", "class_names"):
         assert again[key] == saved[key], key
+
+
+def _labels(tmp_path, text):
+    path = tmp_path / "labels.csv"
+    path.write_text(text)
+    return path
+
+
+def test_label_values_follow_the_one_rule_every_format_shares(tmp_path):
+    from convitac.errors import DataError
+
+    base = {"data.root": str(FIX / "v30_h264"), "data.touch_key": "observation.images.gel"}
+    seven = _labels(tmp_path, "episode_index,hardness\n0,0\n1,7\n")
+    with pytest.raises(DataError, match=r"hardness is binary .*got label 7"):
+        lerobot.class_names(_data(**base, **{"data.labels": str(seven)}))
+    mixed = _labels(tmp_path, "episode_index,material\n0,wood\n1,3\n")
+    with pytest.raises(DataError, match=r"material mixes class names \('wood'\) and integers"):
+        lerobot.class_names(_data(**base, **{"data.labels": str(mixed)}))
+
+
+def test_the_same_stream_as_both_modalities_is_refused():
+    from convitac.errors import UserError
+
+    same = _data(**{"data.root": str(FIX / "v30_h264"), "data.touch_key": "observation.images.cam"})
+    with pytest.raises(UserError, match="name the same stream twice"):
+        lerobot.index(same)
+
+
+def test_data_verify_reports_labels_of_episodes_the_dataset_lacks(tmp_path, capsys):
+    from convitac.cli import main
+
+    labels = _labels(
+        tmp_path,
+        "episode_index,material\n" + "".join(f"{i},m{i % 3}\n" for i in range(6)) + "41,m0\n",
+    )
+    args = ["data", "verify", "--data.dataset", "lerobot", "--data.root", str(FIX / "v30_h264"),
+            "--data.vision_key", "observation.images.cam",
+            "--data.touch_key", "observation.images.gel", "--data.labels", str(labels)]  # fmt: skip
+    assert main(args) == 1
+    out = capsys.readouterr().out
+    assert "unknown_episode" in out and "episode 41 is not in the dataset" in out

@@ -303,6 +303,11 @@ def _keys(data: DataConfig, layout: Layout) -> tuple[str, list[str]]:
     for k in [data.vision_key, *touch]:
         if k not in have:
             raise UserError(f"lerobot dataset {layout.root}: no video feature {k!r}; {listing}")
+    if data.vision_key in touch or len(set(touch)) < len(touch):
+        raise UserError(
+            f"--data.vision_key {data.vision_key} and --data.touch_key {data.touch_key} name the "
+            "same stream twice: each modality needs its own camera feature"
+        )
     return str(data.vision_key), touch
 
 
@@ -366,13 +371,6 @@ def _frame_table(path: Path, columns: list[str]) -> dict[str, np.ndarray]:
     return out
 
 
-def _classes(values: list[str]) -> list[str]:
-    """Class names in label order: integers as they are, names sorted."""
-    if all(v.lstrip("-").isdigit() for v in values):
-        return []
-    return sorted(set(values))
-
-
 def _label_source(
     root: str, labels: str, label_map: str | None, task: str
 ) -> tuple[str, Any, dict[str, list[str]], dict[int, str]]:
@@ -398,10 +396,9 @@ def _label_source(
         for path in sorted({ep.data_file for ep in layout.episodes}):
             seen += [str(v) for v in _frame_table(path, [col])[col]]
         mapped = [mapping.get(v, v) for v in seen] if mapping else seen
-        names = _classes(mapped)
-        if not names:
-            top = max(int(v) for v in mapped) if mapped else 0
-            names = [f"{task}_{i}" for i in range(top + 1)]
+        from convitac.data.sample import classes_of_values
+
+        names = classes_of_values(task, mapped, f"--data.labels {labels}") or [f"{task}_0"]
         return "feature", (col, mapping), {task: names}, objects
     rows, cols = _read_csv(Path(labels))
     from convitac.config import TASKS
@@ -409,14 +406,12 @@ def _label_source(
     tasks = [c for c in cols if c in TASKS]
     if not tasks:
         raise DataError(f"{labels}: no column named after a task {TASKS} (it has {cols})")
+    from convitac.data.sample import classes_of_values
+
     declared: dict[str, list[str]] = {}
     for t in tasks:
         vals = [r[t] for r in rows.values() if r[t] != ""]
-        names = _classes(vals)
-        if not names:
-            top = max((int(v) for v in vals), default=1)
-            names = [f"{t}_{i}" for i in range(top + 1)]
-        declared[t] = names
+        declared[t] = classes_of_values(t, vals, f"--data.labels {labels}") or [f"{t}_0", f"{t}_1"]
     if "object" in cols:
         objects = {e: r["object"] for e, r in rows.items() if r["object"]}
     return "csv", rows, declared, objects
@@ -433,7 +428,9 @@ def _label_of(value: str, names: list[str], task: str, where: str) -> int:
     """A label value (a class name, or an integer where the classes are unnamed) -> its index."""
     if value in names:
         return names.index(value)
-    unnamed = names == [f"{task}_{i}" for i in range(len(names))]
+    from convitac.data.sample import BINARY_NAMES
+
+    unnamed = names == [f"{task}_{i}" for i in range(len(names))] or names == BINARY_NAMES.get(task)
     if unnamed and value.lstrip("-").isdigit() and 0 <= int(value) < len(names):
         return int(value)
     raise DataError(f"{where}: label {value!r} is none of the declared {task} classes {names}")
@@ -455,6 +452,11 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
     problems: list[Problem] = []
     tables: dict[Path, dict[str, np.ndarray]] = {}
     feature = source[0] if kind == "feature" else None
+    if kind == "csv" and verify_images:  # `data verify`: label rows of episodes not there
+        for e in sorted(set(source) - {ep.index for ep in layout.episodes}):
+            problems.append(
+                Problem("unknown_episode", str(data.labels), f"episode {e} is not in the dataset")
+            )
     object_col = "object" if "object" in layout.features and not objects else None
     for ep in layout.episodes:
         where = f"{layout.root} episode {ep.index}"
