@@ -25,6 +25,7 @@ CASES = [
     (["--train.ogm_alpha", "0.5"], "train.ogm_alpha needs train.aux_heads > 0"),
     (["--train.min_epochs", "5"], "train.min_epochs (5) must be <= train.epochs (1)"),
     (["--run.strategy", "ddp_spawn"], "ddp_spawn is refused"),
+    (["--data.image_size", "999999"], "data.image_size 999999: "),
 ]
 
 
@@ -188,3 +189,15 @@ def test_a_resume_keeps_the_runs_record_and_appends_its_own(tmp_path):
     again = json.loads((tmp_path / "r" / "run.json").read_text())
     assert {k: again[k] for k in first} == first  # world_size, started, ... unchanged
     assert len(again["resumes"]) == 1 and again["resumes"][0]["command"] == "train"
+
+
+def test_a_stage1_encoder_pretrained_with_other_preprocessing_is_refused(tmp_path, capsys):
+    base = [a for a in T if a not in ("--model.conditioning", "none")]
+    out = ["--run.out_dir", str(tmp_path), "--contrastive.encoder", "test_vit",
+           "--contrastive.epochs", "1", "--model.token_grid", "2"]  # fmt: skip
+    assert main(["pretrain", *base, *out, "--run.name", "s1"]) == 0
+    args = ["train", *base, *out, "--run.name", "t", "--contrastive-encoder", str(tmp_path / "s1")]
+    assert main([*args, "--data.background", "first"]) == 2
+    err = capsys.readouterr().err
+    assert "was pretrained with data.background 'none', this run has 'first'" in err
+    assert main(args) == 0  # the same preprocessing trains

@@ -477,6 +477,9 @@ def validate(cfg: Config) -> Config:
             problems.append(f"synthetic.version must be 2 or 3, got {value!r}")
         if key in CHOICES and value not in CHOICES[key]:
             problems.append(f"{key} must be one of {', '.join(CHOICES[key])}; got {value!r}")
+    size_problem = image_size_problem(cfg)
+    if size_problem:
+        problems.append(size_problem)
     devices = str(cfg.run.devices).strip()
     if devices != "auto" and not (
         (devices.isdigit() and int(devices) >= 1)
@@ -503,6 +506,43 @@ def validate(cfg: Config) -> Config:
     if problems:
         raise UserError("invalid configuration: " + "; ".join(problems))
     return cfg
+
+
+def memory_bytes() -> int:
+    """This machine's physical memory (0 where it cannot be read)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PAGE_SIZE")) * int(os.sysconf("SC_PHYS_PAGES"))
+    except (AttributeError, ValueError, OSError):
+        return 0
+
+
+def image_size_problem(cfg: Config) -> str | None:
+    """``data.image_size`` too large for this machine: one training batch of input frames as
+    float32 (and, for the synthetic world, its samples as uint8) must fit in memory; the message
+    gives the largest side that does at this batch size (the model needs more than its inputs)."""
+    mem = memory_bytes()
+    s, frames = cfg.data.image_size, cfg.data.vision_frames + cfg.data.touch_frames
+    if not mem or not isinstance(s, int) or s < 1 or frames < 1:
+        return None
+    per_pixel = cfg.train.batch_size * frames * 3 * 4  # bytes of one batch per pixel of a side^2
+    if cfg.data.dataset == "synthetic":
+        per_pixel = max(per_pixel, cfg.synthetic.num_samples * frames * 3)
+    if per_pixel * s * s <= mem:
+        return None
+    largest = int(math.isqrt(mem // per_pixel))
+    return (
+        f"data.image_size {s}: {per_pixel * s * s / 2**30:.3g} GiB of input frames at batch "
+        f"{cfg.train.batch_size} x {frames} frames"
+        + (
+            f" ({cfg.synthetic.num_samples} synthetic samples)"
+            if cfg.data.dataset == "synthetic"
+            else ""
+        )
+        + f", more than this machine's {mem / 2**30:.1f} GiB; the inputs alone fit up to "
+        f"{largest} px here (the model needs more)"
+    )
 
 
 @functools.cache

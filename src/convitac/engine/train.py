@@ -83,7 +83,11 @@ CONVITAC_KEYS = (
     "depth",
 )
 WEIGHT_KEYS = ("vision_weights", "touch_weights")
-TRAINING_ONLY = ("mask_tokens", "aux_heads")  # model kwargs / state of training-only parts
+TRAINING_ONLY = ("mask_tokens", "aux_heads")
+PREPROCESS_KEYS = (
+    "background",
+    "normalize",
+)  # what Stage 1 and Stage 2 must share  # model kwargs / state of training-only parts
 REMEDY_KEYS = ("modality_dropout", "aux_heads", "ogm_alpha")  # train.* remedies, ConViTac only
 TOUCH_KEYS = ("freeze_touch", "touch_offset")  # the touch encoder's options, for every family
 
@@ -243,6 +247,15 @@ def record_stage1(cfg: Config, contrastive: Path, say: Any = print) -> None:
     from convitac.config import config_from_dict
     from convitac.engine.saved import run_config
 
+    saved_data = run_config(contrastive).get("data") or {}
+    for key in PREPROCESS_KEYS:  # E^c sees the frames as Stage 1 preprocessed them, or not at all
+        if key in saved_data and str(saved_data[key]) != str(getattr(cfg.data, key)):
+            raise UserError(
+                f"contrastive encoder {contrastive} was pretrained with data.{key} "
+                f"{saved_data[key]!r}, this run has {getattr(cfg.data, key)!r}: its queries would "
+                f"come from frames it never saw; pass --data.{key} {saved_data[key]} or pretrain "
+                "an encoder with this preprocessing"
+            )
     saved = run_config(contrastive).get("contrastive")
     if not saved:
         return

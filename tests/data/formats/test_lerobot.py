@@ -202,6 +202,14 @@ def test_prepare_caches_what_the_in_memory_decode_gives(tmp_path):
         assert len(a) == len(b)
         np.testing.assert_array_equal(a[0]["touch"], b[0]["touch"])
         np.testing.assert_array_equal(a[len(a) - 1]["vision"], b[len(b) - 1]["vision"])
+    # the class names survive the cache, even with no dataset root beside it
+    names = lerobot.class_names(cfg.data)
+    only_cache = build_config(None, {**BASE, "data.touch_key": over["data.touch_key"],
+                                     "data.cache": str(out)})  # fmt: skip
+    assert lerobot.class_names(only_cache.data) == names and "material" in names
+    from convitac.data.tasks import declared_names
+
+    assert declared_names(only_cache) == names
     # a cache prepared with other keys is refused
     other = {**BASE, **over, "data.cache": str(out), "data.labels": "feature:material"}
     with pytest.raises(DataError, match="labels"):
@@ -266,3 +274,19 @@ def test_data_verify_reports_labels_of_episodes_the_dataset_lacks(tmp_path, caps
     assert main(args) == 1
     out = capsys.readouterr().out
     assert "unknown_episode" in out and "episode 41 is not in the dataset" in out
+
+
+def test_skip_missing_counts_the_windows_of_an_episode_it_drops(tmp_path, capsys):
+    root = tmp_path / "ds"
+    shutil.copytree(FIX / "v21", root)
+    labels = _labels(
+        tmp_path, "episode_index,material\n" + "".join(f"{i},m{i % 3}\n" for i in range(6))
+    )
+    (root / "videos/chunk-000/observation.images.gel/episode_000002.mp4").write_bytes(b"broken")
+    over = {"data.root": str(root), "data.touch_key": "observation.images.gel",
+            "data.labels": str(labels), "data.skip_missing": True}  # fmt: skip
+    splits = create_dataset(build_config(None, {**BASE, **over}))
+    kept = sum(len(s) for s in splits.values())
+    out = capsys.readouterr().out
+    lost = 10 - BASE.get("data.vision_frames", 2) + 1  # one episode's windows (10 frames)
+    assert f"skipped {lost} of {kept + lost} samples over 1 problem(s)" in out

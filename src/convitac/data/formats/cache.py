@@ -133,8 +133,12 @@ def prepare_cache(
     image_size: int,
     params: dict[str, Any],
     progress: bool = True,
+    class_names: dict[str, list[str]] | None = None,
 ) -> Path:
-    """Decode ``entries`` into the cache at ``out``; resumable, and rejects a mismatched cache."""
+    """Decode ``entries`` into the cache at ``out``; resumable, and rejects a mismatched cache.
+
+    ``class_names`` (each task's names in label order, where the dataset's labels declare them)
+    are kept in ``cache.json``: the cache's labels are indices into them."""
     out = Path(out)
     if not entries:
         raise DataError(f"{dataset} at {root}: nothing to prepare (no samples were found)")
@@ -146,6 +150,7 @@ def prepare_cache(
         "params": dict(params, image_size=image_size, vision_frames=nv, touch_frames=nt),
         "count": len(entries),
         "units": len(group_units(entries)),
+        **({"class_names": class_names} if class_names else {}),
     }
     done: set[str] = set()
     if (out / "cache.json").is_file():

@@ -67,6 +67,7 @@ class Problem:
     kind: str
     path: str
     detail: str = ""
+    samples: int = 0  # samples it removed before any entry was made (e.g. a LeRobot episode's)
 
     def __str__(self) -> str:
         return f"{self.kind}: {self.path}" + (f" ({self.detail})" if self.detail else "")
@@ -108,8 +109,10 @@ def drop_problematic(
         if not any(str(f.path) in bad or f.describe() in bad for f in e.vision + e.touch)
         and e.meta.get("sequence_id") not in bad
     ]
+    unindexed = sum(p.samples for p in problems)  # never became entries: counted here too
     print(
-        f"{dataset}: skipped {len(entries) - len(kept)} of {len(entries)} samples over {len(problems)} problem(s) (data.skip_missing)"
+        f"{dataset}: skipped {len(entries) - len(kept) + unindexed} of "
+        f"{len(entries) + unindexed} samples over {len(problems)} problem(s) (data.skip_missing)"
     )
     return kept
 

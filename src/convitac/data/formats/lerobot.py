@@ -418,7 +418,12 @@ def _label_source(
 
 
 def class_names(data: DataConfig) -> dict[str, list[str]]:
-    """Each task's class names as this dataset's labels declare them."""
+    """Each task's class names as this dataset's labels declare them (a ``data prepare`` cache
+    keeps those it was built with: its labels are indices into them)."""
+    if data.cache and (Path(data.cache) / "cache.json").is_file():
+        head = json.loads(read_text(Path(data.cache) / "cache.json"))
+        if isinstance(head.get("class_names"), dict):
+            return {t: list(v) for t, v in head["class_names"].items()}
     if not data.root:
         return {}
     return _label_source(str(data.root), str(data.labels), data.label_map, data.task)[2]
@@ -452,6 +457,11 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
     problems: list[Problem] = []
     tables: dict[Path, dict[str, np.ndarray]] = {}
     feature = source[0] if kind == "feature" else None
+
+    def windows_of(frames: int) -> int:
+        """The windows an episode of ``frames`` camera frames gives (what a problem loses)."""
+        return max(0, (frames - need) // max(1, data.window_stride) + 1)
+
     if kind == "csv" and verify_images:  # `data verify`: label rows of episodes not there
         for e in sorted(set(source) - {ep.index for ep in layout.episodes}):
             problems.append(
@@ -462,13 +472,15 @@ def index(data: DataConfig, verify_images: bool = False) -> tuple[list[Entry], l
         where = f"{layout.root} episode {ep.index}"
         missing = [k for k in [vkey, *tkeys] if k not in ep.videos]
         if missing:
-            problems.append(Problem("missing_key", where, f"no video for {missing}"))
+            problems.append(
+                Problem("missing_key", where, f"no video for {missing}", windows_of(ep.length))
+            )
             continue
         try:
             cam_path, cam_frames, cam_t = episode_stream(ep, vkey, layout.key_fps(vkey))
             touch = [episode_stream(ep, k, layout.key_fps(k)) for k in tkeys]
         except DataError as e:
-            problems.append(Problem("unreadable_video", where, str(e)[:160]))
+            problems.append(Problem("unreadable_video", where, str(e)[:160], windows_of(ep.length)))
             continue
         if len(cam_t) < need:
             problems.append(

@@ -90,7 +90,11 @@ def prepare(name: str, data: DataConfig, out: str | Path, progress: bool = True)
     entries, problems = _loader(name).index(data)
     entries = drop_problematic(entries, problems, name, data.root or "", data.skip_missing)
     params = {k: v for k, v in cache_expectations(name, data).items() if k != "image_size"}
-    return prepare_cache(entries, out, name, data.root or "", data.image_size, params, progress)
+    loader = _loader(name)
+    names = dict(loader.class_names(data)) if hasattr(loader, "class_names") else None
+    return prepare_cache(
+        entries, out, name, data.root or "", data.image_size, params, progress, names
+    )
 
 
 def splits_for(name: str, data: DataConfig) -> dict[str, Any]:
