@@ -201,3 +201,106 @@ def test_a_stage1_encoder_pretrained_with_other_preprocessing_is_refused(tmp_pat
     err = capsys.readouterr().err
     assert "was pretrained with data.background 'none', this run has 'first'" in err
     assert main(args) == 0  # the same preprocessing trains
+
+
+def _commands():
+    """Every command of the parser with the config sections it takes (built from the parser,
+    so a command or option added later is in the tables below by construction)."""
+    import argparse
+
+    from convitac.cli import build_parser
+
+    out = []
+
+    def walk(parser, prefix):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, (*prefix, name))
+        sections = parser.get_default("sections")
+        if prefix and sections:
+            out.append((prefix, parser, sections))
+
+    walk(build_parser(), ())
+    return out
+
+
+def _required(parser, tmp_path):
+    """Placeholder values for a command's required arguments (never read: validation is first)."""
+    args = []
+    for action in parser._actions:
+        if action.option_strings and action.required:
+            args += [action.option_strings[0], str(tmp_path / "out")]
+        elif not action.option_strings and action.nargs not in ("?", "*") and action.dest != "help":
+            if action.choices is None:
+                args.append(str(tmp_path / "nothing"))
+    return args
+
+
+def _float_keys(sections):
+    import typing
+
+    from convitac.config import Config, iter_fields
+
+    return [
+        key for key, tp, _, _ in iter_fields(Config())
+        if key.split(".")[0] in sections and float in (tp, *typing.get_args(tp))
+    ]  # fmt: skip
+
+
+def test_every_command_refuses_a_non_finite_value_for_every_float_option(tmp_path, capsys):
+    checked = 0
+    for cmd, parser, sections in _commands():
+        base = [*cmd, *_required(parser, tmp_path)]
+        for key in _float_keys(sections):
+            assert main([*base, f"--{key}", "inf"]) == 2, (cmd, key)
+            err = capsys.readouterr().err.strip()
+            want = f"error: invalid configuration: {key} must be a finite number, got inf"
+            assert err.startswith(want) and "\n" not in err, (cmd, key, err)
+            checked += 1
+    assert checked > 100  # every command with config options, every float key of its sections
+    assert not list(tmp_path.iterdir())  # nothing was written
+
+
+def test_every_command_with_an_out_option_refuses_one_beneath_a_file(tmp_path, capsys):
+    import argparse
+
+    from convitac.cli import build_parser
+
+    found = []
+
+    def walk(parser, prefix):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, (*prefix, name))
+        if prefix and any("--out" in a.option_strings for a in parser._actions):
+            found.append((prefix, parser))
+
+    walk(build_parser(), ())
+    f = tmp_path / "afile"
+    f.write_text("x")
+    for cmd, parser in found:
+        args = []
+        for action in parser._actions:  # placeholders for what is required besides --out
+            if action.option_strings and action.required and "--out" not in action.option_strings:
+                args += [action.option_strings[0], "x"]
+            elif not action.option_strings and action.nargs not in ("?", "*"):
+                args += [] if action.choices is not None else [str(tmp_path / "nothing")]
+        assert main([*cmd, *args, "--out", str(f / "sub")]) == 2, cmd
+        err = capsys.readouterr().err.strip()
+        assert err == f"error: --out {f / 'sub'}: {f} is a file, not a directory", (cmd, err)
+    assert len(found) >= 12
+
+
+def test_a_corrupt_stage1_record_is_named(tmp_path, capsys):
+    base = [a for a in T if a not in ("--model.conditioning", "none")]
+    out = ["--run.out_dir", str(tmp_path), "--contrastive.encoder", "test_vit",
+           "--contrastive.epochs", "1", "--model.token_grid", "2"]  # fmt: skip
+    assert main(["pretrain", *base, *out, "--run.name", "s1"]) == 0
+    record = tmp_path / "s1" / "contrastive_encoder.json"
+    record.write_text('{"arch": "vit", ')
+    args = ["train", *base, *out, "--run.name", "t", "--contrastive-encoder", str(tmp_path / "s1")]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert "contrastive encoder record" in err and "not valid JSON at line 1" in err

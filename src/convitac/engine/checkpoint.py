@@ -284,7 +284,14 @@ def load_encoder(path: str | Path) -> Any:
             raise MissingFileError(
                 f"contrastive encoder: no such file {f} (written by `convitac pretrain`)"
             )
-    cfg = json.loads(read_text(layout))
+    from convitac.errors import read_json
+
+    cfg: Any = read_json(layout, "contrastive encoder record ")
+    if not isinstance(cfg, dict) or "arch" not in cfg or "timm_name" not in cfg:
+        raise UserError(
+            f"contrastive encoder record {layout}: not written by `convitac pretrain` (no arch "
+            "and timm_name)"
+        )
     encoder = ContrastiveEncoder(cfg.pop("arch"), cfg.pop("timm_name"), **cfg)
     from convitac.models.weights import read_weights_file
 
