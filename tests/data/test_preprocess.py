@@ -69,11 +69,11 @@ def test_dataset_statistics_are_the_channel_moments_of_the_training_split():
     np.testing.assert_allclose(z.std(dim=(0, 1, 3, 4), unbiased=False).numpy(), 1, atol=1e-4)
 
 
-def test_prepare_stores_statistics_with_the_cache_and_training_uses_them(tmp_path):
-    from convitac.data.formats.cache import prepare_cache
+def _png_entries(tmp_path, seed, split_of):
+    """Six samples of random 8 px PNG frames (one camera, one touch frame) as index entries."""
     from convitac.data.formats.index import Entry, Frame
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     entries = []
     for i in range(6):
         paths = []
@@ -82,9 +82,15 @@ def test_prepare_stores_statistics_with_the_cache_and_training_uses_them(tmp_pat
             p.parent.mkdir(exist_ok=True)
             Image.fromarray(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)).save(p)
             paths.append(Frame("file", p))
-        split = "test" if i >= 4 else "train"
-        meta = {"object_id": str(i), "split": split}
+        meta = {"object_id": str(i)} | ({"split": split_of(i)} if split_of(i) else {})
         entries.append(Entry(str(i), paths[:1], paths[1:], {"material": i % 2}, meta))
+    return entries
+
+
+def test_prepare_stores_statistics_with_the_cache_and_training_uses_them(tmp_path):
+    from convitac.data.formats.cache import prepare_cache
+
+    entries = _png_entries(tmp_path, 0, lambda i: "test" if i >= 4 else "train")
     out = prepare_cache(entries, tmp_path / "cache", "demo", tmp_path, 8, {}, progress=False)
     record = json.loads((out / "stats.json").read_text())
     assert "published train split, 4 samples" in record["source"]
@@ -169,20 +175,8 @@ def test_the_export_states_the_statistics_the_model_applies(trained_with_backgro
 
 def test_statistics_of_a_cache_without_a_published_split_are_not_used(tmp_path):
     from convitac.data.formats.cache import prepare_cache
-    from convitac.data.formats.index import Entry, Frame
 
-    rng = np.random.default_rng(1)
-    entries = []
-    for i in range(6):
-        paths = []
-        for k in range(2):
-            p = tmp_path / "src" / f"{i}_{k}.png"
-            p.parent.mkdir(exist_ok=True)
-            Image.fromarray(rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)).save(p)
-            paths.append(Frame("file", p))
-        entries.append(
-            Entry(str(i), paths[:1], paths[1:], {"material": i % 2}, {"object_id": str(i)})
-        )
+    entries = _png_entries(tmp_path, 1, lambda i: None)  # no published split
     out = prepare_cache(entries, tmp_path / "cache", "demo", tmp_path, 8, {}, progress=False)
     assert "no published split" in json.loads((out / "stats.json").read_text())["source"]
     assert cache_stats(out, "none") is None  # measured on every sample, val and test included

@@ -83,6 +83,16 @@ def test_not_trained_is_the_first_tenth_of_the_run():
     assert not not_trained(None, 40) and not not_trained("", "")
 
 
+def _holm_by_hand(raw):
+    """Holm's step-down written out: the i-th smallest of m p-values times m - i, made monotone."""
+    m = len(raw)
+    adjusted, running = [0.0] * m, 0.0
+    for rank, i in enumerate(sorted(range(m), key=lambda i: raw[i])):
+        running = max(running, min(1.0, (m - rank) * raw[i]))
+        adjusted[i] = running
+    return adjusted
+
+
 def _study_rows():
     # 5 seeds, four variants; cec seed 0 and learned seed 1 did not train (best epoch 0 of 20)
     acc = {
@@ -116,12 +126,7 @@ def test_study_holm_family_is_its_hypotheses_checked_by_hand():
     family = hypotheses_for(variants, "no_cec")
     assert family == [("cec", "no_cec"), ("cec", "learned"), ("cec", "random_frozen")]
     raw = [stats.ttest_rel(acc[a], acc[b]).pvalue for a, b in family]
-    order = sorted(range(3), key=lambda i: raw[i])
-    adjusted = [0.0] * 3
-    running = 0.0
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (3 - rank) * raw[i]))
-        adjusted[i] = running
+    adjusted = _holm_by_hand(raw)
     found = hypothesis_tests(rows, family)
     assert [h["holm"] for h in found] == pytest.approx(adjusted)
     assert [h["test"].p for h in found] == pytest.approx(raw)
@@ -210,12 +215,7 @@ def test_table_family_each_comparison_once_and_a_repeated_control_once():
     # first row); R - A is A - R: five comparisons, each once
     family = [("A", "R"), ("A0", "R"), ("B", "R"), ("A", "A0"), ("B", "A0")]
     raw = [stats.ttest_rel(acc[a], acc[b]).pvalue for a, b in family]
-    order = sorted(range(5), key=lambda i: raw[i])
-    adjusted = [0.0] * 5
-    running = 0.0
-    for rank, i in enumerate(order):
-        running = max(running, min(1.0, (5 - rank) * raw[i]))
-        adjusted[i] = running
+    adjusted = _holm_by_hand(raw)
     got = [summary["cells"][a, "material"]["holm"] for a, _ in family[:3]]
     got += [summary["pairs"][a, b, "material"]["holm"] for a, b in family[3:]]
     assert got == pytest.approx(adjusted)
