@@ -63,6 +63,11 @@ def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeyp
     assert info["finished_trials"] == 3 and info["trials"] == 3
     study = _study(out)
     assert len(scored) == 3  # one split scored per trial, val (train scores val and test)
+    # the untuned configuration is the first trial, so the search is never worse than none
+    first = study.trials[0]
+    assert first.user_attrs.get("untuned") and first.params["train.augment"] is False
+    assert first.params["train.lr"] == pytest.approx(1e-3)  # the preset's, in the space's range
+    assert info["value"] >= first.value
     for t in study.trials:  # the pruner saw every epoch's val accuracy
         assert t.state.name == "COMPLETE" and len(t.intermediate_values) == t.params["train.epochs"]
         if not t.params["train.augment"]:

@@ -304,6 +304,55 @@ def open_study(setting: Setting, worker: int = 0) -> Any:
         )
 
 
+def untuned_params(setting: Setting) -> dict[str, Any]:
+    """The values the untuned cell has for the space's parameters, where the space can hold them:
+    queued as a study's first trial, so the search is never worse on val than not searching."""
+    import inspect
+
+    from convitac.config import iter_fields
+
+    cfg = setting.trial_config({}, setting.seeds[0])
+    values = {key: value for key, _, value, _ in iter_fields(cfg)}
+    factory: dict[str, Any] = {}
+    if setting.space["family"] == "convitac":
+        from convitac.models.convitac import create_convitac
+
+        factory = {
+            n: p.default
+            for n, p in inspect.signature(create_convitac).parameters.items()
+            if p.default is not inspect.Parameter.empty
+        }
+    out: dict[str, Any] = {}
+    for key, p in setting.space["params"].items():
+        if key.startswith("model.kwargs."):
+            name = key[len("model.kwargs.") :]
+            value = cfg.model.kwargs.get(name, factory.get(name))
+        else:
+            value = values.get(key)
+            if value is None and key.startswith("probe."):  # the probe preset's own setting
+                from convitac.engine.probe import probe_settings
+
+                value = probe_settings(cfg).get(key.split(".", 1)[1])
+            elif value is None:
+                value = factory.get(key.split(".", 1)[1])
+        if any(out.get(k) != v for k, v in (p.get("when") or {}).items()):
+            continue  # not drawn for this configuration
+        if p["type"] == "categorical":
+            if value in p["choices"]:
+                out[key] = value
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            if p["low"] <= value <= p["high"] and (
+                p["type"] == "float" or float(value).is_integer()
+            ):
+                step = p.get("step")
+                if (
+                    not step
+                    or abs((value - p["low"]) / step - round((value - p["low"]) / step)) < 1e-9
+                ):
+                    out[key] = int(value) if p["type"] == "int" else float(value)
+    return out
+
+
 # ---- a worker -----------------------------------------------------------------------------------
 MAX_FAILED_SHARE = 1.0  # a space stops once its failed trials reach this share of its budget
 
@@ -323,6 +372,9 @@ def work(setting: Setting, worker: int = 0, threads: int | None = None) -> int:
         with locked(out):
             requeue_dead(study)
             trials = study.get_trials(deepcopy=False)
+            if not trials:  # a new study: the untuned configuration is its first trial
+                study.enqueue_trial(untuned_params(setting), user_attrs={"untuned": True})
+                trials = study.get_trials(deepcopy=False)
             running = [t for t in trials if t.state == optuna.trial.TrialState.RUNNING]
             failed = [t for t in trials if t.state == optuna.trial.TrialState.FAIL
                       and "retry_of" not in t.user_attrs and t.user_attrs.get("error") != "its process died"]  # fmt: skip
