@@ -71,12 +71,6 @@ class ModalityView:
             batch[self.modality] = self.mean.to(frames.dtype).expand_as(frames).clone()
         return batch
 
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        b = self.get_batch(np.asarray([i]))
-        return {k: (v[0] if torch.is_tensor(v) else v) for k, v in b.items() if k != "labels"} | {
-            "labels": {k: v[0] for k, v in b["labels"].items()}
-        }
-
 
 def mean_frames(dataset: Any, modality: str, batch_size: int = 256) -> torch.Tensor:
     """The split's mean frame sequence of ``modality`` (N, 3, H, W), rounded to the frames' dtype."""

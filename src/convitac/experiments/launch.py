@@ -153,6 +153,7 @@ def _splits(cfg: Config) -> dict[str, Any]:
 
 def _metrics(res: dict[str, Any]) -> dict[str, Any]:
     from convitac.engine.modality import reliance_columns
+    from convitac.experiments.stats import not_trained
 
     return {
         "val_accuracy": res["val"]["accuracy"] if res.get("val") else None,
@@ -165,6 +166,8 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
         "params_mib": res.get("params_mib"),
         "trainable_mib": res.get("trainable_mib"),
         "best_test_over_epochs": res.get("best_test_over_epochs"),
+        # the cell's own mark: its best epoch in the first tenth of its run (it did not train)
+        "not_trained": not_trained(res.get("best_epoch"), res.get("epochs_run")),
         **reliance_columns(res.get("reliance")),
     }
 

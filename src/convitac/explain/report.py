@@ -164,19 +164,6 @@ def explain(
     return {"files": files, "scores": score_rows, "attention_mass": mass_rows}
 
 
-class _First:
-    """The first ``n`` samples of an indexed dataset (``get_batch`` only)."""
-
-    def __init__(self, ds: Any, n: int) -> None:
-        self.ds, self.n = ds, n
-
-    def __len__(self) -> int:
-        return self.n
-
-    def get_batch(self, idx: np.ndarray) -> dict[str, Any]:
-        return self.ds.get_batch(idx)
-
-
 def attention_masses(
     entries: Sequence[tuple[str, nn.Module]], ds: Any, n: int, device: torch.device, batch_size: int
 ) -> list[dict[str, Any]]:
@@ -187,7 +174,7 @@ def attention_masses(
 
     rows = []
     for name, model in entries:
-        mass = attention_mass(model, _First(ds, n), device, None, None, batch_size)
+        mass = attention_mass(model, ds.subset(np.arange(n)), device, None, None, batch_size)
         if mass is not None:
             rows.append({"model": name, "n": n, **mass})
     return rows
