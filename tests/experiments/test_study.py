@@ -1,6 +1,7 @@
 """The study runner: cells, files, resumability and statistics checked by hand."""
 
 import csv
+import json
 import math
 
 import pytest
@@ -46,7 +47,14 @@ def test_tiny_study_writes_files_and_statistics_match_a_hand_computation(tmp_pat
     # modality use travels with every cell: test accuracy with each stream swapped or averaged
     for key in ("touch_swapped", "vision_swapped", "touch_mean", "vision_mean"):
         assert all(0 <= float(r[f"{key}_accuracy"]) <= 1 for r in rows)
-    assert "Modality use (test" in (tmp_path / "results.md").read_text()
+        # and val's, on which a remedy is chosen: measured on val's own samples, not test's
+        assert all(0 <= float(r[f"val_{key}_accuracy"]) <= 1 for r in rows)
+    md = (tmp_path / "results.md").read_text()
+    assert "Modality use (test" in md and "Modality use (val" in md
+    cell = json.loads(next((tmp_path / "cells").glob(f"{rows[0]['cell']}.json")).read_text())
+    assert cell["val_touch_swapped_accuracy"] == pytest.approx(
+        float(rows[0]["val_touch_swapped_accuracy"])
+    )
     # one Stage 1 per seed, shared by the variants that need it
     assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1
     # resumable: a rerun finds every cell done and trains nothing

@@ -142,12 +142,12 @@ def reliance_line(rel: dict[str, Any]) -> str:
     )
 
 
-def reliance_columns(rel: dict[str, Any] | None) -> dict[str, float | None]:
-    """The flat columns ``study`` and ``tables`` rows carry."""
+def reliance_columns(rel: dict[str, Any] | None, prefix: str = "") -> dict[str, float | None]:
+    """The flat columns ``study`` and ``tables`` rows carry (``prefix`` ``val_`` for val's)."""
     keys = ("touch_swapped", "vision_swapped", "touch_mean", "vision_mean")
     if not rel:
-        return {f"{k}_accuracy": None for k in keys}
-    return {f"{k}_accuracy": float(rel[k]["accuracy"]) for k in keys}
+        return {f"{prefix}{k}_accuracy": None for k in keys}
+    return {f"{prefix}{k}_accuracy": float(rel[k]["accuracy"]) for k in keys}
 
 
 def encoder_pair(model: Any) -> tuple[torch.nn.Module, torch.nn.Module] | None:

@@ -516,6 +516,11 @@ def train(
             for name in ("val", "test"):
                 if name in splits:
                     result[name] = score(raw, splits[name], task, num_classes, device, amp)
+            # modality use on val too: a remedy is chosen on val's swap losses, never test's
+            if result["val"] is not None and len(splits["val"]) > 1:
+                result["val_reliance"] = reliance(
+                    raw, splits["val"], task, num_classes, device, amp, cfg.run.seed, result["val"]
+                )
             if result["test"] is not None and len(splits["test"]) > 1:
                 result["reliance"] = reliance(
                     raw,

@@ -169,6 +169,7 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
         # the cell's own mark: its best epoch in the first tenth of its run (it did not train)
         "not_trained": not_trained(res.get("best_epoch"), res.get("epochs_run")),
         **reliance_columns(res.get("reliance")),
+        **reliance_columns(res.get("val_reliance"), "val_"),
     }
 
 

@@ -84,6 +84,10 @@ COLUMNS = [
     "vision_swapped_accuracy",
     "touch_mean_accuracy",
     "vision_mean_accuracy",
+    "val_touch_swapped_accuracy",
+    "val_vision_swapped_accuracy",
+    "val_touch_mean_accuracy",
+    "val_vision_mean_accuracy",
     "params_mib",
     "trainable_mib",
     "wall_s",
@@ -511,7 +515,7 @@ def format_summary(
                 )
                 cells.append(f"{d.mean:+.3f} {_ci(d)} {d.wtl}")
             lines.append(f"| {a} | " + " | ".join(cells) + " |")
-    lines += _modality_lines(summary, rows)
+    lines += _modality_lines(summary, rows, "val") + _modality_lines(summary, rows, "test")
     lines += ["", "Per seed, test accuracy (best epoch / epochs run; † not trained):", ""]
     lines.append("| seed | " + " | ".join(variants) + " |")
     lines.append("|---|" + "---|" * len(variants))
@@ -529,28 +533,32 @@ RELIANCE = {
 }
 
 
-def _modality_lines(summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]]) -> list[str]:
-    """Modality use on test: mean accuracy with each modality changed, and the change."""
-    have = [r for r in rows if r.get("touch_swapped_accuracy") not in (None, "")]
+def _modality_lines(
+    summary: Mapping[str, Any], rows: Sequence[Mapping[str, Any]], split: str = "test"
+) -> list[str]:
+    """Modality use on ``split``: mean accuracy with each modality changed, and the change (val's
+    is what a remedy is chosen on; test's is reported)."""
+    pre = "val_" if split == "val" else ""
+    have = [r for r in rows if r.get(f"{pre}touch_swapped_accuracy") not in (None, "")]
     if not have:
         return []
     lines = [
         "",
-        "Modality use (test, mean over seeds: accuracy with one modality's frames taken from "
-        "another test sample, a seeded derangement, or replaced by the split's mean frame; in "
+        f"Modality use ({split}, mean over seeds: accuracy with one modality's frames taken from "
+        f"another {split} sample, a seeded derangement, or replaced by the split's mean frame; in "
         "brackets the change from the true pairs):",
         "",
-        "| variant | test acc | " + " | ".join(RELIANCE.values()) + " |",
+        f"| variant | {split} acc | " + " | ".join(RELIANCE.values()) + " |",
         "|---|---|" + "---|" * len(RELIANCE),
     ]
     for v in summary:
         mine = [r for r in have if r["variant"] == v]
         if not mine:
             continue
-        true = sum(float(r["test_accuracy"]) for r in mine) / len(mine)
+        true = sum(float(r[f"{split}_accuracy"]) for r in mine) / len(mine)
         cells = []
         for key in RELIANCE:
-            x = sum(float(r[key]) for r in mine) / len(mine)
+            x = sum(float(r[pre + key]) for r in mine) / len(mine)
             cells.append(f"{x:.3f} ({x - true:+.3f})")
         lines.append(f"| {v} | {true:.3f} | " + " | ".join(cells) + " |")
     return lines
