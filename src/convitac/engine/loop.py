@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from datetime import datetime
 from pathlib import Path
 from typing import Any, cast
@@ -420,6 +421,23 @@ def build_optimizer(
     raise UserError(f"optimizer must be one of ['adam', 'adamw', 'sgd'], got {name!r}")
 
 
+def setup_training(
+    fabric: Fabric,
+    model: torch.nn.Module,
+    params: list[torch.nn.Parameter],
+    run: RunConfig,
+    name: str,
+    lr: float,
+    weight_decay: float,
+    momentum: float = 0.9,
+) -> tuple[Any, torch.optim.Optimizer]:
+    """Every stage's start: the optimizer over ``params`` (:func:`build_optimizer`), the speed
+    options, then Fabric's setup of both. Returns the wrapped ``(model, optimizer)``."""
+    optimizer = build_optimizer(params, name, lr, weight_decay, momentum)
+    speed_options(model, run, fabric)
+    return fabric.setup(model, optimizer)
+
+
 def training_loader(
     fabric: Fabric, dataset: Any, batch_size: int, seed: int, num_workers: int = 0
 ) -> BatchLoader:
@@ -499,6 +517,17 @@ def epoch_line(summary: dict[str, Any], epochs: int, elapsed: float, eta: float)
     return " | ".join(parts)
 
 
+@dataclass
+class Position:
+    """Where a run is, as a checkpoint records it: the epoch, the step in it, the global step,
+    and the epoch's running loss sums (and the divergence check's reference, ``start``)."""
+
+    epoch: int = 0
+    step_in_epoch: int = 0
+    global_step: int = 0
+    sums: dict[str, float] = field(default_factory=lambda: {"loss": 0.0, "seen": 0})
+
+
 def fit(
     fabric: Fabric,
     model: torch.nn.Module,
@@ -537,58 +566,25 @@ def fit(
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, warmup_cosine(total, int(warmup_epochs * steps_per_epoch), schedule)
     )
-    start_epoch, start_step, global_step = 0, 0, 0
-    sums = {"loss": 0.0, "seen": 0}  # the epoch's running sums, checkpointed with the step
     if fabric.is_global_zero:  # temp files of a write that was killed (kill -9) are orphans
         for orphan in run_dir.path.glob(".*.tmp*"):
             orphan.unlink(missing_ok=True)
+    pos = Position()
     if resume:
-        path = run_dir.path / "last.ckpt" if resume == "last" else Path(resume)
-        ckpt = load_checkpoint(path)
-        saved_world = int(ckpt.get("world_size", 1))
-        left = ckpt["epoch"] < epochs and not ckpt.get("stopped")  # training left to do
-        if saved_world != fabric.world_size and left:
-            raise UserError(
-                f"{path} was written by a run of {saved_world} process(es), this one has "
-                f"{fabric.world_size}: the steps per epoch, the learning-rate schedule and each "
-                "rank's data order follow the world size, so a resume under another one is "
-                f"refused; resume with {saved_world} process(es) (--run.devices, --run.num_nodes), "
-                "or start a new run"
-            )
-        model.load_state_dict(ckpt["model"])
-        optimizer.load_state_dict(ckpt["optimizer"])
-        scheduler.load_state_dict(ckpt["scheduler"])
-        start_epoch, start_step, global_step = (
-            ckpt["epoch"],
-            ckpt["step_in_epoch"],
-            ckpt["global_step"],
-        )
-        set_rng_state(ckpt["rng"])
-        if ckpt.get("stopped"):  # it stopped early: nothing left to train
-            start_epoch, start_step = epochs, 0
-        if start_step and "epoch_sums" in ckpt:
-            sums.update(ckpt["epoch_sums"])
-        if "start" in ckpt.get("epoch_sums", {}):  # the divergence check's reference
-            sums["start"] = ckpt["epoch_sums"]["start"]
-        if fabric.is_global_zero and run_dir.metrics_file.exists():
-            # Rows logged after this checkpoint are replayed by the resumed run: drop them.
-            lines = run_dir.metrics_file.read_text().splitlines()
-            kept = [x for x in lines if x and json.loads(x).get("step", 0) <= global_step]
-            run_dir.metrics_file.write_text("".join(x + "\n" for x in kept))
-        fabric.print(f"resumed {path} at epoch {start_epoch}, step {start_step}")
+        pos = resume_from(fabric, model, optimizer, scheduler, run_dir, resume, epochs)
 
-    def save(name: str, epoch: int, step_in_epoch: int, stopped: bool = False) -> None:
+    def save(name: str, stopped: bool = False) -> None:
         if fabric.is_global_zero:
             state = {
                 "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
                 "optimizer": optimizer.state_dict(),
                 "scheduler": scheduler.state_dict(),
-                "epoch": epoch,
-                "step_in_epoch": step_in_epoch,
-                "global_step": global_step,
+                "epoch": pos.epoch,
+                "step_in_epoch": pos.step_in_epoch,
+                "global_step": pos.global_step,
                 "stage": stage,
                 "rng": rng_state(),
-                "epoch_sums": dict(sums),
+                "epoch_sums": dict(pos.sums),
                 "stopped": stopped,
                 "world_size": fabric.world_size,
                 **(extra_state() if extra_state else {}),
@@ -603,7 +599,7 @@ def fit(
     rank0 = fabric.is_global_zero
     bar = tqdm(
         total=total,
-        initial=global_step,
+        initial=pos.global_step,
         desc=stage,
         disable=not (progress and rank0 and sys.stderr.isatty()),
         unit="batch",
@@ -611,114 +607,36 @@ def fit(
         mininterval=0.5,
         dynamic_ncols=True,
     )
-    run_t0, run_step0 = time.perf_counter(), global_step
+    run_t0, run_step0, start_epoch = time.perf_counter(), pos.global_step, pos.epoch
     for epoch in range(start_epoch, epochs):
         model.train()
-        loader.set_epoch(epoch, start_step if epoch == start_epoch else 0)
-        step_in_epoch = loader.start_step
-        if epoch != start_epoch or not start_step:
-            sums.update(loss=0.0, seen=0)
-        seen, t0 = 0, time.perf_counter()  # this process's samples, for the rate
-        metric_sums: dict[str, float] = {}
-        for batch in loader:
-            loss, metrics = step_fn(batch)
-            optimizer.zero_grad(set_to_none=True)
-            fabric.backward(loss)
-            if after_backward is not None:
-                metrics = {**metrics, **after_backward()}
-            if grad_clip:
-                fabric.clip_gradients(
-                    model, optimizer, max_norm=grad_clip, error_if_nonfinite=False
-                )
-            step_lr = scheduler.get_last_lr()[0]  # the rate this step used
-            optimizer.step()
-            scheduler.step()
-            global_step += 1
-            step_in_epoch += 1
-            n = batch["vision"].shape[0]
-            seen += n
-            # the loss of the global batch (every rank's mean of equal-size batches)
-            reduced: Any = (
-                fabric.all_reduce(loss.detach(), reduce_op="mean")
-                if fabric.world_size > 1
-                else loss.detach()
-            )
-            loss_value = float(reduced)
-            if not math.isfinite(loss_value):
-                raise UserError(
-                    f"{stage}: the loss diverged to {loss_value} at epoch {epoch + 1}, step "
-                    f"{step_in_epoch}: lower the learning rate"
-                )
-            if global_step <= DIVERGENCE_REFERENCE_STEPS:  # the loss at the start of the run
-                sums["start"] = sums.get("start", 0.0) + loss_value / DIVERGENCE_REFERENCE_STEPS
-            sums["loss"] += loss_value * n
-            sums["seen"] += n
-            for k, v in metrics.items():
-                metric_sums[k] = metric_sums.get(k, 0.0) + float(v) * n
-            rate = seen * fabric.world_size / (time.perf_counter() - t0)
-            bar.set_postfix(
-                epoch=f"{epoch + 1}/{epochs}",
-                loss=f"{loss_value:.3f}",
-                samples_s=f"{rate:.0f}",
-                refresh=False,
-            )
-            bar.update(1)
-            if global_step % log_every == 0:
-                run_dir.log(
-                    {
-                        "stage": stage,
-                        "epoch": epoch,
-                        "step": global_step,
-                        "loss": loss_value,
-                        "lr": scheduler.get_last_lr()[0],
-                        "samples_per_s": rate,
-                        **metrics,
-                    }
-                )
-            if ckpt_every and global_step % ckpt_every == 0:
-                save("last.ckpt", epoch, step_in_epoch)
-        local_seen = seen
-        if fabric.world_size > 1:  # the epoch's metrics over every rank's samples
-            keys = sorted(metric_sums)
-            t = torch.tensor([seen, *[metric_sums[k] for k in keys]], dtype=torch.float64)
-            t = cast(torch.Tensor, fabric.all_reduce(t.to(fabric.device), reduce_op="sum")).cpu()
-            seen = int(t[0])
-            metric_sums = {k: float(t[i + 1]) for i, k in enumerate(keys)}
-        summary = {
-            "stage": stage,
-            "epoch": epoch,
-            "step": global_step,
-            "train_loss": sums["loss"] / max(sums["seen"], 1),
-            **{k: v / max(seen, 1) for k, v in metric_sums.items()},
-            # the rate of the epoch's last step: the schedule spans the run when the last epoch's
-            # is near 0 (cosine) and every epoch ran
-            "lr": step_lr if seen else scheduler.get_last_lr()[0],
-            "samples_per_s": local_seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
-        }
-        check_divergence(summary, sums.get("start"), global_step, stage)
-        bad = next(
-            (
-                n
-                for n, p in model.named_parameters()
-                if p.requires_grad and not bool(torch.isfinite(p).all())
-            ),
-            None,
-        )  # a finite loss can hide weights that already overflowed (e.g. a huge learning rate)
-        if bad is not None:
-            raise UserError(
-                f"{stage}: parameter {bad} is not finite after epoch {epoch + 1} (the run "
-                "diverged): lower the learning rate; no checkpoint of this epoch was written"
-            )
+        loader.set_epoch(epoch, pos.step_in_epoch if epoch == start_epoch else 0)
+        if epoch != start_epoch or not pos.step_in_epoch:
+            pos.sums.update(loss=0.0, seen=0)
+        pos.epoch, pos.step_in_epoch, t0 = epoch, loader.start_step, time.perf_counter()
+
+        def checkpoint() -> None:  # within the epoch, every ckpt_every steps
+            save("last.ckpt")
+
+        seen, metric_sums, step_lr = train_one_epoch(
+            fabric, model, optimizer, scheduler, loader, step_fn, pos, run_dir, bar,
+            stage=stage, epochs=epochs, grad_clip=grad_clip, log_every=log_every,
+            ckpt_every=ckpt_every, after_backward=after_backward, checkpoint=checkpoint,
+        )  # fmt: skip
+        summary = epoch_summary(fabric, stage, pos, seen, metric_sums, step_lr, scheduler, t0)
+        check_divergence(summary, pos.sums.get("start"), pos.global_step, stage)
+        check_weights(model, stage, epoch)
         if on_epoch_end is not None:
             summary.update(on_epoch_end(epoch))
         reason = stop_early(epoch) if stop_early is not None else None
         summary["epochs_run"] = epoch + 1
         run_dir.log(summary)
-        save("last.ckpt", epoch + 1, 0, stopped=reason is not None)
+        pos.epoch, pos.step_in_epoch = epoch + 1, 0
+        save("last.ckpt", stopped=reason is not None)
         if rank0:
             elapsed = time.perf_counter() - run_t0
-            done = max(global_step - run_step0, 1)
-            line = epoch_line(summary, epochs, elapsed, elapsed / done * (total - global_step))
+            done = max(pos.global_step - run_step0, 1)
+            line = epoch_line(summary, epochs, elapsed, elapsed / done * (total - pos.global_step))
             tqdm.write(line, file=sys.stdout)  # above any open bar (a study's, a table's)
             if reason:
                 tqdm.write(f"{stage}: stopped after epoch {epoch + 1}: {reason}", file=sys.stdout)
@@ -731,3 +649,177 @@ def fit(
 
         plot_curves(run_dir.metrics_file, run_dir.path / "curves.png")
     return summary
+
+
+def resume_from(
+    fabric: Fabric,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    run_dir: RunDir,
+    resume: str,
+    epochs: int,
+) -> Position:
+    """Load model, optimizer, schedule and RNG states from ``resume`` (``"last"`` or a path) and
+    return where the run stands; the metrics rows logged after that checkpoint are dropped (the
+    resumed run replays them). A run that stopped early resumes at its end."""
+    path = run_dir.path / "last.ckpt" if resume == "last" else Path(resume)
+    ckpt = load_checkpoint(path)
+    saved_world = int(ckpt.get("world_size", 1))
+    left = ckpt["epoch"] < epochs and not ckpt.get("stopped")  # training left to do
+    if saved_world != fabric.world_size and left:
+        raise UserError(
+            f"{path} was written by a run of {saved_world} process(es), this one has "
+            f"{fabric.world_size}: the steps per epoch, the learning-rate schedule and each "
+            "rank's data order follow the world size, so a resume under another one is "
+            f"refused; resume with {saved_world} process(es) (--run.devices, --run.num_nodes), "
+            "or start a new run"
+        )
+    model.load_state_dict(ckpt["model"])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    scheduler.load_state_dict(ckpt["scheduler"])
+    pos = Position(ckpt["epoch"], ckpt["step_in_epoch"], ckpt["global_step"])
+    set_rng_state(ckpt["rng"])
+    if ckpt.get("stopped"):  # it stopped early: nothing left to train
+        pos.epoch, pos.step_in_epoch = epochs, 0
+    if pos.step_in_epoch and "epoch_sums" in ckpt:
+        pos.sums.update(ckpt["epoch_sums"])
+    if "start" in ckpt.get("epoch_sums", {}):  # the divergence check's reference
+        pos.sums["start"] = ckpt["epoch_sums"]["start"]
+    if fabric.is_global_zero and run_dir.metrics_file.exists():
+        lines = run_dir.metrics_file.read_text().splitlines()
+        kept = [x for x in lines if x and json.loads(x).get("step", 0) <= pos.global_step]
+        run_dir.metrics_file.write_text("".join(x + "\n" for x in kept))
+    fabric.print(f"resumed {path} at epoch {pos.epoch}, step {pos.step_in_epoch}")
+    return pos
+
+
+def train_one_epoch(
+    fabric: Fabric,
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    scheduler: Any,
+    loader: BatchLoader,
+    step_fn: StepFn,
+    pos: Position,
+    run_dir: RunDir,
+    bar: Any,
+    *,
+    stage: str,
+    epochs: int,
+    grad_clip: float | None,
+    log_every: int,
+    ckpt_every: int,
+    after_backward: Callable[[], dict[str, float]] | None,
+    checkpoint: Callable[[], None],
+) -> tuple[int, dict[str, float], float]:
+    """One pass over this rank's share of the data: step, backward, clip, optimizer and schedule
+    step, the loss checked and summed into ``pos``, a row logged every ``log_every`` steps.
+    Returns ``(samples seen here, sample-weighted metric sums, the last step's rate)``."""
+    seen, t0 = 0, time.perf_counter()  # this process's samples, for the rate
+    metric_sums: dict[str, float] = {}
+    step_lr = scheduler.get_last_lr()[0]
+    for batch in loader:
+        loss, metrics = step_fn(batch)
+        optimizer.zero_grad(set_to_none=True)
+        fabric.backward(loss)
+        if after_backward is not None:
+            metrics = {**metrics, **after_backward()}
+        if grad_clip:
+            fabric.clip_gradients(model, optimizer, max_norm=grad_clip, error_if_nonfinite=False)
+        step_lr = scheduler.get_last_lr()[0]  # the rate this step used
+        optimizer.step()
+        scheduler.step()
+        pos.global_step += 1
+        pos.step_in_epoch += 1
+        n = batch["vision"].shape[0]
+        seen += n
+        # the loss of the global batch (every rank's mean of equal-size batches)
+        reduced: Any = (
+            fabric.all_reduce(loss.detach(), reduce_op="mean")
+            if fabric.world_size > 1
+            else loss.detach()
+        )
+        loss_value = float(reduced)
+        if not math.isfinite(loss_value):
+            raise UserError(
+                f"{stage}: the loss diverged to {loss_value} at epoch {pos.epoch + 1}, step "
+                f"{pos.step_in_epoch}: lower the learning rate"
+            )
+        if pos.global_step <= DIVERGENCE_REFERENCE_STEPS:  # the loss at the start of the run
+            pos.sums["start"] = pos.sums.get("start", 0.0) + loss_value / DIVERGENCE_REFERENCE_STEPS
+        pos.sums["loss"] += loss_value * n
+        pos.sums["seen"] += n
+        for k, v in metrics.items():
+            metric_sums[k] = metric_sums.get(k, 0.0) + float(v) * n
+        rate = seen * fabric.world_size / (time.perf_counter() - t0)
+        bar.set_postfix(
+            epoch=f"{pos.epoch + 1}/{epochs}",
+            loss=f"{loss_value:.3f}",
+            samples_s=f"{rate:.0f}",
+            refresh=False,
+        )
+        bar.update(1)
+        if pos.global_step % log_every == 0:
+            run_dir.log(
+                {
+                    "stage": stage,
+                    "epoch": pos.epoch,
+                    "step": pos.global_step,
+                    "loss": loss_value,
+                    "lr": scheduler.get_last_lr()[0],
+                    "samples_per_s": rate,
+                    **metrics,
+                }
+            )
+        if ckpt_every and pos.global_step % ckpt_every == 0:
+            checkpoint()
+    return seen, metric_sums, step_lr
+
+
+def epoch_summary(
+    fabric: Fabric,
+    stage: str,
+    pos: Position,
+    seen: int,
+    metric_sums: dict[str, float],
+    step_lr: float,
+    scheduler: Any,
+    t0: float,
+) -> dict[str, Any]:
+    """The epoch's row: mean loss and metrics over every rank's samples, the last step's rate
+    (the schedule spans the run when the last epoch's is near 0) and this epoch's throughput."""
+    local_seen = seen
+    if fabric.world_size > 1:  # the epoch's metrics over every rank's samples
+        keys = sorted(metric_sums)
+        t = torch.tensor([seen, *[metric_sums[k] for k in keys]], dtype=torch.float64)
+        t = cast(torch.Tensor, fabric.all_reduce(t.to(fabric.device), reduce_op="sum")).cpu()
+        seen = int(t[0])
+        metric_sums = {k: float(t[i + 1]) for i, k in enumerate(keys)}
+    return {
+        "stage": stage,
+        "epoch": pos.epoch,
+        "step": pos.global_step,
+        "train_loss": pos.sums["loss"] / max(pos.sums["seen"], 1),
+        **{k: v / max(seen, 1) for k, v in metric_sums.items()},
+        "lr": step_lr if seen else scheduler.get_last_lr()[0],
+        "samples_per_s": local_seen * fabric.world_size / max(time.perf_counter() - t0, 1e-9),
+    }
+
+
+def check_weights(model: torch.nn.Module, stage: str, epoch: int) -> None:
+    """A finite loss can hide weights that already overflowed (e.g. a huge learning rate): the
+    run stops, naming the first non-finite trainable parameter, before any checkpoint of it."""
+    bad = next(
+        (
+            n
+            for n, p in model.named_parameters()
+            if p.requires_grad and not bool(torch.isfinite(p).all())
+        ),
+        None,
+    )
+    if bad is not None:
+        raise UserError(
+            f"{stage}: parameter {bad} is not finite after epoch {epoch + 1} (the run "
+            "diverged): lower the learning rate; no checkpoint of this epoch was written"
+        )

@@ -31,12 +31,11 @@ from convitac.data.transforms import simclr_augment
 from convitac.engine.checkpoint import save_encoder
 from convitac.engine.loop import (
     RunDir,
-    build_optimizer,
     fit,
     record_inputs,
     replacing,
     setup_fabric,
-    speed_options,
+    setup_training,
     training_loader,
 )
 from convitac.errors import UserError
@@ -141,9 +140,10 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         if c.dino_epochs > 0:
             dino_pretrain(cfg, fabric, encoder, train, run_dir)
         loss_fn = NTXentLoss(c.temperature, gather_distributed=True)
-        optimizer = build_optimizer(list(encoder.parameters()), "adamw", c.lr, c.weight_decay)
-        speed_options(encoder, cfg.run, fabric)
-        encoder, optimizer = fabric.setup(encoder, optimizer)
+        params = list(encoder.parameters())
+        encoder, optimizer = setup_training(
+            fabric, encoder, params, cfg.run, "adamw", c.lr, c.weight_decay
+        )
         loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
         pre = from_config(cfg.data, train)  # E^c sees what Stage 2 will give it
@@ -207,9 +207,9 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
         write_weights_report(model, run_dir.path)
         gray = 0.0 if model.__class__.__name__ == "VTCMC" else 0.2
         trainable = [p for p in model.parameters() if p.requires_grad]
-        optimizer = build_optimizer(trainable, "adamw", c.lr, c.weight_decay)
-        speed_options(model, cfg.run, fabric)
-        model, optimizer = fabric.setup(model, optimizer)
+        model, optimizer = setup_training(
+            fabric, model, trainable, cfg.run, "adamw", c.lr, c.weight_decay
+        )
         raw: Any = model.module if hasattr(model, "module") else model
         loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
@@ -318,9 +318,7 @@ def dino_pretrain(
     dino = _DINO(encoder, c.dino_out_dim)
     loss_fn = DINOLoss(c.dino_out_dim).to(fabric.device)
     params = [p for p in dino.parameters() if p.requires_grad]
-    optimizer = build_optimizer(params, "adamw", c.lr, c.weight_decay)
-    speed_options(dino, cfg.run, fabric)
-    model, optimizer = fabric.setup(dino, optimizer)
+    model, optimizer = setup_training(fabric, dino, params, cfg.run, "adamw", c.lr, c.weight_decay)
     raw: Any = model.module if hasattr(model, "module") else model
     loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
     total = max(1, len(loader) * c.dino_epochs)

@@ -35,7 +35,7 @@ from convitac.data.loader import BatchLoader
 from convitac.data.preprocess import model_inputs
 from convitac.data.tasks import declared_names, select_task, task_labels
 from convitac.engine.checkpoint import export_model, load_model_and_spec
-from convitac.engine.evaluate import format_confusion, score
+from convitac.engine.evaluate import format_confusion, score_splits
 from convitac.errors import MissingFileError, UserError
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -238,18 +238,9 @@ def probe(
         "run_dir": out,
         "best_epoch": selected,
         "epochs_run": int(s["epochs"]),  # every probe epoch runs; the best on val is kept
-        "val": None,
-        "test": None,
+        # scored as train scores: val and test once, and each one's modality use
+        **score_splits(model, splits, task, num_classes, device, None, cfg.run.seed),
     }
-    for name in ("val", "test"):
-        if name in splits:
-            result[name] = score(model, splits[name], task, num_classes, device)
-    if result["test"] is not None and len(splits["test"]) > 1:
-        from convitac.engine.modality import reliance
-
-        result["reliance"] = reliance(
-            model, splits["test"], task, num_classes, device, None, cfg.run.seed, result["test"]
-        )
     from convitac.engine.checkpoint import write_model_card
 
     write_model_card(out / "export", spec, result["val"], result["test"])

@@ -8,6 +8,7 @@ computed once per split and reused every epoch (``train.cache_contrastive``).
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -38,20 +39,19 @@ from convitac.engine.evaluate import (
     eval_report,
     evaluate,
     format_confusion,
-    score,
+    score_splits,
     write_eval,
 )
 from convitac.engine.loop import (
     CEC_INFERENCE_KEYS,
     RunDir,
     autocast_dtype,
-    build_optimizer,
     fit,
     patience_stop,
     record_inputs,
     replacing,
     setup_fabric,
-    speed_options,
+    setup_training,
     training_loader,
 )
 from convitac.engine.modality import (
@@ -61,7 +61,6 @@ from convitac.engine.modality import (
     modality_drop_codes,
     modulate,
     ogm_coefficients,
-    reliance,
     reliance_line,
 )
 from convitac.errors import UserError
@@ -270,6 +269,21 @@ def record_stage1(cfg: Config, contrastive: Path, say: Any = print) -> None:
         cfg.contrastive = ran
 
 
+# ---- Stage 2, top to bottom: train() and the steps it calls, in the order it calls them --------
+@dataclass
+class TaskData:
+    """The splits of one task, and what the run reports about them."""
+
+    splits: dict[str, Any]
+    task: str
+    num_classes: int
+    names: list[str]
+
+    @property
+    def train(self) -> Any:
+        return self.splits["train"]
+
+
 def train(
     cfg: Config,
     contrastive: str | Path | None = None,
@@ -292,175 +306,30 @@ def train(
             "untrained model)"
         )
     fabric = setup_fabric(cfg.run)
-    task = cfg.data.task
-    declared = declared_names(cfg)  # once: it reads a folder's manifest or builds the world
-    splits, num_classes = select_task(
-        splits if splits is not None else create_dataset(cfg),
-        task,
-        cfg.data.dataset,
-        len(declared.get(task, [])),
-        fabric.print,
-    )
-    if cfg.train.label_fraction < 1.0:  # Stage 2 sees the labels of a share of the objects
-        splits = {**splits, "train": labelled_subset(
-            splits["train"], task, cfg.train.label_fraction, cfg.run.seed
-        )}  # fmt: skip
-        fabric.print(
-            f"train.label_fraction {cfg.train.label_fraction}: {len(splits['train'])} labelled "
-            f"training samples of {len(set(splits['train'].object_ids))} objects"
-        )
-    train_ds = splits["train"]
-    record_inputs(cfg, train_ds[0], fabric.print)
-    if not score_test:
-        splits = {k: v for k, v in splits.items() if k != "test"}
-    elif "test" not in splits:
-        fabric.print(
-            f"warning: dataset {cfg.data.dataset!r} has no test split: this run is selected on "
-            "val and never tested (eval.json will not be written)"
-        )
-    names = class_names(declared, task, num_classes)
-    warn_missing_classes(splits, task, names, fabric.print)
-    kwargs = model_kwargs(cfg, num_classes, train_ds[0])
-    if "val" not in splits:
-        fabric.print(
-            "warning: no validation split (data.val_fraction 0?): best.ckpt is the last epoch, "
-            "and nothing was selected on held-out data"
-        )
-    from convitac.models.baselines import SSL_BASELINES, base_name
-
-    baseline = base_name(cfg.model.name)
-    if baseline in SSL_BASELINES:
-        raise UserError(
-            f"{cfg.model.name} is self-supervised: pretrain it with `convitac pretrain "
-            f"--model.name {cfg.model.name}`, then fit its linear probe with `convitac probe RUN`"
-        )
-    encoder = None if baseline else contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
-    extra = {} if baseline else {"contrastive_encoder": encoder}
-    model: Any = create_model(cfg.model.name, **kwargs, **extra)
-    pre = from_config(cfg.data, train_ds)  # the sensor preprocessing; it travels with the model
-    if not is_default(cfg.data):
-        model.preprocess = pre
+    data = build_splits(cfg, splits, score_test, fabric.print)
+    model, encoder, kwargs, pre = build_classifier(cfg, data, contrastive, fabric.print)
     # Everything is validated (config, data, model, encoder): only now is the run directory touched.
     run_dir = RunDir(cfg, "train", fabric)
     with replacing(run_dir):
         if fabric.is_global_zero:
             write_weights_report(model, run_dir.path)
-        spec = {
-            "name": cfg.model.name,
-            "kwargs": spec_kwargs(kwargs),
-            "contrastive": encoder.config if encoder is not None else None,
-            "task": task,
-            "num_classes": num_classes,
-            "class_names": names,
-            "input": input_spec(kwargs, None if is_default(cfg.data) else pre),
-            "precision": str(getattr(fabric._precision, "precision", "32-true")),
+        spec = model_spec(cfg, data, kwargs, encoder, pre, fabric)
+        sizes = {
+            "params_mib": param_mib(model.parameters()),
+            "trainable_mib": param_mib(p for p in model.parameters() if p.requires_grad),
         }
-        params_mib = param_mib(model.parameters())
-        trainable_mib = param_mib(p for p in model.parameters() if p.requires_grad)
         t = cfg.train
         trainable = [p for p in model.parameters() if p.requires_grad]
-        optimizer = build_optimizer(trainable, t.optimizer, t.lr, t.weight_decay, t.momentum)
-        speed_options(model, cfg.run, fabric)
-        model, optimizer = fabric.setup(model, optimizer)
-        device = fabric.device
+        model, optimizer = setup_training(
+            fabric, model, trainable, cfg.run, t.optimizer, t.lr, t.weight_decay, t.momentum
+        )
         amp = autocast_dtype(fabric)
-
-        # Frozen E^c tokens, computed once per split when inputs are not augmented; the same function
-        # (and so the same precision) serves training, validation, the final test and `convitac eval`.
-        caches: dict[str, torch.Tensor] = {}
-        if model.cec is not None and model.cec.cacheable and t.cache_contrastive and not t.augment:
-            for name in ("train", "val"):
-                if name in splits:
-                    # on the module itself: a frozen encoder's forward, nothing for DDP to sync
-                    caches[name] = cache_tokens(model.module, splits[name], device, amp)
-
-        loader = training_loader(fabric, train_ds, t.batch_size, cfg.run.seed, cfg.data.num_workers)
-
-        remedies = t.modality_dropout > 0 or t.aux_heads > 0  # the step's own forward
-        if remedies:
-            model.mark_forward_method("forward_train")  # under DDP too
-        drop_codes: dict[int, np.ndarray] = {}  # epoch -> per-sample codes (modality dropout)
-        last_aux: dict[str, Any] = {}  # the step's unimodal logits and labels, for OGM-GE
-
-        def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-            v = pre.unit(fabric.to_device(batch["vision"]), "vision")
-            tt = pre.unit(fabric.to_device(batch["touch"]), "touch")
-            if t.augment:
-                v, tt = light_augment(v, t.augment_strength), light_augment(tt, t.augment_strength)
-            tokens = caches["train"][batch["index"]].to(device) if "train" in caches else None
-            y = fabric.to_device(batch["labels"][task])
-            if not remedies:
-                logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
-                loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
-                return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
-            drop = None
-            extra: dict[str, float] = {}
-            if t.modality_dropout > 0:
-                epoch = loader.epoch
-                if epoch not in drop_codes:
-                    drop_codes.clear()
-                    drop_codes[epoch] = modality_drop_codes(
-                        len(train_ds), t.modality_dropout, cfg.run.seed, epoch
-                    )
-                drop = fabric.to_device(torch.as_tensor(drop_codes[epoch][batch["index"].numpy()]))
-                extra["dropped"] = float((drop > 0).float().mean())
-            logits, aux = model.forward_train(
-                pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens, drop
-            )
-            loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
-            for m, out in aux.items():
-                aux_loss = F.cross_entropy(out.float(), y)
-                loss = loss + t.aux_heads * aux_loss
-                extra[f"aux_loss_{m}"] = float(aux_loss.detach())
-            last_aux.update(aux=aux, y=y)
-            return loss, {"train_acc": float((logits.argmax(1) == y).float().mean()), **extra}
-
-        def after_backward() -> dict[str, float]:
-            assert pair is not None
-            out = grad_norms(pair)  # what reached each encoder, before any modulation
-            if t.ogm_alpha > 0 and last_aux.get("aux"):
-                coeffs = ogm_coefficients(last_aux["aux"], last_aux["y"], t.ogm_alpha)
-                modulate(pair, coeffs, t.ogm_noise)
-                out.update({f"ogm_coeff_{m}": c for m, c in coeffs.items()})
-            return out
-
-        best = {"score": -1.0, "epoch": -1}
-        best_path = run_dir.path / "best.ckpt"
-        if cfg.run.resume and best_path.is_file():  # a resumed run keeps its best score and file
-            kept = load_checkpoint(best_path)
-            best.update(score=float(kept.get("val_accuracy", -1.0)), epoch=int(kept["epoch"]))
-
-        pair = encoder_pair(model)  # the gradient that reaches each modality, per step
-
-        def on_epoch_end(epoch: int) -> dict[str, float]:
-            if "val" not in splits:
-                return {}
-            m = evaluate(
-                model, splits["val"], task, num_classes, device, 64, caches.get("val"), amp
-            )
-            mass = attention_mass(model, splits["val"], device, amp, caches.get("val"))
-            if m["accuracy"] > best["score"]:  # every rank keeps the score (and so stops alike)
-                best.update(score=m["accuracy"], epoch=epoch)
-                if fabric.is_global_zero:
-                    atomic_save(
-                        {
-                            "model": inference_state(model),
-                            "spec": spec,
-                            "epoch": epoch,
-                            "val_accuracy": m["accuracy"],
-                        },
-                        best_path,
-                    )
-            if on_val is not None:
-                on_val(epoch, m["accuracy"])
-            return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"], **(mass or {})}
-
-        def stop_early(epoch: int) -> str | None:
-            """Opt-in early stopping on val (:func:`~convitac.engine.loop.patience_stop`)."""
-            if "val" not in splits:
-                return None
-            return patience_stop(epoch, int(best["epoch"]), best["score"], t.patience, t.min_epochs)
-
+        caches = contrastive_caches(cfg, model, data, fabric.device, amp)
+        loader = training_loader(
+            fabric, data.train, t.batch_size, cfg.run.seed, cfg.data.num_workers
+        )
+        step = ClassifierStep(cfg, fabric, model, pre, data, caches, loader)
+        select = ValSelection(cfg, fabric, model, data, caches, spec, run_dir.path, amp, on_val)
         summary = fit(
             fabric,
             model,
@@ -478,80 +347,305 @@ def train(
             progress=cfg.run.progress,
             resume=cfg.run.resume,
             extra_state=lambda: {"spec": spec},
-            on_epoch_end=on_epoch_end,
-            stop_early=stop_early,
-            after_backward=after_backward if pair is not None else None,
+            on_epoch_end=select.on_epoch_end,
+            stop_early=select.stop_early,
+            after_backward=step.after_backward if step.pair is not None else None,
         )
-        if (
-            "val" not in splits and fabric.is_global_zero
-        ):  # no validation split: best is the last epoch
-            atomic_save(
-                {
-                    "model": inference_state(model),
-                    "spec": spec,
-                    "epoch": t.epochs - 1,
-                },
-                best_path,
-            )
+        if "val" not in data.splits and fabric.is_global_zero:  # best is the last epoch
+            save_best(model, spec, t.epochs - 1, None, select.path)
         fabric.barrier()
         result: dict[str, Any] = {
             "run_dir": run_dir.path,
             "spec": spec,
-            "params_mib": params_mib,
-            "trainable_mib": trainable_mib,
+            **sizes,
             "val": None,
             "test": None,
             "epochs_run": int(summary.get("epochs_run", t.epochs)),
         }
         if fabric.is_global_zero:
-            # Everything reported comes from best.ckpt, the checkpoint selected on val: the test split
-            # is scored once, with the function `convitac eval best.ckpt` uses.
-            raw = model.module if hasattr(model, "module") else model
-            if hasattr(raw, "strip_training_parts"):  # the export has no mask tokens, aux heads
-                raw.strip_training_parts()
-            best_ckpt = load_checkpoint(best_path)
-            raw.load_state_dict(best_ckpt["model"])
-            result["best_epoch"] = int(best_ckpt["epoch"])
-            export_model(raw, spec, run_dir.path / "export")
-            for name in ("val", "test"):
-                if name in splits:
-                    result[name] = score(raw, splits[name], task, num_classes, device, amp)
-            # modality use on val too: a remedy is chosen on val's swap losses, never test's
-            if result["val"] is not None and len(splits["val"]) > 1:
-                result["val_reliance"] = reliance(
-                    raw, splits["val"], task, num_classes, device, amp, cfg.run.seed, result["val"]
-                )
-            if result["test"] is not None and len(splits["test"]) > 1:
-                result["reliance"] = reliance(
-                    raw,
-                    splits["test"],
-                    task,
-                    num_classes,
-                    device,
-                    amp,
-                    cfg.run.seed,
-                    result["test"],
-                )
-            if result["test"] is not None:
-                val = {k: v for k, v in (result["val"] or {}).items() if k != "confusion"} or None
-                report = eval_report(
-                    task,
-                    "test",
-                    best_path,
-                    names,
-                    result["test"],
-                    best_epoch=result["best_epoch"],
-                    val=val,
-                    reliance=result.get("reliance"),
-                )
-                write_eval(run_dir.path, report, f"{spec['name']}, {task}, test (best.ckpt)")
-                fabric.print(
-                    f"test {task} (best.ckpt, epoch {result['best_epoch'] + 1}): accuracy "
-                    f"{result['test']['accuracy']:.3f}, macro-F1 {result['test']['macro_f1']:.3f} "
-                    f"(chance {result['test']['chance']:.3f}, n={result['test']['n']})"
-                )
-                fabric.print(format_confusion(result["test"]["confusion"], names))
-                if result.get("reliance"):
-                    fabric.print(reliance_line(result["reliance"]))
-            write_model_card(run_dir.path / "export", spec, result.get("val"), result.get("test"))
+            result.update(finish(cfg, model, spec, data, run_dir.path, fabric, amp))
         return result
+
+
+def build_splits(
+    cfg: Config, splits: dict[str, Any] | None, score_test: bool, say: Any = print
+) -> TaskData:
+    """The task's splits (built from ``cfg`` unless given), labelled share applied, test dropped
+    when it must not be read, with a warning for each thing a user should know about them."""
+    task = cfg.data.task
+    declared = declared_names(cfg)  # once: it reads a folder's manifest or builds the world
+    splits, num_classes = select_task(
+        splits if splits is not None else create_dataset(cfg),
+        task,
+        cfg.data.dataset,
+        len(declared.get(task, [])),
+        say,
+    )
+    if cfg.train.label_fraction < 1.0:  # Stage 2 sees the labels of a share of the objects
+        splits = {**splits, "train": labelled_subset(
+            splits["train"], task, cfg.train.label_fraction, cfg.run.seed
+        )}  # fmt: skip
+        say(
+            f"train.label_fraction {cfg.train.label_fraction}: {len(splits['train'])} labelled "
+            f"training samples of {len(set(splits['train'].object_ids))} objects"
+        )
+    record_inputs(cfg, splits["train"][0], say)
+    if not score_test:
+        splits = {k: v for k, v in splits.items() if k != "test"}
+    elif "test" not in splits:
+        say(
+            f"warning: dataset {cfg.data.dataset!r} has no test split: this run is selected on "
+            "val and never tested (eval.json will not be written)"
+        )
+    names = class_names(declared, task, num_classes)
+    warn_missing_classes(splits, task, names, say)
+    return TaskData(splits, task, num_classes, names)
+
+
+def build_classifier(
+    cfg: Config, data: TaskData, contrastive: str | Path | None, say: Any = print
+) -> tuple[Any, Any, dict[str, Any], Any]:
+    """The model to train, its frozen contrastive encoder (or ``None``), its keyword arguments
+    and the sensor preprocessing that travels with it: ``(model, encoder, kwargs, pre)``."""
+    from convitac.models.baselines import SSL_BASELINES, base_name
+
+    kwargs = model_kwargs(cfg, data.num_classes, data.train[0])
+    if "val" not in data.splits:
+        say(
+            "warning: no validation split (data.val_fraction 0?): best.ckpt is the last epoch, "
+            "and nothing was selected on held-out data"
+        )
+    baseline = base_name(cfg.model.name)
+    if baseline in SSL_BASELINES:
+        raise UserError(
+            f"{cfg.model.name} is self-supervised: pretrain it with `convitac pretrain "
+            f"--model.name {cfg.model.name}`, then fit its linear probe with `convitac probe RUN`"
+        )
+    encoder = None if baseline else contrastive_encoder_for(cfg, contrastive, kwargs["img_size"])
+    extra = {} if baseline else {"contrastive_encoder": encoder}
+    model: Any = create_model(cfg.model.name, **kwargs, **extra)
+    pre = from_config(cfg.data, data.train)  # the sensor preprocessing; it travels with the model
+    if not is_default(cfg.data):
+        model.preprocess = pre
+    return model, encoder, kwargs, pre
+
+
+def model_spec(
+    cfg: Config, data: TaskData, kwargs: dict[str, Any], encoder: Any, pre: Any, fabric: Any
+) -> dict[str, Any]:
+    """What an export records to rebuild and feed the model (``convitac predict`` reads it)."""
+    return {
+        "name": cfg.model.name,
+        "kwargs": spec_kwargs(kwargs),
+        "contrastive": encoder.config if encoder is not None else None,
+        "task": data.task,
+        "num_classes": data.num_classes,
+        "class_names": data.names,
+        "input": input_spec(kwargs, None if is_default(cfg.data) else pre),
+        "precision": str(getattr(fabric._precision, "precision", "32-true")),
+    }
+
+
+def contrastive_caches(
+    cfg: Config, model: Any, data: TaskData, device: Any, amp: Any
+) -> dict[str, torch.Tensor]:
+    """Frozen E^c tokens, computed once per split when inputs are not augmented; the same function
+    (and so the same precision) serves training, validation, the final test and `convitac eval`."""
+    t = cfg.train
+    if model.cec is None or not model.cec.cacheable or not t.cache_contrastive or t.augment:
+        return {}
+    # on the module itself: a frozen encoder's forward, nothing for DDP to sync
+    return {
+        name: cache_tokens(model.module, data.splits[name], device, amp)
+        for name in ("train", "val")
+        if name in data.splits
+    }
+
+
+class ClassifierStep:
+    """One optimisation step of Stage 2 (``fit`` calls it per batch): cross-entropy on the
+    model's logits, and with a modality-use remedy on (``train.modality_dropout``,
+    ``train.aux_heads``) the model's training forward, the unimodal heads' losses and, after the
+    backward pass, OGM-GE's modulation of the dominant encoder's gradient."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        fabric: Any,
+        model: Any,
+        pre: Any,
+        data: TaskData,
+        caches: dict[str, torch.Tensor],
+        loader: Any,
+    ) -> None:
+        self.t, self.seed, self.fabric, self.model, self.pre = (
+            cfg.train,
+            cfg.run.seed,
+            fabric,
+            model,
+            pre,
+        )
+        self.task, self.size, self.caches, self.loader = data.task, len(data.train), caches, loader
+        self.remedies = self.t.modality_dropout > 0 or self.t.aux_heads > 0
+        if self.remedies:
+            model.mark_forward_method("forward_train")  # under DDP too
+        self.drop_codes: dict[int, np.ndarray] = {}  # epoch -> per-sample codes (modality dropout)
+        self.last_aux: dict[str, Any] = {}  # the step's unimodal logits and labels, for OGM-GE
+        self.pair = encoder_pair(model)  # the gradient that reaches each modality, per step
+
+    def __call__(self, batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
+        t, fabric, pre, model = self.t, self.fabric, self.pre, self.model
+        v = pre.unit(fabric.to_device(batch["vision"]), "vision")
+        tt = pre.unit(fabric.to_device(batch["touch"]), "touch")
+        if t.augment:
+            v, tt = light_augment(v, t.augment_strength), light_augment(tt, t.augment_strength)
+        cache = self.caches.get("train")
+        tokens = cache[batch["index"]].to(fabric.device) if cache is not None else None
+        y = fabric.to_device(batch["labels"][self.task])
+        if not self.remedies:
+            logits = model(pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens)
+            loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
+            return loss, {"train_acc": float((logits.argmax(1) == y).float().mean())}
+        drop = None
+        extra: dict[str, float] = {}
+        if t.modality_dropout > 0:
+            drop = fabric.to_device(torch.as_tensor(self.drop_codes_for(batch["index"])))
+            extra["dropped"] = float((drop > 0).float().mean())
+        logits, aux = model.forward_train(
+            pre.norm(v, "vision"), pre.norm(tt, "touch"), tokens, drop
+        )
+        loss = F.cross_entropy(logits.float(), y, label_smoothing=t.label_smoothing)
+        for m, out in aux.items():
+            aux_loss = F.cross_entropy(out.float(), y)
+            loss = loss + t.aux_heads * aux_loss
+            extra[f"aux_loss_{m}"] = float(aux_loss.detach())
+        self.last_aux.update(aux=aux, y=y)
+        return loss, {"train_acc": float((logits.argmax(1) == y).float().mean()), **extra}
+
+    def drop_codes_for(self, index: torch.Tensor) -> np.ndarray:
+        """This epoch's modality-dropout codes of the batch's samples (drawn once per epoch)."""
+        epoch = self.loader.epoch
+        if epoch not in self.drop_codes:
+            self.drop_codes.clear()
+            self.drop_codes[epoch] = modality_drop_codes(
+                self.size, self.t.modality_dropout, self.seed, epoch
+            )
+        return self.drop_codes[epoch][index.numpy()]
+
+    def after_backward(self) -> dict[str, float]:
+        assert self.pair is not None
+        out = grad_norms(self.pair)  # what reached each encoder, before any modulation
+        if self.t.ogm_alpha > 0 and self.last_aux.get("aux"):
+            coeffs = ogm_coefficients(self.last_aux["aux"], self.last_aux["y"], self.t.ogm_alpha)
+            modulate(self.pair, coeffs, self.t.ogm_noise)
+            out.update({f"ogm_coeff_{m}": c for m, c in coeffs.items()})
+        return out
+
+
+def save_best(model: Any, spec: dict[str, Any], epoch: int, val: float | None, path: Path) -> None:
+    """``best.ckpt``: what inference uses of the model (no training-only parts), its spec, the
+    epoch and (with a val split) the val accuracy it was selected on."""
+    state = {"model": inference_state(model), "spec": spec, "epoch": epoch}
+    atomic_save(state if val is None else {**state, "val_accuracy": val}, path)
+
+
+class ValSelection:
+    """The val pass after each epoch: its metrics and attention mass for the log, ``best.ckpt``
+    kept at the best val accuracy, the tuner's callback, and the opt-in early stop."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        fabric: Any,
+        model: Any,
+        data: TaskData,
+        caches: dict[str, torch.Tensor],
+        spec: dict[str, Any],
+        run_dir: Path,
+        amp: Any,
+        on_val: Any = None,
+    ) -> None:
+        self.t, self.fabric, self.model, self.data, self.caches = (
+            cfg.train,
+            fabric,
+            model,
+            data,
+            caches,
+        )
+        self.spec, self.amp, self.on_val = spec, amp, on_val
+        self.path = run_dir / "best.ckpt"
+        self.score, self.epoch = -1.0, -1
+        if cfg.run.resume and self.path.is_file():  # a resumed run keeps its best score and file
+            kept = load_checkpoint(self.path)
+            self.score, self.epoch = float(kept.get("val_accuracy", -1.0)), int(kept["epoch"])
+
+    def on_epoch_end(self, epoch: int) -> dict[str, float]:
+        if "val" not in self.data.splits:
+            return {}
+        val, device, cache = self.data.splits["val"], self.fabric.device, self.caches.get("val")
+        d = self.data
+        m = evaluate(self.model, val, d.task, d.num_classes, device, 64, cache, self.amp)
+        mass = attention_mass(self.model, val, device, self.amp, cache)
+        if m["accuracy"] > self.score:  # every rank keeps the score (and so stops alike)
+            self.score, self.epoch = m["accuracy"], epoch
+            if self.fabric.is_global_zero:
+                save_best(self.model, self.spec, epoch, m["accuracy"], self.path)
+        if self.on_val is not None:
+            self.on_val(epoch, m["accuracy"])
+        return {"val_accuracy": m["accuracy"], "val_macro_f1": m["macro_f1"], **(mass or {})}
+
+    def stop_early(self, epoch: int) -> str | None:
+        """Opt-in early stopping on val (:func:`~convitac.engine.loop.patience_stop`)."""
+        if "val" not in self.data.splits:
+            return None
+        return patience_stop(epoch, self.epoch, self.score, self.t.patience, self.t.min_epochs)
+
+
+def finish(
+    cfg: Config,
+    model: Any,
+    spec: dict[str, Any],
+    data: TaskData,
+    run_dir: Path,
+    fabric: Any,
+    amp: Any,
+) -> dict[str, Any]:
+    """After training (rank 0): ``best.ckpt`` loaded and exported, val and test scored once with
+    the function ``convitac eval`` uses, modality use, ``eval.json`` and the model card."""
+    raw = model.module if hasattr(model, "module") else model
+    if hasattr(raw, "strip_training_parts"):  # the export has no mask tokens, aux heads
+        raw.strip_training_parts()
+    best_path = run_dir / "best.ckpt"
+    best_ckpt = load_checkpoint(best_path)
+    raw.load_state_dict(best_ckpt["model"])
+    out: dict[str, Any] = {"best_epoch": int(best_ckpt["epoch"])}
+    export_model(raw, spec, run_dir / "export")
+    # Everything reported comes from best.ckpt, the checkpoint selected on val.
+    out.update(
+        score_splits(
+            raw, data.splits, data.task, data.num_classes, fabric.device, amp, cfg.run.seed
+        )
+    )
+    if out["test"] is not None:
+        val = {k: v for k, v in (out["val"] or {}).items() if k != "confusion"} or None
+        report = eval_report(
+            data.task,
+            "test",
+            best_path,
+            data.names,
+            out["test"],
+            best_epoch=out["best_epoch"],
+            val=val,
+            reliance=out.get("reliance"),
+        )
+        write_eval(run_dir, report, f"{spec['name']}, {data.task}, test (best.ckpt)")
+        fabric.print(
+            f"test {data.task} (best.ckpt, epoch {out['best_epoch'] + 1}): accuracy "
+            f"{out['test']['accuracy']:.3f}, macro-F1 {out['test']['macro_f1']:.3f} "
+            f"(chance {out['test']['chance']:.3f}, n={out['test']['n']})"
+        )
+        fabric.print(format_confusion(out["test"]["confusion"], data.names))
+        if out.get("reliance"):
+            fabric.print(reliance_line(out["reliance"]))
+    write_model_card(run_dir / "export", spec, out.get("val"), out.get("test"))
+    return out
