@@ -5,7 +5,7 @@ BIN := $(VENV)/bin
 # torch first, on its own: pip then takes the wheel that fits this platform (override for CUDA etc.).
 TORCH_SPEC ?= "torch>=2.4" "torchvision>=0.19"
 
-.PHONY: venv demo test test-all lint docs bench clean
+.PHONY: venv demo test test-all lint docs bench release-check clean
 
 $(BIN)/.installed: pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -38,5 +38,9 @@ bench: venv
 	$(BIN)/python benchmarks/bench_attention.py
 	$(BIN)/python benchmarks/bench_precision.py
 
+# sdist + wheel, the wheel installed in a fresh venv and run from outside the clone
+release-check: venv
+	scripts/release_check.sh $(BIN)/python $(PYTHON) $(TORCH_SPEC)
+
 clean:
-	rm -rf $(VENV) runs site .pytest_cache
+	rm -rf $(VENV) runs site .pytest_cache dist dist.log .release-check-venv

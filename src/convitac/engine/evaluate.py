@@ -157,33 +157,6 @@ def score(
     return evaluate(model, dataset, task, num_classes, device, 64, tokens, autocast_dtype)
 
 
-def score_splits(
-    model: Any,
-    splits: dict[str, Any],
-    task: str,
-    num_classes: int,
-    device: torch.device | str = "cpu",
-    autocast_dtype: torch.dtype | None = None,
-    seed: int = 0,
-) -> dict[str, Any]:
-    """What every trained model reports, computed one way for ``train`` and the probes:
-    ``{"val", "test"}`` (:func:`score`, ``None`` for a split that is absent) and, for a split of
-    more than one sample, its modality use (``val_reliance`` and ``reliance``: val's is what a
-    remedy is chosen on, test's is reported)."""
-    from convitac.engine.modality import reliance
-
-    out: dict[str, Any] = {"val": None, "test": None}
-    for name in ("val", "test"):
-        if name in splits:
-            out[name] = score(model, splits[name], task, num_classes, device, autocast_dtype)
-    for name, key in (("val", "val_reliance"), ("test", "reliance")):
-        if out[name] is not None and len(splits[name]) > 1:
-            out[key] = reliance(
-                model, splits[name], task, num_classes, device, autocast_dtype, seed, out[name]
-            )
-    return out
-
-
 def precision_dtype(precision: str | None) -> torch.dtype | None:
     """Autocast dtype of a Fabric precision string (``bf16-mixed`` -> bfloat16)."""
     p = str(precision or "")

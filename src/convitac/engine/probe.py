@@ -35,7 +35,8 @@ from convitac.data.loader import BatchLoader
 from convitac.data.preprocess import model_inputs
 from convitac.data.tasks import declared_names, select_task, task_labels
 from convitac.engine.checkpoint import export_model, load_model_and_spec
-from convitac.engine.evaluate import format_confusion, score_splits
+from convitac.engine.evaluate import format_confusion
+from convitac.engine.modality import score_splits
 from convitac.errors import MissingFileError, UserError
 
 PRESETS: dict[str, dict[str, Any]] = {

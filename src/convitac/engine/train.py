@@ -39,7 +39,6 @@ from convitac.engine.evaluate import (
     eval_report,
     evaluate,
     format_confusion,
-    score_splits,
     write_eval,
 )
 from convitac.engine.loop import (
@@ -62,6 +61,7 @@ from convitac.engine.modality import (
     modulate,
     ogm_coefficients,
     reliance_line,
+    score_splits,
 )
 from convitac.errors import UserError
 from convitac.models import create_contrastive_encoder, create_model, param_mib
