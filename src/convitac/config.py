@@ -226,8 +226,9 @@ class Config:
         Path(path).write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
 
 
+@functools.cache
 def _field_types(cls: type) -> dict[str, Any]:
-    return typing.get_type_hints(cls)
+    return typing.get_type_hints(cls)  # once per class: --help builds ~15 parsers from them
 
 
 def _is_optional(tp: Any) -> tuple[bool, Any]:
@@ -548,13 +549,18 @@ def image_size_problem(cfg: Config) -> str | None:
 @functools.cache
 def field_comments(cls: type) -> dict[str, str]:
     """The ``# comment`` after each field of a config dataclass, for ``--help`` (read once)."""
-    import inspect
     import re
+    import sys
 
-    try:
-        source = inspect.getsource(cls)
-    except (OSError, TypeError):  # no source shipped: help without comments
+    try:  # the class's block of its module's source (inspect.getsource tokenises: slow at start-up)
+        text = Path(str(sys.modules[cls.__module__].__file__)).read_text()
+    except (OSError, TypeError, KeyError):  # no source shipped: help without comments
         return {}
+    start = text.find(f"\nclass {cls.__name__}")
+    if start < 0:
+        return {}
+    end = text.find("\nclass ", start + 1)
+    source = text[start : end if end > 0 else len(text)]
     out = {}
     for line in source.splitlines():
         m = re.match(r"\s+(\w+): [^=]+=.*?#\s*(.+)$", line)

@@ -38,32 +38,36 @@ def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def _predictor(args: argparse.Namespace) -> Any:
+    """The model under the runtime asked for. ONNX Runtime (``--runtime onnxruntime``, or
+    ``auto`` where the export holds ``model.onnx``) loads without importing torch."""
+    from convitac.deploy.runtime import OnnxPredictor, uses_onnxruntime
+
+    if uses_onnxruntime(args.model, args.runtime, args.precision):
+        return OnnxPredictor.from_pretrained(args.model, args.precision)
+    from convitac.deploy.predict import Predictor
+
+    return Predictor.from_pretrained(args.model, runtime=args.runtime, precision=args.precision)
+
+
 def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
-    import torch
+    from convitac.deploy.runtime import timed, write_predictions
 
-    from convitac.deploy.predict import (
-        Predictor,
-        predict_videos,
-        read_manifest,
-        timed,
-        write_predictions,
-    )
-    from convitac.engine.evaluate import accuracy_and_macro_f1, confusion_matrix, format_confusion
-
-    predictor = Predictor.from_pretrained(
-        args.model, runtime=args.runtime, precision=args.precision
-    )
+    predictor = _predictor(args)
     print(f"runtime {predictor.runtime}, {predictor.precision}", file=sys.stderr)
     forms = [
         bool(args.vision or args.touch),
         bool(args.manifest),
         bool(args.vision_video or args.touch_video),
+        bool(args.live or args.vision_source or args.touch_source),
     ]
     if sum(forms) != 1:
         raise UserError(
-            "give exactly one input: --vision/--touch frames, --manifest CSV, or "
-            "--vision-video/--touch-video"
+            "give exactly one input: --vision/--touch frames, --manifest CSV, "
+            "--vision-video/--touch-video, or --live --vision-source S --touch-source S"
         )
+    if forms[3]:
+        return _predict_live(args, predictor)
     gold: list[int | None] = []
     if forms[0]:
         if not (args.vision and args.touch):
@@ -77,6 +81,8 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             rows, v, t = read_manifest(Path(args.manifest), predictor, args.map_classes)
             return rows, predictor.predict_batch(v, t, args.top_k)
 
+        from convitac.deploy.predict import read_manifest
+
         (rows, preds), seconds = timed(manifest)
         for p, r in zip(preds, rows, strict=True):
             p.source = {"row": r["row"]}
@@ -84,6 +90,8 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     else:
         if not (args.vision_video and args.touch_video):
             raise UserError("--vision-video and --touch-video go together")
+        from convitac.deploy.predict import predict_videos
+
         labels = Path(args.labels) if args.labels else None
         (preds, gold), seconds = timed(
             predict_videos,
@@ -114,6 +122,14 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     )
     known = [(p.label, g) for p, g in zip(preds, gold, strict=False) if g is not None]
     if known:
+        import torch
+
+        from convitac.engine.evaluate import (
+            accuracy_and_macro_f1,
+            confusion_matrix,
+            format_confusion,
+        )
+
         pred_labels, true_labels = torch.tensor(known).T
         cm = confusion_matrix(pred_labels, true_labels, len(predictor.class_names))
         acc, _ = accuracy_and_macro_f1(cm)
@@ -122,6 +138,103 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     if args.out:
         print(f"wrote {written}")
     return 0
+
+
+def _named(text: str | None, default: str, option: str) -> dict[str, str]:
+    """``--touch-source A,B`` or ``left=A,right=B`` -> {name: source}; unnamed sources are called
+    ``default`` (``default_left``, ``default_right`` for two)."""
+    if not text:
+        raise UserError(f"{option} is needed (a camera index, device path, video file or URL)")
+    parts = [x.strip() for x in text.split(",") if x.strip()]
+    if len(parts) > 2:
+        raise UserError(f"{option} takes one source or two (A,B), got {len(parts)}: {text}")
+    out: dict[str, str] = {}
+    for i, part in enumerate(parts):
+        name, sep, spec = part.partition("=")
+        if not sep or "://" in name:
+            name, spec = (default if len(parts) == 1 else f"{default}_{('left', 'right')[i]}"), part
+        if not name.replace("_", "").replace("-", "").isalnum():
+            raise UserError(f"{option}: source name {name!r} must be letters, digits, _ or -")
+        if name in out:
+            raise UserError(f"{option}: the name {name!r} is given twice")
+        out[name] = spec
+    return out
+
+
+def _predict_live(args: argparse.Namespace, predictor: Any) -> int:
+    from convitac.deploy.live import predict_live
+
+    if not (args.live and args.vision_source and args.touch_source):
+        raise UserError("--live takes --vision-source S and --touch-source S (both)")
+    if args.out and not str(args.out).endswith(".jsonl"):
+        raise UserError(f"predict --live --out writes JSON lines: give FILE.jsonl, got {args.out}")
+    summary = predict_live(
+        predictor,
+        args.vision_source,
+        args.touch_source,
+        stride=args.stride,
+        top_k=args.top_k,
+        out=args.out,
+        video=args.video,
+        show=args.show_window,
+        pace=not args.no_pace,
+        stall_s=args.stall_seconds,
+    )
+    lat = summary["latency_ms_median"]
+    print(
+        f"{'interrupted: ' if summary['interrupted'] else ''}{summary['predictions']} "
+        f"prediction(s) from {summary['vision_frames']} camera and {summary['touch_frames']} "
+        f"tactile frames in {summary['seconds']:.1f} s"
+        + (f", median latency {lat:.1f} ms" if lat is not None else ""),
+        file=sys.stderr,
+    )
+    return 0
+
+
+def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.deploy.live import record
+
+    vision = _named(args.vision_source, "cam", "--vision-source")
+    touch = _named(args.touch_source, "gel", "--touch-source")
+    if len(vision) != 1:
+        raise UserError("--vision-source takes one camera")
+    if args.episode_seconds is None and not sys.stdin.isatty():
+        print(
+            "note: no --episode-seconds and no terminal: an episode ends when a file source ends",
+            file=sys.stderr,
+        )
+    reports = record(
+        args.out,
+        vision,
+        touch,
+        args.task,
+        episodes=args.episodes,
+        episode_seconds=args.episode_seconds,
+        codec=args.codec,
+        pace=not args.no_pace,
+        stall_s=args.stall_seconds,
+    )
+    keys = [f"observation.images.{n}" for n in (*vision, *touch)]
+    print(
+        f"{len(reports)} episode(s) recorded into {args.out}; train on it with: convitac train "
+        f"--data.dataset lerobot --data.root {args.out} --data.vision_key {keys[0]} "
+        f"--data.touch_key {','.join(keys[1:])}"
+    )
+    return 0
+
+
+def _live_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--no-pace",
+        action="store_true",
+        help="read video-file sources as fast as possible (default: at their own frame rate)",
+    )
+    p.add_argument(
+        "--stall-seconds",
+        type=float,
+        default=None,
+        help="a source without a frame this long has stalled (default: 10 frame periods, >= 2 s)",
+    )
 
 
 def register(cmds: Commands) -> None:
@@ -174,4 +287,46 @@ def register(cmds: Commands) -> None:
         "in another order (else that is an error)",
     )
     p.add_argument("--show", type=int, default=20, help="rows printed on stdout")
+    g = p.add_argument_group("live options (predict --live)")
+    g.add_argument(
+        "--live", action="store_true", help="predict on live sources, one JSON line each"
+    )
+    g.add_argument(
+        "--vision-source", default=None, help="camera index, device path, video file or URL"
+    )
+    g.add_argument("--touch-source", default=None, help="the tactile sensor's source")
+    g.add_argument("--video", default=None, help="also write an annotated side-by-side OUT.mp4")
+    g.add_argument(
+        "--show-window", action="store_true", help="open a window (where a display exists)"
+    )
+    _live_options(g)  # type: ignore[arg-type]
     p.add_argument("--out", default=None, help="write every prediction to FILE.csv or FILE.jsonl")
+    p = command(
+        "record",
+        "record a camera and tactile sensor(s) into a LeRobot v3.0 dataset (appends episodes)",
+        cmd_record,
+    )
+    p.add_argument("--out", required=True, help="the dataset directory (new, or one to append to)")
+    p.add_argument(
+        "--vision-source",
+        required=True,
+        help="camera: index, device path, video file or URL "
+        "(NAME=SOURCE names its key observation.images.NAME; default name cam)",
+    )
+    p.add_argument(
+        "--touch-source",
+        required=True,
+        help="tactile sensor(s): SOURCE or A,B for two fingers "
+        "(NAME=SOURCE; default names gel, or gel_left,gel_right)",
+    )
+    p.add_argument("--task", required=True, help="the episodes' task string, e.g. 'wood'")
+    p.add_argument("--episodes", type=positive_int, default=1)
+    p.add_argument(
+        "--episode-seconds",
+        type=float,
+        default=None,
+        help="an episode's length in seconds of the camera stream (else: Enter, or the end of a "
+        "file source)",
+    )
+    p.add_argument("--codec", choices=["h264", "av1"], default="h264")
+    _live_options(p)

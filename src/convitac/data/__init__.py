@@ -1,16 +1,40 @@
-"""Data: one sample schema, the synthetic world, the folder format and the real datasets."""
+"""Data: one sample schema, the synthetic world, the folder format and the real datasets.
+
+The classes are imported when first used (PEP 562): importing a torch-free submodule such as
+``convitac.data.decode`` (what ``predict --runtime onnxruntime`` reads images with) must not load
+torch through this package's ``__init__``.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+import importlib
+from typing import TYPE_CHECKING, Any
 
 from convitac.config import Config, DataConfig, SyntheticConfig
-from convitac.data.formats.folder import FolderDataset
-from convitac.data.loader import BatchLoader
-from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
-from convitac.data.worlds.procedural import SyntheticWorld
 from convitac.errors import DataError, UserError
 from convitac.registry import DATASETS
+
+if TYPE_CHECKING:
+    from convitac.data.formats.folder import FolderDataset
+    from convitac.data.loader import BatchLoader
+    from convitac.data.sample import ArrayDataset, Sample, collate, make_sample
+    from convitac.data.worlds.procedural import SyntheticWorld
+
+_LAZY = {
+    "FolderDataset": "convitac.data.formats.folder",
+    "BatchLoader": "convitac.data.loader",
+    "ArrayDataset": "convitac.data.sample",
+    "Sample": "convitac.data.sample",
+    "collate": "convitac.data.sample",
+    "make_sample": "convitac.data.sample",
+    "SyntheticWorld": "convitac.data.worlds.procedural",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'convitac.data' has no attribute {name!r}")
 
 __all__ = [
     "ArrayDataset",
@@ -54,6 +78,8 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
             workers=synthetic.workers,
         )
     if synthetic.version == 2:
+        from convitac.data.worlds.procedural import SyntheticWorld
+
         return SyntheticWorld(**kwargs)
     from convitac.data.worlds.probes import ProbeWorld
 
@@ -77,6 +103,8 @@ def _synthetic(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
 def _folder(data: DataConfig, synthetic: SyntheticConfig) -> dict[str, Any]:
     if not data.root:
         raise UserError("dataset 'folder' needs data.root (the folder holding manifest.csv)")
+    from convitac.data.formats.folder import FolderDataset
+
     full = FolderDataset(
         data.root,
         image_size=data.image_size,

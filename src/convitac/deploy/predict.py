@@ -22,21 +22,37 @@ background, normalisation) runs in torch in every case; the graph takes its outp
 from __future__ import annotations
 
 import collections
-import csv
-import json
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from PIL import Image
 
 from convitac.data.decode import image_to_frame, read_image
 from convitac.data.preprocess import model_inputs
+from convitac.deploy.runtime import (  # the torch-free pieces, shared with OnnxPredictor
+    Prediction,
+    as_frames,
+    int8_onnx,
+    unshare_gemm_weights,
+    timed,
+    write_predictions,
+)
 from convitac.errors import DataError, UserError
+
+__all__ = [
+    "Prediction",
+    "Predictor",
+    "StreamPredictor",
+    "as_frames",
+    "int8_onnx",
+    "predict_videos",
+    "read_manifest",
+    "timed",
+    "unshare_gemm_weights",
+    "write_predictions",
+]
 
 RUNTIMES = ("auto", "torch", "onnxruntime")
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -74,118 +90,6 @@ def resolve_runtime(runtime: str, precision: str, onnx_file: Path | None, device
             )
         optional_module("onnxruntime", "onnx", "--runtime onnxruntime")
     return runtime
-
-
-def unshare_gemm_weights(model: Any) -> list[str]:
-    """Give every Gemm its own copy of a constant weight that another Gemm also reads; returns
-    the nodes rewired. CEC's frozen encoder embeds the patches of both modalities with one weight,
-    which the exporter may write as two Gemms on one reshaped weight; ONNX Runtime's dynamic
-    quantiser then writes one transposed copy per node under the same name and the graph fails to
-    load. With a copy each (a small weight, twice), each Gemm quantises on its own."""
-    from onnx import numpy_helper
-
-    graph = model.graph
-    const = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
-    for node in graph.node:  # a Reshape of a constant is a constant (what the exporter writes)
-        if node.op_type == "Reshape" and all(x in const for x in node.input[:2]):
-            const[node.output[0]] = const[node.input[0]].reshape(const[node.input[1]])
-    readers: dict[str, list[Any]] = {}
-    for node in graph.node:
-        if node.op_type == "Gemm" and len(node.input) > 1 and node.input[1] in const:
-            readers.setdefault(node.input[1], []).append(node)
-    rewired = []
-    for name, nodes in readers.items():
-        if len(nodes) < 2:
-            continue
-        for node in nodes:
-            copy = f"{name}__{node.name}"
-            graph.initializer.append(numpy_helper.from_array(const[name].copy(), copy))
-            node.input[1] = copy
-            rewired.append(node.name)
-    return sorted(rewired)
-
-
-def int8_onnx(path: Path) -> Path:
-    """``model.int8.onnx`` beside ``path``: ONNX Runtime's dynamic int8 quantisation of the
-    graph's MatMul weights, written once (an export removes it with the rest)."""
-    out = path.with_name("model.int8.onnx")
-    if not out.is_file() or out.stat().st_mtime < path.stat().st_mtime:
-        import logging
-
-        import onnx
-        from onnxruntime.quantization import QuantType, quantize_dynamic
-
-        tmp = path.with_name(".model.int8.onnx.tmp")
-        source = path
-        model = onnx.load(str(path))
-        if unshare_gemm_weights(model):
-            source = path.with_name(".model.unshared.onnx.tmp")
-            onnx.save(model, str(source))
-        logging.disable(logging.WARNING)  # its advice to pre-process is for static quantisation
-        try:
-            # 7-bit weights (reduce_range): with full 8-bit int8 weights and uint8 activations
-            # the x86 u8s8 kernels can saturate their 16-bit pair sums; seen on this project's
-            # CPU with onnxruntime 1.32 as errors of 25% of the output on a 4x4 MatMul
-            # (tests/deploy/test_predict.py::test_int8_of_a_weight_two_gemms_share)
-            quantize_dynamic(str(source), str(tmp), weight_type=QuantType.QInt8, reduce_range=True)
-        finally:
-            logging.disable(logging.NOTSET)
-            if source != path:
-                source.unlink(missing_ok=True)
-        tmp.replace(out)
-    return out
-
-
-@dataclass
-class Prediction:
-    """One prediction: the class, its probability and the top-k, plus where the input came from."""
-
-    label: int
-    name: str
-    probability: float
-    top: list[tuple[str, float]]
-    source: dict[str, Any] = field(default_factory=dict)
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            **self.source,
-            "predicted": self.label,
-            "class": self.name,
-            "probability": self.probability,
-            "top": [{"class": n, "probability": p} for n, p in self.top],
-        }
-
-
-def as_frames(frames: Any, size: int, count: int, what: str) -> np.ndarray:
-    """(N, H, W, C) or (N, C, H, W) uint8 arrays/tensors, or a list of PIL images or paths ->
-    (count, 3, size, size) uint8, through the training conversion."""
-    if isinstance(frames, (list, tuple)) and frames and isinstance(frames[0], (str, Path)):
-        out = [read_image(Path(f), size, f"{what}: ") for f in frames]
-    elif isinstance(frames, (list, tuple)) and frames and isinstance(frames[0], Image.Image):
-        out = [image_to_frame(im, size) for im in frames]
-    else:
-        arr = (
-            frames.detach().cpu().numpy()
-            if isinstance(frames, torch.Tensor)
-            else np.asarray(frames)
-        )
-        if arr.ndim == 3:  # one frame
-            arr = arr[None]
-        if arr.ndim != 4:
-            raise UserError(
-                f"{what}: expected frames (N, H, W, 3) or (N, 3, H, W), got shape {arr.shape}"
-            )
-        if arr.dtype != np.uint8:
-            raise UserError(f"{what}: expected uint8 frames (0-255), got {arr.dtype}")
-        if arr.shape[1] in (1, 3, 4) and arr.shape[-1] not in (1, 3, 4):
-            arr = arr.transpose(0, 2, 3, 1)  # channels first -> last
-        out = []
-        for f in arr:
-            im = Image.fromarray(f[..., 0] if f.shape[-1] == 1 else f)
-            out.append(image_to_frame(im, size))
-    if len(out) != count:
-        raise UserError(f"{what}: the model takes {count} frames per sample, got {len(out)}")
-    return np.stack(out)
 
 
 class Predictor:
@@ -583,33 +487,3 @@ def read_frame_labels(path: Path, predictor: Predictor, num_frames: int) -> dict
             "video?"
         )
     return truth
-
-
-def write_predictions(preds: Sequence[Prediction], out: Path) -> Path:
-    """``.csv`` (top-k flattened into columns) or ``.jsonl``."""
-    rows = [p.as_dict() for p in preds]
-    if out.suffix == ".jsonl":
-        out.write_text("".join(json.dumps(r) + "\n" for r in rows))
-        return out
-    if out.suffix != ".csv":
-        raise UserError(f"--out must end in .csv or .jsonl, got {out}")
-    flat = []
-    for r in rows:
-        f = {k: v for k, v in r.items() if k != "top"}
-        for i, t in enumerate(r["top"], 1):
-            f[f"top{i}"], f[f"top{i}_probability"] = t["class"], t["probability"]
-        flat.append(f)
-    keys: list[str] = []
-    for f in flat:
-        keys += [k for k in f if k not in keys]
-    with out.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=keys)
-        w.writeheader()
-        w.writerows(flat)
-    return out
-
-
-def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
-    t0 = time.perf_counter()
-    out = fn(*args, **kwargs)
-    return out, time.perf_counter() - t0
