@@ -22,7 +22,6 @@ background, normalisation) runs in torch in every case; the graph takes its outp
 from __future__ import annotations
 
 import collections
-import time
 from pathlib import Path
 from typing import Any
 
@@ -35,8 +34,8 @@ from convitac.deploy.runtime import (  # the torch-free pieces, shared with Onnx
     Prediction,
     as_frames,
     int8_onnx,
-    unshare_gemm_weights,
     timed,
+    unshare_gemm_weights,
     write_predictions,
 )
 from convitac.errors import DataError, UserError
