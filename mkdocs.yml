@@ -61,6 +61,7 @@ nav:
       - Fair comparison: reports/fair-comparison.md
   - Explain: explain.md
   - Use a trained model: deploy.md
+  - On a robot: on-a-robot.md
   - Performance: performance.md
   - Running on a cluster: cluster.md
   - Design notes and decisions: design.md

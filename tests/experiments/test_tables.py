@@ -267,6 +267,7 @@ def test_tables_run_on_a_prepared_real_dataset_cache(tmp_path):
     assert "data.protocol=default" in (tmp_path / "o" / "README.md").read_text()
 
 
+@pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
 def test_parallel_jobs_give_the_sequential_tables(tmp_path):
     from convitac.experiments.launch import Launch
 

@@ -46,23 +46,24 @@ def _study(out, name="tiny"):
 
 
 def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeypatch):
-    from convitac.engine import evaluate
+    from convitac.engine import modality
 
     space = _space(tmp_path)
     out = tmp_path / "out"
     scored = []
-    real_score = evaluate.score
+    real = modality.score_splits
 
-    def spy(model, ds, *a, **k):
-        scored.append(len(ds))
-        return real_score(model, ds, *a, **k)
+    def spy(model, splits, *a, **k):
+        scored.append(sorted(splits))
+        return real(model, splits, *a, **k)
 
-    monkeypatch.setattr("convitac.engine.train.score", spy)
+    monkeypatch.setattr("convitac.engine.train.score_splits", spy)
     res = run_tune([str(space)], "synthetic", [0], "smoke", out, 3, SMALL)
     info = res["tiny"]
     assert info["finished_trials"] == 3 and info["trials"] == 3
     study = _study(out)
-    assert len(scored) == 3  # one split scored per trial, val (train scores val and test)
+    # one scoring per trial, of train and val only: the test split never reaches the model
+    assert scored == [["train", "val"]] * 3
     # the untuned configuration is the first trial, so the search is never worse than none
     first = study.trials[0]
     assert first.user_attrs.get("untuned") and first.params["train.augment"] is False
@@ -149,6 +150,7 @@ def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
     assert len(trials) == 4  # 3 complete + the killed one: nothing else ran
 
 
+@pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
 def test_two_workers_share_one_sqlite_study(tmp_path):
     space = _space(tmp_path, SLOW)
     out = tmp_path / "out"

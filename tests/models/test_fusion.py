@@ -104,6 +104,7 @@ def _fit(model: nn.Module, v, t, target, steps: int = 600) -> float:
     return float(loss.detach()) / float(target.var())
 
 
+@pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
 def test_concat_and_sws_cannot_fit_each_other_as_they_fit_themselves():
     """Fit each family to another's outputs on fixed inputs; a reparametrisation would reach ~0.
 

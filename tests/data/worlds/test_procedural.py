@@ -113,6 +113,7 @@ def test_scene_outside_the_touched_object_is_the_same_for_a_look_alike_pair():
             assert np.abs(ha - hb).max() < 0.02, (m, slot, ha, hb)
 
 
+@pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
 def test_limits_single_modality_at_most_half_everywhere():
     lim = SyntheticWorld().limits(400_000)
     m = lim["material"]

@@ -42,6 +42,7 @@ def test_shapes_labels_and_a_deterministic_cache(world, chunk):
     }
 
 
+@pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
 def test_one_cache_root_keeps_worlds_of_other_settings_apart(world, chunk):
     other = SimWorld(
         **{**world._kwargs, "nuisance": 0.5}, cache=str(world.cache_root), progress=False
