@@ -278,7 +278,7 @@ def coerce(value: Any, tp: Any, key: str) -> Any:
 
 
 def _update_section(section: Any, values: dict[str, Any], prefix: str) -> None:
-    hints = _field_types(type(section))
+    hints = _field_types(type(section))  # type: ignore[arg-type]
     for key, value in values.items():
         if key not in hints:
             raise UserError(
@@ -573,7 +573,7 @@ def iter_fields(cfg: Config) -> typing.Iterator[tuple[str, Any, Any, str]]:
     """Yield ``(dotted_key, type, default, comment)`` for every leaf; used to build ``--help``."""
     for sec in dataclasses.fields(cfg):
         section = getattr(cfg, sec.name)
-        hints = _field_types(type(section))
+        hints = _field_types(type(section))  # type: ignore[arg-type]
         notes = field_comments(type(section))  # type: ignore[arg-type]
         for f in dataclasses.fields(section):
             yield (

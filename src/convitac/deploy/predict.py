@@ -34,6 +34,7 @@ from convitac.deploy.runtime import (  # the torch-free pieces, shared with Onnx
     Prediction,
     as_frames,
     int8_onnx,
+    spec_inputs,
     timed,
     unshare_gemm_weights,
     write_predictions,
@@ -131,16 +132,11 @@ class Predictor:
         set_attention(self.model, attention_kernel("auto", kind, None, False), include_cec=False)
         if kind == "cpu":
             set_patch_embed(self.model, "matmul")
-        self.spec = spec
         self.device = torch.device(device)
-        kw = spec["kwargs"]
-        inp = spec.get("input") or {}
-        self.image_size = int(inp.get("image_size", kw["img_size"]))
-        self.vision_frames = int(inp.get("vision_frames", kw["vision_frames"]))
-        self.touch_frames = int(inp.get("touch_frames", kw["touch_frames"]))
-        self.task = spec.get("task")
-        n = int(spec.get("num_classes") or kw["num_classes"])
-        self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
+        self.spec = spec
+        self.image_size, self.vision_frames, self.touch_frames, self.task, self.class_names = (
+            spec_inputs(spec)
+        )
 
     @classmethod
     def from_pretrained(

@@ -164,6 +164,21 @@ def write_predictions(preds: Sequence[Prediction], out: Path) -> Path:
     return out
 
 
+def spec_inputs(spec: dict[str, Any]) -> tuple[int, int, int, str | None, list[str]]:
+    """What a predictor reads from an export's spec: ``(image_size, vision_frames,
+    touch_frames, task, class_names)`` (for :class:`OnnxPredictor` and ``Predictor`` alike)."""
+    kw = spec["kwargs"]
+    inp = spec.get("input") or {}
+    n = int(spec.get("num_classes") or kw["num_classes"])
+    return (
+        int(inp.get("image_size", kw["img_size"])),
+        int(inp.get("vision_frames", kw["vision_frames"])),
+        int(inp.get("touch_frames", kw["touch_frames"])),
+        spec.get("task"),
+        list(spec.get("class_names") or [str(i) for i in range(n)]),
+    )
+
+
 def timed(fn: Any, *args: Any, **kwargs: Any) -> tuple[Any, float]:
     """``fn(*args, **kwargs)`` and the seconds it took."""
     import time
@@ -190,15 +205,10 @@ class OnnxPredictor:
         graph = int8_onnx(export / "model.onnx") if precision == "int8" else export / "model.onnx"
         self.session = ort.InferenceSession(str(graph), providers=["CPUExecutionProvider"])
         self.spec = spec
-        kw = spec["kwargs"]
-        inp = spec.get("input") or {}
-        self.image_size = int(inp.get("image_size", kw["img_size"]))
-        self.vision_frames = int(inp.get("vision_frames", kw["vision_frames"]))
-        self.touch_frames = int(inp.get("touch_frames", kw["touch_frames"]))
-        self.task = spec.get("task")
-        n = int(spec.get("num_classes") or kw["num_classes"])
-        self.class_names = list(spec.get("class_names") or [str(i) for i in range(n)])
-        pre = inp.get("preprocess") or {}
+        self.image_size, self.vision_frames, self.touch_frames, self.task, self.class_names = (
+            spec_inputs(spec)
+        )
+        pre = (spec.get("input") or {}).get("preprocess") or {}
         self.background = str(pre.get("background", "none"))
         stats = pre.get("stats") or {m: (MEAN, STD) for m in ("vision", "touch")}
         self.stats = {
