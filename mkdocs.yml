@@ -59,6 +59,7 @@ nav:
       - Tables I-V: reports/tables.md
       - The CEC default: reports/cec-default.md
       - Fair comparison: reports/fair-comparison.md
+      - Modality use: reports/modality-use.md
   - Explain: explain.md
   - Use a trained model: deploy.md
   - On a robot: on-a-robot.md
