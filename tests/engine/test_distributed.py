@@ -104,9 +104,18 @@ CEC = ["--model.conditioning", "both", "--model.conditioning_source", "random_fr
        "--contrastive.encoder", "test_vit", "--model.token_grid", "2"]  # fmt: skip
 
 
+# SGD without warm-up or clipping: its step is proportional to the gradient, so gradients summed
+# over the ranks instead of averaged move the weights far beyond the tolerance (seen: a per-step
+# loss off by 2.0). Adam normalises the gradient's scale away, so does clipping to norm 1, and
+# under the default 1-epoch warm-up the steps are small: with those settings this test passed with
+# the summed gradients.
+LOUD = ["--train.optimizer", "sgd", "--train.lr", "0.5", "--train.warmup_epochs", "0",
+        "--train.grad_clip", "null"]  # fmt: skip
+
+
 @pytest.mark.parametrize("cache", ["true", "false"])
 def test_ddp_parity_with_cec_cached_and_uncached_tokens(tmp_path, cache):
-    _parity(tmp_path, [*CEC, "--train.cache_contrastive", cache], 1)
+    _parity(tmp_path, [*CEC, *LOUD, "--train.cache_contrastive", cache], 1)
 
 
 def test_ddp_spawn_is_refused_with_the_reason(capsys):
