@@ -254,3 +254,22 @@ def test_predict_under_onnxruntime_and_help_import_no_torch(model, tmp_path):
                  "--touch", *frames[2:], "--out", str(out_torch)]) == 0  # fmt: skip
     a, b = (json.loads(p.read_text()) for p in (out_onnx, out_torch))
     assert a["predicted"] == b["predicted"] and abs(a["probability"] - b["probability"]) < 1e-4
+
+
+def test_av1_on_request(tmp_path):
+    import av
+
+    cam, gel = videos(tmp_path, n_cam=12)
+    out = tmp_path / "ds"
+    assert main(record_args(out, cam, gel, "--codec", "av1", "--no-pace")) == 0
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["features"][GEL]["info"]["video.codec"] == "av1"
+    (ep,) = read_layout(str(out)).episodes
+    with av.open(str(ep.videos[GEL][0])) as c:
+        assert c.streams.video[0].codec_context.name in (
+            "libsvtav1",
+            "libdav1d",
+            "av1",
+            "libaom-av1",
+        )
+    assert main(verify_args(out)) == 0
