@@ -344,8 +344,8 @@ def predict_live(
     ``show`` opens a window where a display exists. Returns a summary."""
     sources = open_sources({"vision": vision, "touch": touch}, pace, stall_s)
     stream = predictor.stream(stride, top_k)
-    sink = open(out, "w") if out else sys.stdout  # noqa: SIM115 (closed below)
-    annot = _Annotator(video, predictor.image_size) if video else None
+    sink = open(out, "w") if out else sys.stdout  # closed below
+    annot = _Annotator(video) if video else None
     if show and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         print("note: --show needs a display; none here, so no window", file=sys.stderr)
         show = False
@@ -448,7 +448,7 @@ def _side_by_side(vision: np.ndarray, touch: np.ndarray, text: str) -> np.ndarra
 class _Annotator:
     """An mp4 of the annotated side-by-side frames (``predict --live --video OUT.mp4``)."""
 
-    def __init__(self, path: str | Path, size: int) -> None:
+    def __init__(self, path: str | Path) -> None:
         self.av = optional_module("av", "video", "--video")
         self.path = Path(path)
         self.container: Any = None

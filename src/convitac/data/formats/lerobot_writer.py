@@ -145,6 +145,7 @@ class LeRobotWriter:
         self.tasks: list[str] = []
         self.rows: list[dict[str, Any]] = []  # the frame table's rows, every episode
         self.videos: dict[str, _Video] = {}
+        self.shapes: dict[str, tuple[int, int]] = {}  # each key's frame (height, width)
         self.task = ""
         self._open()
 
@@ -250,7 +251,7 @@ class LeRobotWriter:
         for v in self.videos.values():
             try:
                 v.container.close()
-            except Exception:
+            except Exception:  # an encoder left mid-frame: its file is removed next
                 pass
             v.path.with_name(f".{v.path.name}.partial").unlink(missing_ok=True)
         self.videos = {}
@@ -262,11 +263,12 @@ class LeRobotWriter:
         if empty:
             self.abort()
             raise DataError(f"the episode has no frames of {', '.join(empty)}: nothing was kept")
-        for v in self.videos.values():
+        for key, v in self.videos.items():
             for packet in v.stream.encode():
                 v.container.mux(packet)
             v.container.close()
             v.path.with_name(f".{v.path.name}.partial").replace(v.path)
+            self.shapes.setdefault(key, v.shape)
         e = self.num_episodes
         if self.task not in self.tasks:
             self.tasks.append(self.task)
@@ -350,7 +352,7 @@ class LeRobotWriter:
         features: dict[str, Any] = {}
         old = (self.info or {}).get("features", {})
         for key in self.keys:
-            shape = old.get(key, {}).get("shape") or list(self._shape(key))
+            shape = old.get(key, {}).get("shape") or [*self.shapes[key], 3]
             features[key] = {
                 "dtype": "video",
                 "shape": shape,
@@ -387,10 +389,3 @@ class LeRobotWriter:
             "features": features,
         }
         return self.info
-
-    def _shape(self, key: str) -> tuple[int, int, int]:
-        """A key's frame shape, read from its first episode's video."""
-        path = self.root / VIDEO_PATH.format(video_key=key, chunk_index=0, file_index=0)
-        with self.av.open(str(path)) as c:
-            s = c.streams.video[0]
-            return int(s.height), int(s.width), 3
