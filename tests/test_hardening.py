@@ -140,10 +140,13 @@ def test_eval_json_names_what_was_scored(trained, tmp_path):
     assert again["class_names"] == report["class_names"]
 
 
-def test_every_run_directory_has_curves_and_a_confusion_png_with_one_file_mode(trained):
+def test_every_run_directory_has_curves_and_a_confusion_png_with_one_file_mode(draws, tmp_path):
+    cfg = build_config(None, {**TINY, "run.out_dir": str(tmp_path), "run.name": "m",
+                              "model.conditioning": "none", "train.epochs": 2})  # fmt: skip
+    run = train(cfg)["run_dir"]
     for name in ("curves.png", "confusion.png"):
-        assert (trained / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    modes = {f.relative_to(trained): stat.S_IMODE(f.stat().st_mode) for f in trained.rglob("*") if f.is_file()}  # fmt: skip
+        assert (run / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    modes = {f.relative_to(run): stat.S_IMODE(f.stat().st_mode) for f in run.rglob("*") if f.is_file()}  # fmt: skip
     assert len(set(modes.values())) == 1, modes
 
 

@@ -7,6 +7,7 @@ name the key and list the valid ones (nanoGPT's rule: a typo must never be silen
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import functools
 import math
@@ -325,6 +326,13 @@ def preset_names() -> list[str]:
     )
 
 
+@functools.lru_cache(maxsize=64)
+def _parsed(text: str) -> Any:
+    # a preset is read for every config built (every cell of a study, every CLI parser): parsed
+    # once per text, with libyaml where PyYAML has it; callers get a copy they may change
+    return yaml.load(text, Loader=getattr(yaml, "CSafeLoader", yaml.SafeLoader))
+
+
 def load_preset(name_or_path: str) -> dict[str, Any]:
     """Read a shipped preset by name (``demo``) or any YAML file by path."""
     path = Path(name_or_path)
@@ -339,7 +347,7 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
             f"({', '.join(preset_names())})"
         )
     try:
-        data = yaml.safe_load(text) or {}
+        data = copy.deepcopy(_parsed(text)) or {}
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f" line {mark.line + 1}, column {mark.column + 1}" if mark else ""

@@ -266,14 +266,6 @@ def test_onnx_export_of_the_baselines(tmp_path, name):
     assert onnx_parity(model, path, batch=2) < 1e-4
 
 
-def test_cli_export_onnx_of_a_run(trained, capsys):
-    pytest.importorskip("onnxruntime")
-    _, res, _ = trained
-    assert main(["export", str(res["run_dir"]), "--format", "onnx"]) == 0
-    assert "max |logit diff|" in capsys.readouterr().out
-    assert (res["run_dir"] / "export" / "model.onnx").is_file()
-
-
 def test_a_video_shorter_than_one_window_is_an_error(trained, tmp_path):
     from tests.data.fixtures import write_video
 
@@ -309,7 +301,10 @@ def test_runtimes_give_the_same_predictions_and_auto_takes_onnxruntime(trained, 
     assert torch_only.runtime == "torch"
     with pytest.raises(UserError, match="needs an export with model.onnx"):
         Predictor.from_pretrained(export, runtime="onnxruntime")
+    capsys.readouterr()
     assert main(["export", str(res["run_dir"]), "--out", str(export), "--format", "onnx"]) == 0
+    assert "max |logit diff|" in capsys.readouterr().out  # the export checks its own parity
+    assert (export / "model.onnx").is_file()
     auto = Predictor.from_pretrained(export)
     assert auto.runtime == "onnxruntime"
     rng = np.random.default_rng(0)

@@ -113,7 +113,8 @@ LOUD = ["--train.optimizer", "sgd", "--train.lr", "0.5", "--train.warmup_epochs"
         "--train.grad_clip", "null"]  # fmt: skip
 
 
-@pytest.mark.parametrize("cache", ["true", "false"])
+# the default (tokens cached once) in make test; computed every step in make test-all
+@pytest.mark.parametrize("cache", ["true", pytest.param("false", marks=pytest.mark.slow)])
 def test_ddp_parity_with_cec_cached_and_uncached_tokens(tmp_path, cache):
     _parity(tmp_path, [*CEC, *LOUD, "--train.cache_contrastive", cache], 1)
 

@@ -236,7 +236,7 @@ def test_a_killed_parent_takes_its_workers_with_it(tmp_path):
 
     cmd = [sys.executable, "-m", "convitac", "study", "--variants", "no_cec,learned",
            "--seeds", "0", "1", "--out", str(tmp_path / "s"), "--jobs", "2",
-           "--synthetic.num_samples", "1500", "--synthetic.num_objects", "60",
+           "--synthetic.num_samples", "400", "--synthetic.num_objects", "60",
            "--data.image_size", "32", "--data.vision_frames", "2", "--data.touch_frames", "2",
            "--model.name", "test_convitac", "--train.epochs", "50", "--run.progress", "false"]  # fmt: skip
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

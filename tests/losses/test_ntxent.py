@@ -61,6 +61,7 @@ def test_errors():
 def _worker(rank, world, port, z0, z1, out):
     import torch.distributed as dist
 
+    torch.set_num_threads(1)  # a forked child keeps none of the parent's OpenMP pool
     os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     dist.init_process_group("gloo", rank=rank, world_size=world)
     b = z0.shape[0] // world
@@ -83,7 +84,11 @@ def test_gathered_loss_equals_the_global_batch_loss():
         port = s.getsockname()[1]
     manager = mp.Manager()
     out = manager.dict()
-    mp.spawn(_worker, args=(2, port, z0, z1, out), nprocs=2, join=True)
+    # forked, not spawned: the workers start with torch already imported (seconds less), and
+    # touch nothing but gloo and this tiny loss
+    mp.start_processes(
+        _worker, args=(2, port, z0, z1, out), nprocs=2, join=True, start_method="fork"
+    )
     g0, g1 = z0.clone().requires_grad_(True), z1.clone().requires_grad_(True)
     full = NTXentLoss(0.2)(g0, g1)
     full.backward()
