@@ -213,3 +213,30 @@ def test_tables_take_the_fitting_space_and_refuse_unequal_budgets(tmp_path):
     )
     with pytest.raises(ValueError, match="unequal tuning budgets"):
         tuned_spaces(tmp_path)
+
+
+def test_startup_trials_default_to_half_the_budget_and_reach_the_sampler(tmp_path, monkeypatch):
+    from convitac.errors import UserError
+    from convitac.experiments import tune
+
+    assert [tune.startup_trials(n) for n in (2, 8, 16, 40)] == [4, 4, 8, 10]
+    assert tune.startup_trials(16, 3) == 3
+    with pytest.raises(UserError, match="--startup-trials must be >= 1, got 0"):
+        tune.startup_trials(16, 0)
+    seen = []
+    monkeypatch.setattr(tune, "_workers", lambda setting, launch: seen.append(setting))
+    monkeypatch.setattr(tune, "write_outputs", lambda *a: {})
+    space = _space(tmp_path)
+    for startup in (None, 4):
+        run_tune(
+            [str(space)], "synthetic", [0], "smoke", tmp_path / "o", 16, SMALL, startup=startup
+        )
+    default, four = seen
+    assert default.startup == 8 and four.startup == 4
+    monkeypatch.setattr(tune, "make_storage", lambda url: optuna.storages.InMemoryStorage())
+    assert tune.open_study(default).sampler._n_startup_trials == 8  # what TPE is given
+    # another start-up count is another search; 4 (every study's before) keeps its old name
+    assert default.study_name != four.study_name
+    spec, base = load_space(space), build_config(None, {})
+    old = tune.study_name(spec, base, {}, [0], 16, "median", 0)
+    assert tune.study_name(spec, base, {}, [0], 16, "median", 0, 4) == old

@@ -126,6 +126,7 @@ def cmd_tune(args: argparse.Namespace, cfg: Config) -> int:
         args.pruner,
         args.sampler_seed,
         command_line(),
+        args.startup_trials,
     )
     for name, info in res.items():
         print(
@@ -301,6 +302,13 @@ def register(cmds: Commands) -> None:
         help="median | hyperband | none: fed each epoch's val accuracy",
     )
     p.add_argument("--sampler-seed", type=int, default=0, help="the TPE sampler's seed")
+    p.add_argument(
+        "--startup-trials",
+        type=positive_int,
+        default=None,
+        help="random trials before TPE models the results (default: half of --trials, "
+        "at least 4, at most 10)",
+    )
     p.add_argument(
         "--storage",
         default=None,

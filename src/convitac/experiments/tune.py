@@ -162,6 +162,7 @@ class Setting:
     storage: str
     pruner: str
     sampler_seed: int
+    startup: int = 4  # random trials before TPE models the results
 
     def row(self) -> dict[str, Any]:
         s = self.space
@@ -287,7 +288,9 @@ def finished_trials(study: Any) -> list[Any]:
 def open_study(setting: Setting, worker: int = 0) -> Any:
     optuna = optuna_module()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    sampler = optuna.samplers.TPESampler(seed=setting.sampler_seed + worker, n_startup_trials=4)
+    sampler = optuna.samplers.TPESampler(
+        seed=setting.sampler_seed + worker, n_startup_trials=setting.startup
+    )
     pruner = {
         "median": lambda: optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=3),
         "hyperband": lambda: optuna.pruners.HyperbandPruner(min_resource=3),
@@ -420,16 +423,26 @@ def _run(study: Any, trial: Any, setting: Setting) -> int:
 
 
 # ---- the command --------------------------------------------------------------------------------
+def startup_trials(trials: int, asked: int | None = None) -> int:
+    """TPE's random start-up trials: ``asked``, or half the budget, at least 4 and at most 10
+    (Optuna's own default is 10). With 4 of 16, one search drew the same batch size in all of its
+    4 random trials and TPE never left it (``docs/reports/fair-comparison.md``)."""
+    if asked is None:
+        return max(4, min(10, trials // 2))
+    if asked < 1:
+        raise UserError(f"--startup-trials must be >= 1, got {asked}")
+    return asked
+
+
 def study_name(space: dict[str, Any], base: Config, budget: dict[str, Any], seeds: Sequence[int],
-               trials: int, pruner: str, sampler_seed: int) -> str:  # fmt: skip
+               trials: int, pruner: str, sampler_seed: int, startup: int = 4) -> str:  # fmt: skip
     """The space's name and a hash of everything its trials depend on."""
     from convitac.experiments.launch import _identity
 
-    blob = json.dumps(
-        [space, _identity(base), budget, list(seeds), trials, pruner, sampler_seed],
-        sort_keys=True,
-        default=str,
-    )
+    ident = [space, _identity(base), budget, list(seeds), trials, pruner, sampler_seed]
+    if startup != 4:  # 4 was every study's before it could be set: their names stay as they were
+        ident.append({"startup_trials": startup})
+    blob = json.dumps(ident, sort_keys=True, default=str)
     return f"{space['name']}-{hashlib.sha1(blob.encode()).hexdigest()[:10]}"
 
 
@@ -447,8 +460,11 @@ def run_tune(
     pruner: str = "median",
     sampler_seed: int = 0,
     command: str | None = None,
+    startup: int | None = None,
 ) -> dict[str, Any]:
-    """Tune every space with ``trials`` finished trials each; returns ``{space: best.json dict}``."""
+    """Tune every space with ``trials`` finished trials each; returns ``{space: best.json dict}``.
+
+    ``startup``: TPE's random start-up trials (default :func:`startup_trials` of ``trials``)."""
     from convitac.experiments.tables import base_config, load_budget
 
     optuna_module()
@@ -456,6 +472,7 @@ def run_tune(
         raise UserError(f"--trials must be >= 1, got {trials}")
     if pruner not in PRUNERS:
         raise UserError(f"--pruner must be one of {', '.join(PRUNERS)}, got {pruner!r}")
+    startup = startup_trials(trials, startup)
     if not seeds:
         raise UserError("--seeds: at least one seed")
     launch = launch or Launch()
@@ -481,10 +498,13 @@ def run_tune(
             seeds=list(seeds),
             out=str(out),
             trials=trials,
-            study_name=study_name(space, base, budget, seeds, trials, pruner, sampler_seed),
+            study_name=study_name(
+                space, base, budget, seeds, trials, pruner, sampler_seed, startup
+            ),
             storage=url,
             pruner=pruner,
             sampler_seed=sampler_seed,
+            startup=startup,
         )
         setting.trial_config({}, seeds[0])  # the family and its base build a valid config
         settings.append(setting)
@@ -593,6 +613,7 @@ def write_outputs(
         "preset_overrides": over,
         "pruner": setting.pruner,
         "sampler": f"TPE (seed {setting.sampler_seed} + worker index)",
+        "startup_trials": setting.startup,
         "study_name": setting.study_name,
         "storage": setting.storage,
         "command": command,
