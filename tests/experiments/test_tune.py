@@ -121,7 +121,7 @@ def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
     space = _space(tmp_path, SLOW)
     out = tmp_path / "out"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(_tune_cmd(space, out, 2), env=env, stdout=subprocess.DEVNULL)
+    proc = subprocess.Popen(_tune_cmd(space, out, 3), env=env, stdout=subprocess.DEVNULL)
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
@@ -136,10 +136,10 @@ def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
     }
     killed = [t for t in _study(out).trials if t.state.name == "RUNNING"]
     assert len(before) == 1 and len(killed) == 1
-    subprocess.run(_tune_cmd(space, out, 2), env=env, check=True, stdout=subprocess.DEVNULL)
+    subprocess.run(_tune_cmd(space, out, 3), env=env, check=True, stdout=subprocess.DEVNULL)
     trials = _study(out).trials
     complete = [t for t in trials if t.state.name == "COMPLETE"]
-    assert len(complete) == 2  # none lost
+    assert len(complete) == 3  # none lost
     for number, when in before.items():  # the finished one was not computed again
         assert trials[number].datetime_complete == when
     dead = trials[killed[0].number]
@@ -147,7 +147,7 @@ def test_kill_9_then_rerun_loses_no_trial_and_computes_none_twice(tmp_path):
     retry = [t for t in complete if t.user_attrs.get("retry_of") == dead.number]
     # queued again and run once, with the parameters it had drawn (none if killed before)
     assert len(retry) == 1 and all(retry[0].params[k] == v for k, v in dead.params.items())
-    assert len(trials) == 3  # 2 complete + the killed one: nothing else ran
+    assert len(trials) == 4  # 3 complete + the killed one: nothing else ran
 
 
 @pytest.mark.slow  # make test-all: keeps make test within about 3 minutes
