@@ -162,7 +162,7 @@ class Setting:
     storage: str
     pruner: str
     sampler_seed: int
-    startup: int = 4  # random trials before TPE models the results
+    startup: int  # random trials before TPE models the results (startup_trials)
 
     def row(self) -> dict[str, Any]:
         s = self.space
