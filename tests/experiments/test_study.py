@@ -232,6 +232,45 @@ def test_label_fractions_share_stage1_and_subset_objects_by_class(tmp_path):
     assert "labels of 25% of the training objects" in (tmp_path / "results.md").read_text()
 
 
+def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_path):
+    from convitac.data import create_dataset
+    from convitac.errors import UserError
+    from convitac.experiments.study import data_points
+
+    cfg = build_config(None, {**TINY, "synthetic.num_objects": 48, "synthetic.num_samples": 192})
+    points = data_points(cfg, [1.0, 0.5], [96, 192])
+    assert [(p.samples, p.objects, p.fraction) for p in points] == [
+        (192, 48, 1.0),
+        (192, 48, 0.5),
+        (96, 24, 1.0),
+        (96, 24, 0.5),
+    ]  # fmt: skip: 4 samples per object at every size, largest first
+    assert [p.suffix for p in points] == ["@n192", "@n192@0.5", "@n96", "@n96@0.5"]
+    plain = run_study(cfg, ["no_cec", "cec"], [0], tmp_path, progress=False)
+    res = run_study(cfg, ["no_cec", "cec"], [0], tmp_path, progress=False, data_sizes=[96, 192])
+    rows = {(int(r["num_samples"]), r["variant"]): r for r in res["rows"]}
+    assert {(n, int(r["num_objects"])) for (n, _), r in rows.items()} == {(96, 24), (192, 48)}
+    small = build_config(None, {**TINY, "synthetic.num_objects": 24, "synthetic.num_samples": 96})
+    for n, c in ((96, small), (192, cfg)):
+        assert rows[n, "cec"]["train_samples"] == len(create_dataset(c)["train"])
+    assert rows[96, "cec"]["train_samples"] < rows[192, "cec"]["train_samples"]
+    # the config's own size is the plain study's cell (the same key: taken from the store)
+    assert {r["cell"] for r in plain["rows"]} == {rows[192, v]["cell"] for v in ("no_cec", "cec")}
+    assert res["summary"]["cec"]["test_accuracy"][0] == rows[192, "cec"]["test_accuracy"]
+    runs = tmp_path / "runs" / "seed0"
+    assert len(list(runs.glob("s1-*"))) == 2  # one Stage 1 per size
+    assert len(list(runs.glob("no_cec@n96-*"))) == 1 and not list(runs.glob("no_cec@n192-*"))
+    assert (tmp_path / "data_scaling.png").is_file()
+    md = (tmp_path / "results.md").read_text()
+    assert "(a world of 96 samples, 24 objects)" in md
+    assert json.loads((tmp_path / "study.json").read_text())["data_sizes"] == [192, 96]
+    with pytest.raises(UserError, match="--data-sizes must be positive"):
+        data_points(cfg, [1.0], [0])
+    real = build_config(None, {**TINY, "data.dataset": "folder"})
+    with pytest.raises(UserError, match="scales the synthetic world; data.dataset is 'folder'"):
+        data_points(real, [1.0], [800])
+
+
 def test_one_seed_prints_no_interval_rather_than_nan():
     from convitac.experiments.study import format_summary, summarize
 

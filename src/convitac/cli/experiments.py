@@ -61,6 +61,7 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
         launch_from_args(args),
         command_line(),
         [h for item in args.hypotheses for h in item.split(",") if h] if args.hypotheses else None,
+        args.data_sizes,
     )
     print(res["files"]["md"].read_text())
     print("files: " + ", ".join(str(f) for f in res["files"].values()))
@@ -211,6 +212,14 @@ def register(cmds: Commands) -> None:
         default=[1.0],
         help="labelled shares of the training objects for Stage 2 (label efficiency), e.g. "
         "0.02 0.05 0.1 0.25 1; Stage 1 always sees every training pair",
+    )
+    p.add_argument(
+        "--data-sizes",
+        nargs="+",
+        type=int,
+        default=None,
+        help="data scaling (synthetic worlds): synthetic.num_samples per point, e.g. 800 1600 3200 "
+        "6400, num_objects scaled alike; every split and Stage 1 grow with it",
     )
     p.add_argument(
         "--tuned",

@@ -361,6 +361,7 @@ def train(
             "val": None,
             "test": None,
             "epochs_run": int(summary.get("epochs_run", t.epochs)),
+            "train_samples": len(data.train),  # the labelled training samples Stage 2 saw
         }
         if fabric.is_global_zero:
             result.update(finish(cfg, model, spec, data, run_dir.path, fabric, amp))

@@ -163,6 +163,7 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
         "test_chance": res["test"]["chance"] if res.get("test") else None,
         "best_epoch": res.get("best_epoch"),
         "epochs_run": res.get("epochs_run"),
+        "train_samples": res.get("train_samples"),
         "params_mib": res.get("params_mib"),
         "trainable_mib": res.get("trainable_mib"),
         "best_test_over_epochs": res.get("best_test_over_epochs"),

@@ -1,5 +1,5 @@
-"""``convitac study``: variants x seeds (x labelled fractions), selected on val, tested once,
-compared in pairs.
+"""``convitac study``: variants x seeds (x labelled fractions x world sizes), selected on val,
+tested once, compared in pairs.
 
 For each seed the world, its object split and every initialisation change with the seed
 (``synthetic.seed``, ``data.split_seed`` and ``run.seed`` are all set to it). Within a seed every
@@ -12,12 +12,18 @@ Label efficiency (``label_fractions``): Stage 1 sees every training pair without
 sees the labels of a class-stratified share of the training objects (``train.label_fraction``),
 the same objects for every variant of a seed.
 
+Data scaling (``data_sizes``, the synthetic worlds only): the world is generated at each size,
+``synthetic.num_samples`` = n with ``synthetic.num_objects`` scaled alike (the config's samples per
+object kept), so every split grows with it and Stage 1 is pretrained on each size's training pairs.
+The two axes are the study's data points (:class:`Point`); given both, every pair is run.
+
 Cells are keyed by the hash of their resolved configuration and kept in the results store
 (:mod:`~convitac.experiments.store`): a rerun skips what is there, and a rerun under another
 configuration computes new cells instead of mixing rows. Outputs in ``out``: ``results.csv``
 (one row per cell of this configuration), ``results.md`` (per variant mean ± std; against the
 reference, the paired difference with its 95% t interval, W/T/L and Holm-adjusted p), ``study.png``
 (test accuracy per variant, one line per seed), ``label_efficiency.png`` (with several fractions),
+``data_scaling.png`` (with several sizes),
 ``study.json`` (command, configuration, code version) and ``runs/`` (every run directory).
 """
 
@@ -25,9 +31,11 @@ from __future__ import annotations
 
 import copy
 import csv
+import itertools
 import json
 import math
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -72,6 +80,9 @@ COLUMNS = [
     "seed",
     "variant",
     "label_fraction",
+    "num_samples",
+    "num_objects",
+    "train_samples",
     "val_accuracy",
     "val_macro_f1",
     "test_accuracy",
@@ -176,6 +187,68 @@ def seed_config(cfg: Config, seed: int) -> Config:
     return c
 
 
+@dataclass(frozen=True)
+class Point:
+    """One point on the study's data axes: the labelled share of the training objects and, for a
+    data-scaling study, the synthetic world's size (``None``: the config's)."""
+
+    fraction: float = 1.0
+    samples: int | None = None
+    objects: int | None = None
+
+    def apply(self, cfg: Config) -> None:
+        override(cfg, "train.label_fraction", self.fraction)
+        if self.samples is not None:
+            override(cfg, "synthetic.num_samples", self.samples)
+            override(cfg, "synthetic.num_objects", self.objects)
+
+    @property
+    def suffix(self) -> str:
+        """The run name's tail: ``@n800`` for a world size, ``@0.25`` for a labelled share, both
+        in that order; none for the config's world with every label."""
+        return (f"@n{self.samples}" if self.samples is not None else "") + (
+            f"@{self.fraction:g}" if self.fraction < 1 else ""
+        )
+
+    @property
+    def title(self) -> str:
+        parts = []
+        if self.samples is not None:
+            parts.append(f"a world of {self.samples} samples, {self.objects} objects")
+        if self.fraction < 1:
+            parts.append(f"labels of {100 * self.fraction:g}% of the training objects")
+        return "; ".join(parts)
+
+
+def data_points(
+    cfg: Config, label_fractions: Sequence[float], data_sizes: Sequence[int] | None
+) -> list[Point]:
+    """Every (world size, labelled share) pair, largest first; the first is the study's headline.
+
+    A size scales ``synthetic.num_objects`` with ``synthetic.num_samples`` (rounded): the config's
+    samples per object at every size, so a bigger world has more objects, not more views of the
+    same ones."""
+    fractions = sorted({float(f) for f in label_fractions}, reverse=True)
+    if not fractions or any(not 0 < f <= 1 for f in fractions):
+        raise UserError(f"--label-fractions must be in (0, 1], got {list(label_fractions)}")
+    if not data_sizes:
+        return [Point(f) for f in fractions]
+    if cfg.data.dataset != "synthetic":
+        raise UserError(
+            f"--data-sizes scales the synthetic world; data.dataset is {cfg.data.dataset!r} (a "
+            "real dataset has the size it has: use --label-fractions for fewer labels)"
+        )
+    if any(int(n) != n or n < 1 for n in data_sizes):
+        raise UserError(f"--data-sizes must be positive sample counts, got {list(data_sizes)}")
+    per_object = cfg.synthetic.num_samples / cfg.synthetic.num_objects
+    sizes = sorted({int(n) for n in data_sizes}, reverse=True)
+    points = []
+    for n, f in itertools.product(sizes, fractions):
+        objects = max(1, round(n / per_object))
+        points.append(Point(f, n, objects))
+    return points
+
+
 def read_results(path: Path) -> list[dict[str, Any]]:
     if not path.is_file():
         return []
@@ -209,10 +282,13 @@ def run_study(
     launch: Launch | None = None,
     command: str | None = None,
     hypotheses: Sequence[str] | None = None,
+    data_sizes: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the study; returns ``{"rows", "summary", "files"}``.
 
     ``hypotheses`` (``A-B`` each) is the Holm family; by default :data:`HYPOTHESES` where present.
+    ``label_fractions`` and ``data_sizes`` are the data axes (:func:`data_points`); the headline
+    summary, ``study.png`` and the hypotheses are those of the full labels at the largest size.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -224,9 +300,7 @@ def run_study(
     if reference not in parsed:
         raise UserError(f"reference {reference!r} is not one of the variants {names}")
     family = hypotheses_for(names, reference, hypotheses)
-    fractions = sorted({float(f) for f in label_fractions}, reverse=True)
-    if not fractions or any(not 0 < f <= 1 for f in fractions):
-        raise UserError(f"--label-fractions must be in (0, 1], got {list(label_fractions)}")
+    points = data_points(cfg, label_fractions, data_sizes)
     for name, over in parsed.items():
         bad = [k for k in over if k.split(".")[0] in ("data", "synthetic")]
         if bad:
@@ -239,20 +313,19 @@ def run_study(
     from convitac.engine.loop import git_sha
 
     started = (datetime.now().isoformat(timespec="seconds"), git_sha())  # the code that runs
-    cells: list[tuple[int, float, str, str]] = []  # (seed, fraction, variant, cell key)
+    cells: list[tuple[int, Point, str, str]] = []  # (seed, data point, variant, cell key)
     jobs = []
     for seed in seeds:
-        for fraction in fractions:
+        for point in points:
             for name in names:
                 c = seed_config(cfg, seed)
                 for key, value in parsed[name].items():
                     override(c, key, value)
-                override(c, "train.label_fraction", fraction)
+                point.apply(c)
                 c.run.progress = False if not progress else c.run.progress
-                run = f"seed{seed}/{name}" + (f"@{fraction:g}" if fraction < 1 else "")
-                js = jobs_for(validate(c), run)
+                js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
-                cells.append((seed, fraction, name, js[-1].key))
+                cells.append((seed, point, name, js[-1].key))
     total = len({j.key for j in jobs})
     bar = tqdm(total=total, desc="study", unit="job", disable=not progress)
 
@@ -263,39 +336,46 @@ def run_study(
     store = execute(jobs, out, launch, tick)
     bar.close()
     rows = []
-    for seed, fraction, name, key in cells:
+    at: dict[Point, list[dict[str, Any]]] = {p: [] for p in points}
+    synthetic = cfg.data.dataset == "synthetic"
+    for seed, point, name, key in cells:
         r = store.get(key)
         assert r is not None, key  # execute() raised if any job is missing
-        rows.append({**r, "seed": seed, "variant": name, "label_fraction": fraction, "cell": key})
-        rows[-1]["not_trained"] = int(not_trained(r.get("best_epoch"), r.get("epochs_run")))
+        row = {**r, "seed": seed, "variant": name, "label_fraction": point.fraction, "cell": key}
+        if synthetic:  # the world each cell saw
+            row["num_samples"] = point.samples or cfg.synthetic.num_samples
+            row["num_objects"] = point.objects or cfg.synthetic.num_objects
+        row["not_trained"] = int(not_trained(r.get("best_epoch"), r.get("epochs_run")))
+        rows.append(row)
+        at[point].append(row)
     _write_results(out / "results.csv", rows)
-    summaries = {
-        f: summarize([r for r in rows if r["label_fraction"] == f], names, reference)
-        for f in fractions
-    }
+    summaries = {p: summarize(at[p], names, reference) for p in points}
     (out / "results.md").write_text(
         "".join(
-            format_summary(
-                summaries[f],
-                [r for r in rows if r["label_fraction"] == f],
-                reference,
-                f if len(fractions) > 1 else None,
-                family,
-            )
-            for f in fractions
+            format_summary(summaries[p], at[p], reference, p.title or None, family) for p in points
         )  # fmt: skip
     )
+    fractions = sorted({p.fraction for p in points}, reverse=True)
+    sizes = sorted({p.samples for p in points if p.samples is not None}, reverse=True)
     _write_meta(
-        out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started, family
-    )
-    full = [r for r in rows if r["label_fraction"] == fractions[0]]
+        out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started, family,
+        sizes,
+    )  # fmt: skip
+    full = at[points[0]]
     files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
     files["png"] = plot_study(full, names, out / "study.png")
-    if len(fractions) > 1:
-        files["label_efficiency"] = plot_label_efficiency(rows, names, out / "label_efficiency.png")
+    top = points[0].samples
+    if len(fractions) > 1:  # at the largest size
+        these = [r for p in points if p.samples == top for r in at[p]]
+        files["label_efficiency"] = plot_label_efficiency(
+            these, names, out / "label_efficiency.png"
+        )
+    if len(sizes) > 1:  # with every label
+        these = [r for p in points if p.fraction == fractions[0] for r in at[p]]
+        files["data_scaling"] = plot_data_scaling(these, names, out / "data_scaling.png")
     return {
         "rows": rows,
-        "summary": summaries[fractions[0]],
+        "summary": summaries[points[0]],
         "hypotheses": hypothesis_tests(full, family),
         "summaries": summaries,
         "files": files,
@@ -313,6 +393,7 @@ def _write_meta(
     damaged: dict[str, str],
     started: tuple[str, str],
     family: Sequence[tuple[str, str]] = (),
+    sizes: Sequence[int] = (),
 ) -> None:
     """``study.json``: what was run, by which command and code, when."""
     import torch
@@ -329,6 +410,7 @@ def _write_meta(
         "variants": variants,
         "seeds": list(seeds),
         "label_fractions": list(fractions),
+        "data_sizes": list(sizes),
         "reference": reference,
         "hypotheses": [f"{a} - {b}" for a, b in family],
         "config": cfg.to_dict(),
@@ -420,11 +502,12 @@ def format_summary(
     summary: Mapping[str, Any],
     rows: Sequence[Mapping[str, Any]],
     reference: str,
-    fraction: float | None = None,
+    point: str | None = None,
     hypotheses: Sequence[tuple[str, str]] | None = None,
 ) -> str:
+    """The Markdown of one data point (``point``: its title, e.g. ``Point.title``)."""
     seeds = sorted({int(r["seed"]) for r in rows})
-    title = f" (labels of {100 * fraction:g}% of the training objects)" if fraction else ""
+    title = f" ({point})" if point else ""
     family = (
         list(hypotheses) if hypotheses is not None else hypotheses_for(list(summary), reference)
     )
@@ -641,6 +724,45 @@ def plot_label_efficiency(
 ) -> Path:
     """Test accuracy against the labelled share of training objects, per variant: the mean over
     seeds with its 95% t interval."""
+    fractions = sorted({float(r["label_fraction"]) for r in rows})
+    return _plot_axis(
+        rows, variants, path, "label_fraction", {f: f for f in fractions},
+        {f: f"{100 * f:g}%" for f in fractions},
+        "labelled share of the training objects (Stage 2)", "label efficiency",
+    )  # fmt: skip
+
+
+def plot_data_scaling(
+    rows: Sequence[Mapping[str, Any]], variants: Sequence[str], path: Path
+) -> Path:
+    """Test accuracy against the training samples, per variant (one point per world size, placed
+    at its mean training-split size over the seeds): the mean over seeds, 95% t interval."""
+    sizes = sorted({int(float(r["num_samples"])) for r in rows})
+    where: dict[float, float] = {}
+    ticks: dict[float, str] = {}
+    for n in sizes:
+        seen = [r.get("train_samples") for r in rows if int(float(r["num_samples"])) == n]
+        counts = [float(x) for x in seen if x not in (None, "")]
+        where[n] = sum(counts) / len(counts) if len(counts) == len(seen) else float(n)
+        ticks[n] = f"{where[n]:.0f}" if len(counts) == len(seen) else f"world {n}"
+    return _plot_axis(
+        rows, variants, path, "num_samples", where, ticks,
+        "training samples (the world's size scaled, objects alike)", "data scaling",
+    )  # fmt: skip
+
+
+def _plot_axis(
+    rows: Sequence[Mapping[str, Any]],
+    variants: Sequence[str],
+    path: Path,
+    key: str,
+    where: Mapping[float, float],
+    ticks: Mapping[float, str],
+    xlabel: str,
+    name: str,
+) -> Path:
+    """Test accuracy along one data axis: each row's ``key`` picks its point, drawn at
+    ``where[point]`` (log scale); cells that did not train are crossed and counted."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -648,38 +770,38 @@ def plot_label_efficiency(
 
     from convitac.experiments.stats import t_quantile_975
 
-    fractions = sorted({float(r["label_fraction"]) for r in rows})
     fig, ax = plt.subplots(figsize=(5.4, 3.8), dpi=110)
     for v in variants:
         xs, ys, lo, hi = [], [], [], []
         marks = []
-        for f in fractions:
-            cells = [r for r in rows if r["variant"] == v and float(r["label_fraction"]) == f]
+        for point, x in where.items():
+            cells = [r for r in rows if r["variant"] == v and float(r[key]) == point]
             vals = [float(r["test_accuracy"]) for r in cells]
             if not vals:
                 continue
             bad = sum(not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in cells)
             if bad:  # the mean rests on cells that did not train: say how many
-                marks.append((f, bad, len(cells)))
+                marks.append((x, bad, len(cells)))
             m, s = mean_std(vals)
             half = t_quantile_975(len(vals) - 1) * s / math.sqrt(len(vals)) if len(vals) > 1 else 0
-            xs.append(f)
+            xs.append(x)
             ys.append(m)
             lo.append(m - half)
             hi.append(m + half)
         (line,) = ax.plot(xs, ys, "o-", label=v)
         ax.fill_between(xs, lo, hi, alpha=0.15)
-        for f, bad, n in marks:
-            y = ys[xs.index(f)]
-            ax.plot([f], [y], "x", color="red", ms=9, mew=2)
-            ax.annotate(f"{bad}/{n} not trained", (f, y), fontsize=6, color=line.get_color(),
+        for x, bad, n in marks:
+            y = ys[xs.index(x)]
+            ax.plot([x], [y], "x", color="red", ms=9, mew=2)
+            ax.annotate(f"{bad}/{n} not trained", (x, y), fontsize=6, color=line.get_color(),
                         xytext=(4, -10), textcoords="offset points")  # fmt: skip
     ax.set_xscale("log")
-    ax.set_xticks(fractions, [f"{100 * f:g}%" for f in fractions])
-    ax.set_xlabel("labelled share of the training objects (Stage 2)")
+    ax.set_xticks(list(where.values()), [ticks[p] for p in where])
+    ax.minorticks_off()
+    ax.set_xlabel(xlabel)
     ax.set_ylabel("test accuracy (val-selected)")
     k = len({int(r["seed"]) for r in rows})
-    ax.set_title(f"label efficiency: mean over {k} seeds, 95% t interval", fontsize=9)
+    ax.set_title(f"{name}: mean over {k} seeds, 95% t interval", fontsize=9)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
