@@ -271,6 +271,52 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
         data_points(real, [1.0], [800])
 
 
+def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch):
+    from convitac.experiments import study
+    from convitac.experiments.tuned import family_of, tuned_note, tuned_spaces
+
+    assert [family_of(n) for n in ("convitac_micro", "test_convitac", "vtfsa_micro", "test_stam")] == [
+        "convitac", "convitac", "vtfsa", "stam",
+    ]  # fmt: skip
+    tuned = tmp_path / "tune"
+    for name, family, over, lr in (
+        ("convitac", "convitac", {"model.conditioning": "both"}, 0.002),
+        ("convitac_no_cec", "convitac", {"model.conditioning": "none"}, 0.0005),
+        ("vtfsa", "vtfsa", {}, 0.003),
+    ):
+        (tuned / name).mkdir(parents=True)
+        (tuned / name / "best.json").write_text(json.dumps({
+            "space": name, "family": family, "space_overrides": over, "finished_trials": 16,
+            "overrides": {"train.lr": lr, "train.weight_decay": 0.01}, "value": 0.5, "trial": 3,
+        }))  # fmt: skip
+    seen = {}
+
+    def capture(jobs, *a):  # the resolved configs of the cells, nothing trained
+        seen.update(
+            {j.name.split("/")[1].split("-")[0]: j.config for j in jobs if j.kind != "stage1"}
+        )
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(study, "execute", capture)
+    variants = ["no_cec", "cec", "learned", "vtfsa:model.name=test_vtfsa",
+                "fast:model.conditioning=both,train.lr=0.01", "calandra:model.name=test_calandra"]  # fmt: skip
+    with pytest.raises(KeyboardInterrupt):
+        run_study(build_config(None, TINY), variants, [0], tmp_path / "s", progress=False,
+                  data_sizes=[96, 192], tuned=tuned)  # fmt: skip
+    lr = {name: c["train"]["lr"] for name, c in seen.items()}
+    assert lr["no_cec@n192"] == lr["no_cec@n96"] == 0.0005  # the space without conditioning
+    assert lr["cec@n192"] == lr["learned@n192"] == 0.002  # CEC's space and its control
+    assert lr["vtfsa@n96"] == 0.003
+    assert lr["fast@n192"] == 0.01  # the variant's own override defines it: applied last
+    assert seen["fast@n192"]["train"]["weight_decay"] == 0.01  # the rest of the space kept
+    assert lr["calandra@n192"] == build_config(None, TINY).train.lr  # no space: untuned
+    assert seen["vtfsa@n96"]["synthetic"]["num_samples"] == 96  # the data point kept
+    note = tuned_note(tuned, tuned_spaces(tuned), {"no_cec": "convitac_no_cec", "calandra": None},
+                      "Variants")  # fmt: skip
+    assert "Variants and the space they took: no_cec: `convitac_no_cec`" in note
+    assert "Untuned variants (no tuned space of their family): calandra" in note
+
+
 def test_one_seed_prints_no_interval_rather_than_nan():
     from convitac.experiments.study import format_summary, summarize
 

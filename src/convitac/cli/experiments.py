@@ -40,7 +40,10 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.experiments.study import run_study
 
     variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
-    if args.tuned:
+    per_variant = None
+    if args.tuned and Path(args.tuned).is_dir() and not (Path(args.tuned) / "best.json").exists():
+        per_variant = args.tuned  # a `tune --out` folder: each variant takes its family's space
+    elif args.tuned:
         from convitac.experiments.tuned import apply, read_best
 
         info = read_best(args.tuned)
@@ -62,6 +65,7 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
         command_line(),
         [h for item in args.hypotheses for h in item.split(",") if h] if args.hypotheses else None,
         args.data_sizes,
+        per_variant,
     )
     print(res["files"]["md"].read_text())
     print("files: " + ", ".join(str(f) for f in res["files"].values()))
@@ -224,7 +228,9 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--tuned",
         default=None,
-        help="a `convitac tune` space folder (OUT/SPACE) or its best.json: its tuned overrides "
+        help="a `convitac tune --out` folder (each variant takes the space of its family that "
+        "fits it, as a row of `tables --tuned` does), or one space's folder (OUT/SPACE) or "
+        "best.json: its tuned overrides "
         "on top of the config, for every variant",
     )
     add_launch_args(p)

@@ -220,6 +220,29 @@ class Point:
         return "; ".join(parts)
 
 
+def with_tuned(
+    cfg: Config,
+    name: str,
+    over: Mapping[str, Any],
+    point: Point,
+    spaces: Sequence[dict[str, Any]],
+    used: dict[str, str | None],
+) -> Config:
+    """``cfg`` (a variant's cell) with the tuned overrides of the space that fits it, then the
+    variant's own overrides and its data point again; records the space in ``used``."""
+    from convitac.experiments.tuned import apply, family_of, match_space
+
+    info = match_space(spaces, family_of(cfg.model.name), cfg)
+    used[name] = info["space"] if info else None
+    if info is None:
+        return cfg
+    apply(cfg, info["overrides"])
+    for key, value in over.items():
+        override(cfg, key, value)
+    point.apply(cfg)
+    return cfg
+
+
 def data_points(
     cfg: Config, label_fractions: Sequence[float], data_sizes: Sequence[int] | None
 ) -> list[Point]:
@@ -283,12 +306,17 @@ def run_study(
     command: str | None = None,
     hypotheses: Sequence[str] | None = None,
     data_sizes: Sequence[int] | None = None,
+    tuned: str | Path | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the study; returns ``{"rows", "summary", "files"}``.
 
     ``hypotheses`` (``A-B`` each) is the Holm family; by default :data:`HYPOTHESES` where present.
     ``label_fractions`` and ``data_sizes`` are the data axes (:func:`data_points`); the headline
     summary, ``study.png`` and the hypotheses are those of the full labels at the largest size.
+    ``tuned`` (a ``convitac tune --out`` folder) gives each variant the tuned overrides of the
+    space that fits it, as ``tables --tuned`` gives a row (its family from ``model.name``, then
+    :func:`~convitac.experiments.tuned.match_space`); the variant's own overrides are applied
+    again on top, since they define it.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -301,6 +329,12 @@ def run_study(
         raise UserError(f"reference {reference!r} is not one of the variants {names}")
     family = hypotheses_for(names, reference, hypotheses)
     points = data_points(cfg, label_fractions, data_sizes)
+    spaces: list[dict[str, Any]] = []
+    used: dict[str, str | None] = {}  # variant -> the tuned space it took
+    if tuned is not None:
+        from convitac.experiments.tuned import tuned_spaces
+
+        spaces = tuned_spaces(tuned)
     for name, over in parsed.items():
         bad = [k for k in over if k.split(".")[0] in ("data", "synthetic")]
         if bad:
@@ -322,6 +356,8 @@ def run_study(
                 for key, value in parsed[name].items():
                     override(c, key, value)
                 point.apply(c)
+                if spaces:
+                    c = with_tuned(c, name, parsed[name], point, spaces, used)
                 c.run.progress = False if not progress else c.run.progress
                 js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
@@ -359,7 +395,7 @@ def run_study(
     sizes = sorted({p.samples for p in points if p.samples is not None}, reverse=True)
     _write_meta(
         out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started, family,
-        sizes,
+        sizes, {"from": str(tuned), "variants": used} if tuned is not None else None,
     )  # fmt: skip
     full = at[points[0]]
     files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
@@ -394,8 +430,10 @@ def _write_meta(
     started: tuple[str, str],
     family: Sequence[tuple[str, str]] = (),
     sizes: Sequence[int] = (),
+    tuned: dict[str, Any] | None = None,
 ) -> None:
-    """``study.json``: what was run, by which command and code, when."""
+    """``study.json``: what was run, by which command and code, when (and, with ``--tuned DIR``,
+    the space each variant took)."""
     import torch
 
     from convitac.version import __version__
@@ -411,6 +449,7 @@ def _write_meta(
         "seeds": list(seeds),
         "label_fractions": list(fractions),
         "data_sizes": list(sizes),
+        "tuned": tuned,
         "reference": reference,
         "hypotheses": [f"{a} - {b}" for a, b in family],
         "config": cfg.to_dict(),

@@ -319,7 +319,9 @@ def run_tables(
         runnable, data, seeds, budget_name, budget, base_name, over, wall, store, command
     )
     if tuned is not None:
-        text += _tuned_note(tuned, spaces, used)
+        from convitac.experiments.tuned import tuned_note
+
+        text += tuned_note(tuned, spaces, used)
     readme.write_text(text)
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}
@@ -340,29 +342,6 @@ def with_tuned(
     for key, value in (row.get("overrides") or {}).items():
         override(cfg, key, value)
     return cfg
-
-
-def _tuned_note(
-    tuned: str | Path, spaces: list[dict[str, Any]], used: dict[str, str | None]
-) -> str:
-    lines = ["", f"Tuned configurations from `{tuned}` (`convitac tune`, val only):", ""]
-    for s in spaces:
-        lines.append(
-            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials, best val "
-            f"{s['value']:.3f} (trial {s['trial']}): "
-            + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
-        )
-    took = {r: sp for r, sp in used.items() if sp}
-    lines.append("")
-    lines.append(
-        "Rows and the space they took: "
-        + ("; ".join(f"{r}: `{sp}`" for r, sp in took.items()) or "none")
-    )
-    untuned = [r for r, sp in used.items() if not sp]
-    if untuned:
-        lines.append("")
-        lines.append("Untuned rows (no tuned space of their family): " + "; ".join(untuned))
-    return "\n".join(lines) + "\n"
 
 
 def _slug(name: str) -> str:

@@ -85,3 +85,43 @@ def match_space(
             "equally: keep one of them in the folder"
         )
     return fits[0]
+
+
+def family_of(model_name: str) -> str:
+    """The tuning family (a ``tables`` row's ``model``) of a registered model name:
+    ``convitac_micro`` -> ``convitac``, ``vtfsa_micro`` and ``test_vtfsa`` -> ``vtfsa``."""
+    name = model_name.removeprefix("test_")
+    if name.startswith("convitac"):
+        return "convitac"
+    for size in ("_micro", "_tiny", "_small"):
+        name = name.removesuffix(size)
+    return name
+
+
+def tuned_note(
+    tuned: str | Path,
+    spaces: Sequence[dict[str, Any]],
+    used: dict[str, str | None],
+    what: str = "Rows",
+) -> str:
+    """The Markdown that says which tuned space each row (or study variant) took, and which none."""
+    lines = ["", f"Tuned configurations from `{tuned}` (`convitac tune`, val only):", ""]
+    for s in spaces:
+        lines.append(
+            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials, best val "
+            f"{s['value']:.3f} (trial {s['trial']}): "
+            + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
+        )
+    took = {r: sp for r, sp in used.items() if sp}
+    lines.append("")
+    lines.append(
+        f"{what} and the space they took: "
+        + ("; ".join(f"{r}: `{sp}`" for r, sp in took.items()) or "none")
+    )
+    untuned = [r for r, sp in used.items() if not sp]
+    if untuned:
+        lines.append("")
+        lines.append(
+            f"Untuned {what.lower()} (no tuned space of their family): " + "; ".join(untuned)
+        )
+    return "\n".join(lines) + "\n"
