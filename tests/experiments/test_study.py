@@ -332,3 +332,29 @@ def test_one_seed_prints_no_interval_rather_than_nan():
     assert "| b | 1 | +0.100 | - | 1/0/0 | - | +0.100 | - | 1/0/0 |" in text
     # no default hypothesis among a, b: the family is b - a; one seed has no t, no threshold
     assert "| b - a | 1 | +0.100 | - | 1/0/0 | - | - | - | - | +0.100 | 1/0/0 |" in text
+
+
+def test_study_cells_decision_rule_checked_by_hand(load_benchmark):
+    mod = load_benchmark("study_cells")
+
+    def row(variant, seed, val, swapped):
+        return {"variant": variant, "seed": seed, "val_accuracy": val,
+                "val_touch_swapped_accuracy": swapped}  # fmt: skip
+
+    rows = [
+        row("no_cec", 0, 0.70, 0.50), row("no_cec", 1, 0.60, 0.40),  # swap loss 0.20
+        row("cec", 0, 0.50, 0.48), row("cec", 1, 0.52, 0.50),  # 0.02, val 0.51
+        row("aux", 0, 0.66, 0.44), row("aux", 1, 0.62, 0.42),  # 0.21 keeps, val 0.64
+        row("pool", 0, 0.80, 0.70), row("pool", 1, 0.78, 0.68),  # 0.10 below, val 0.79
+        row("wide", 0, 0.60, 0.30), row("wide", 1, 0.58, 0.30),  # 0.29 keeps, val 0.59
+    ]  # fmt: skip
+    best, lines = mod.decide(rows, "no_cec", "cec")
+    assert best == "aux"  # the best val of those at or above the bar, not pool's higher val
+    assert lines[-1] == "decision: aux" and lines[2].startswith("pool: touch swap +0.100 (below")
+    worse = [r for r in rows if r["variant"] != "aux"] + [row("aux", 0, 0.40, 0.10)]
+    assert mod.decide(worse, "no_cec", "cec")[0] == "wide"
+    behind = [r for r in rows if r["variant"] in ("no_cec", "cec")] + [row("x", 0, 0.50, 0.20)]
+    best, lines = mod.decide(behind, "no_cec", "cec")
+    assert best is None and lines[-1] == "decision: no remedy"  # keeps touch, val behind cec
+    with pytest.raises(SystemExit, match="no cells of variant 'none'"):
+        mod.decide(rows, "none", "cec")
