@@ -98,3 +98,23 @@ def test_classes_absent_from_a_split_are_named_with_counts():
     assert said == [
         "warning: test split (3 samples) has no material sample of 1 class(es): c; per-class counts a 2, b 1, c 0"
     ]
+
+
+def test_study_tuned_tells_a_tune_folder_from_one_space(tmp_path, capsys):
+    import json
+
+    tune = tmp_path / "tune"
+    (tune / "convitac").mkdir(parents=True)  # a search that has not finished a trial
+    args = ["study", "--variants", "no_cec", "--seeds", "0", "--out", str(tmp_path / "s")]
+    assert main([*args, "--tuned", str(tune)]) == 2
+    assert "neither one space's folder (OUT/SPACE/best.json) nor" in capsys.readouterr().err
+    for space, trials in (("convitac", 16), ("vtfsa", 12)):
+        (tune / space).mkdir(exist_ok=True)
+        (tune / space / "best.json").write_text(json.dumps({
+            "space": space, "family": space, "overrides": {}, "finished_trials": trials,
+        }))  # fmt: skip
+    assert main([*args, "--tuned", str(tune)]) == 2  # the folder: every space read, per variant
+    assert "unequal tuning budgets" in capsys.readouterr().err
+    (tune / "convitac" / "best.json").write_text("{}")
+    assert main([*args, "--tuned", str(tune / "convitac")]) == 2  # one space, read alone
+    assert "not written by `convitac tune` (no family/overrides)" in capsys.readouterr().err

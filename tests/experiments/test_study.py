@@ -273,7 +273,7 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
 
 def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch):
     from convitac.experiments import study
-    from convitac.experiments.tuned import family_of, tuned_note, tuned_spaces
+    from convitac.experiments.tuned import family_of
 
     assert [family_of(n) for n in ("convitac_micro", "test_convitac", "vtfsa_micro", "test_stam")] == [
         "convitac", "convitac", "vtfsa", "stam",
@@ -291,18 +291,33 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
         }))  # fmt: skip
     seen = {}
 
-    def capture(jobs, *a):  # the resolved configs of the cells, nothing trained
+    class Store:  # every cell's result, without training
+        def get(self, key):
+            return {"val_accuracy": 0.5, "val_macro_f1": 0.5, "test_accuracy": 0.5,
+                    "test_macro_f1": 0.5, "wall_s": 1.0, "best_epoch": 2, "epochs_run": 3,
+                    "params_mib": 1.0}  # fmt: skip
+
+        def damaged(self):
+            return {}
+
+    def capture(jobs, *a):  # the resolved configs of the cells
         seen.update(
             {j.name.split("/")[1].split("-")[0]: j.config for j in jobs if j.kind != "stage1"}
         )
-        raise KeyboardInterrupt
+        return Store()
 
     monkeypatch.setattr(study, "execute", capture)
+    monkeypatch.setattr(study, "plot_study", lambda *a: None)
+    monkeypatch.setattr(study, "plot_data_scaling", lambda *a: None)
     variants = ["no_cec", "cec", "learned", "vtfsa:model.name=test_vtfsa",
                 "fast:model.conditioning=both,train.lr=0.01", "calandra:model.name=test_calandra"]  # fmt: skip
-    with pytest.raises(KeyboardInterrupt):
-        run_study(build_config(None, TINY), variants, [0], tmp_path / "s", progress=False,
-                  data_sizes=[96, 192], tuned=tuned)  # fmt: skip
+    run_study(build_config(None, TINY), variants, [0], tmp_path / "s", progress=False,
+              data_sizes=[96, 192], tuned=tuned)  # fmt: skip
+    md = (tmp_path / "s" / "results.md").read_text()
+    assert "Variants and the space they took: no_cec: `convitac_no_cec`; cec: `convitac`" in md
+    assert "Untuned variants (no tuned space of their family): calandra" in md
+    took = json.loads((tmp_path / "s" / "study.json").read_text())["tuned"]["variants"]
+    assert took["vtfsa"] == "vtfsa" and took["calandra"] is None and took["fast"] == "convitac"
     lr = {name: c["train"]["lr"] for name, c in seen.items()}
     assert lr["no_cec@n192"] == lr["no_cec@n96"] == 0.0005  # the space without conditioning
     assert lr["cec@n192"] == lr["learned@n192"] == 0.002  # CEC's space and its control
@@ -311,10 +326,6 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
     assert seen["fast@n192"]["train"]["weight_decay"] == 0.01  # the rest of the space kept
     assert lr["calandra@n192"] == build_config(None, TINY).train.lr  # no space: untuned
     assert seen["vtfsa@n96"]["synthetic"]["num_samples"] == 96  # the data point kept
-    note = tuned_note(tuned, tuned_spaces(tuned), {"no_cec": "convitac_no_cec", "calandra": None},
-                      "Variants")  # fmt: skip
-    assert "Variants and the space they took: no_cec: `convitac_no_cec`" in note
-    assert "Untuned variants (no tuned space of their family): calandra" in note
 
 
 def test_one_seed_prints_no_interval_rather_than_nan():

@@ -386,11 +386,14 @@ def run_study(
         at[point].append(row)
     _write_results(out / "results.csv", rows)
     summaries = {p: summarize(at[p], names, reference) for p in points}
-    (out / "results.md").write_text(
-        "".join(
-            format_summary(summaries[p], at[p], reference, p.title or None, family) for p in points
-        )  # fmt: skip
+    text = "".join(
+        format_summary(summaries[p], at[p], reference, p.title or None, family) for p in points
     )
+    if tuned is not None:
+        from convitac.experiments.tuned import tuned_note
+
+        text += tuned_note(tuned, spaces, used, "Variants")
+    (out / "results.md").write_text(text)
     fractions = sorted({p.fraction for p in points}, reverse=True)
     sizes = sorted({p.samples for p in points if p.samples is not None}, reverse=True)
     _write_meta(
