@@ -132,16 +132,22 @@ def test_study_holm_family_is_its_hypotheses_checked_by_hand():
     assert [h["test"].p for h in found] == pytest.approx(raw)
     t_needed = stats.t.ppf(1 - 0.05 / 6, 4)
     assert all(h["t_needed"] == pytest.approx(t_needed) and h["m"] == 3 for h in found)
+    # Holm's steps by hand: the r-th smallest raw p faces 0.05 / (m - r + 1)
+    rank = {i: r + 1 for r, i in enumerate(sorted(range(3), key=lambda i: raw[i]))}
+    assert [h["step"] for h in found] == [rank[0], rank[1], rank[2]]
+    bars = [stats.t.ppf(1 - 0.05 / (2 * (3 - rank[i] + 1)), 4) for i in range(3)]
+    assert [h["t_step"] for h in found] == pytest.approx(bars)
     d = [a - b for a, b in zip(acc["cec"], acc["no_cec"], strict=True)]
     t = (sum(d) / 5) / (stats.tstd(d) / math.sqrt(5))
     assert found[0]["t"] == pytest.approx(t)
 
     text = format_summary(summarize(rows, variants, "no_cec"), rows, "no_cec", None, family)
     line = next(x for x in text.splitlines() if x.startswith("| cec - no_cec |"))
-    assert f"| {t:.2f} | {t_needed:.2f} |" in line
+    assert f"| {t:.2f} | {rank[0]} of 3 | {bars[0]:.2f} |" in line
     p_holm = adjusted[0]
-    assert (f"{p_holm:.3f}" if p_holm >= 0.001 else "<0.001") in line.split("|")[9]
-    assert f"needs |t| > {t_needed:.2f}" in text
+    assert (f"{p_holm:.3f}" if p_holm >= 0.001 else "<0.001") in line.split("|")[10]
+    assert f"Holm's first step at 0.05 needs |t| > {t_needed:.2f}" in text
+    assert f"the last step's is {stats.t.ppf(1 - 0.05 / 2, 4):.2f}" in text
     # the comparisons to the reference are descriptive (raw p only): learned - no_cec is no
     # hypothesis and has no Holm column
     assert not any(x.startswith("| learned - no_cec |") for x in text.splitlines())
@@ -168,6 +174,11 @@ def test_holm_threshold_by_hand():
     assert holm_threshold(3, 11) == pytest.approx(14.78, abs=0.01)  # the issue's |t| > 14.8
     assert holm_threshold(5, 3) == pytest.approx(stats.t.ppf(1 - 0.05 / 6, 4))
     assert holm_threshold(1, 3) == math.inf
+    # a later step's bar is lower: the 5th of 6 faces 0.05 / 2, the last 0.05
+    assert holm_threshold(5, 6, step=5) == pytest.approx(stats.t.ppf(1 - 0.05 / 4, 4))
+    assert holm_threshold(5, 6, step=6) == pytest.approx(stats.t.ppf(0.975, 4))
+    with pytest.raises(ValueError, match="Holm step must be in 1..6, got 7"):
+        holm_threshold(5, 6, step=7)
 
 
 TABLE = {

@@ -110,11 +110,17 @@ def not_trained(best_epoch: object, epochs_run: object) -> bool:
     return float(best_epoch) < UNTRAINED_SHARE * float(epochs_run)  # type: ignore[arg-type]
 
 
-def holm_threshold(k: int, m: int, alpha: float = 0.05) -> float:
-    """The smallest |t| with which a paired comparison over ``k`` seeds can pass Holm at level
-    ``alpha`` in a family of ``m``: the first step of Holm needs p < alpha / m, i.e. |t| above the
-    ``1 - alpha / (2m)`` quantile of Student's t with ``k - 1`` degrees of freedom (``inf`` when
-    ``k < 2``: one seed has no test)."""
+def holm_threshold(k: int, m: int, alpha: float = 0.05, step: int = 1) -> float:
+    """The |t| a paired comparison over ``k`` seeds needs at Holm's ``step`` in a family of ``m``
+    at level ``alpha``: the ``step``-th smallest p is compared with ``alpha / (m - step + 1)``,
+    i.e. |t| above the ``1 - alpha / (2 (m - step + 1))`` quantile of Student's t with ``k - 1``
+    degrees of freedom (``inf`` when ``k < 2``: one seed has no test).
+
+    Step 1 (the default) is the bar a comparison clears whatever the rest of the family does; a
+    later step's bar is lower, down to the plain ``1 - alpha / 2`` quantile at step ``m``, but it
+    applies only once every comparison with a smaller p has passed."""
     if k < 2 or m < 1:
         return math.inf
-    return float(_scipy.t.ppf(1 - alpha / (2 * m), k - 1))
+    if not 1 <= step <= m:
+        raise ValueError(f"Holm step must be in 1..{m}, got {step}")
+    return float(_scipy.t.ppf(1 - alpha / (2 * (m - step + 1)), k - 1))

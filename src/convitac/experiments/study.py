@@ -516,11 +516,15 @@ def hypothesis_tests(
         found.append({"a": a, "b": b, "test": d["test_accuracy"], "val": d["val_accuracy"]})
     adjusted = holm([h["test"].p for h in found])
     m = len([h for h in found if not math.isnan(h["test"].p)])
-    for h, p in zip(found, adjusted, strict=True):
+    order = sorted((h["test"].p, i) for i, h in enumerate(found) if not math.isnan(h["test"].p))
+    step = {i: r + 1 for r, (_, i) in enumerate(order)}  # Holm's step: the rank of its p
+    for i, (h, p) in enumerate(zip(found, adjusted, strict=True)):
         t = h["test"]
         h["holm"] = p
         h["t"] = t.mean / (t.std / math.sqrt(t.k)) if t.k > 1 and t.std > 0 else math.nan
-        h["t_needed"] = holm_threshold(t.k, m)
+        h["t_needed"] = holm_threshold(t.k, m)  # the first step's bar
+        h["step"] = step.get(i)
+        h["t_step"] = holm_threshold(t.k, m, step=step[i]) if i in step else math.inf
         h["m"] = m
     return found
 
@@ -586,17 +590,22 @@ def format_summary(
             "",
             f"Hypotheses (the Holm family, m = {found[0]['m']}): per-seed difference a - b on test, "
             "95% t interval over seeds, W/T/L, two-sided paired t test, Holm-adjusted over these "
-            f"hypotheses only. At K = {k} and m = {found[0]['m']} a difference needs |t| > "
-            f"{_num(holm_threshold(k, found[0]['m']))} to pass Holm at 0.05.",
+            f"hypotheses only. At K = {k} and m = {found[0]['m']}, Holm's first step at 0.05 needs "
+            f"|t| > {_num(holm_threshold(k, found[0]['m']))}: a hypothesis above that passes "
+            "whatever the others do. The r-th smallest p is compared with 0.05 / (m - r + 1), and "
+            "only once every smaller one has passed, so a later step's bar is lower (*|t| at its "
+            "step*; the last step's is "
+            f"{_num(holm_threshold(k, found[0]['m'], step=found[0]['m']))}).",
             "",
-            "| hypothesis | K | test acc diff | 95% CI | W/T/L | t | t needed (abs) | p | p (Holm) | val acc diff | val W/T/L |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| hypothesis | K | test acc diff | 95% CI | W/T/L | t | Holm step | abs t at its step | p | p (Holm) | val acc diff | val W/T/L |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for h in found:
             t, va = h["test"], h["val"]
             lines.append(
                 f"| {h['a']} - {h['b']} | {t.k} | {t.mean:+.3f} | {_ci(t)} | {t.wtl} | "
-                f"{_num(h['t'])} | {_num(h['t_needed'])} | {_p(t.p)} | {_p(h['holm'])} | "
+                f"{_num(h['t'])} | {h['step'] or '-'} of {h['m']} | {_num(h['t_step'])} | "
+                f"{_p(t.p)} | {_p(h['holm'])} | "
                 f"{va.mean:+.3f} | {va.wtl} |"
             )
     lines += [

@@ -569,8 +569,9 @@ def format_table(
         f"Paired against **{ref}** (row - {ref}, test accuracy points; 95% t interval over seeds; "
         "W/T/L = seeds where the row is ahead / level / behind; p: paired t test, Holm-adjusted "
         "over the column's family: these comparisons and the other pairs below, each once, a "
-        "repeated control once). A comparison needs at least this |t| to pass Holm at 0.05 "
-        f"(K = {k}): {need or '-'}.",
+        "repeated control once). Holm's first step at 0.05 needs this |t|, above which a "
+        "comparison passes whatever the others do; below it one can still pass at a later, lower "
+        f"step, once every comparison with a smaller p has (K = {k}): {need or '-'}.",
         "",
         "| Method |" + "".join(f" {c['task']} |" for c in cols),
         "|---|" + "---|" * len(cols),
