@@ -593,7 +593,7 @@ def format_summary(
             f"hypotheses only. At K = {k} and m = {found[0]['m']}, Holm's first step at 0.05 needs "
             f"|t| > {_num(holm_threshold(k, found[0]['m']))}: a hypothesis above that passes "
             "whatever the others do. The r-th smallest p is compared with 0.05 / (m - r + 1), and "
-            "only once every smaller one has passed, so a later step's bar is lower (*|t| at its "
+            "only once every smaller one has passed, so a later step's bar is lower (column *abs t at its "
             "step*; the last step's is "
             f"{_num(holm_threshold(k, found[0]['m'], step=found[0]['m']))}).",
             "",
