@@ -240,3 +240,19 @@ def test_startup_trials_default_to_half_the_budget_and_reach_the_sampler(tmp_pat
     spec, base = load_space(space), build_config(None, {})
     old = tune.study_name(spec, base, {}, [0], 16, "median", 0)
     assert tune.study_name(spec, base, {}, [0], 16, "median", 0, 4) == old
+
+
+def test_the_untuned_trial_takes_the_registered_sizes_own_defaults(tmp_path, monkeypatch):
+    from convitac.experiments import tune
+    from convitac.registry import MODELS
+
+    seen = []
+    monkeypatch.setattr(tune, "_workers", lambda setting, launch: seen.append(setting))
+    monkeypatch.setattr(tune, "write_outputs", lambda *a: {})
+    run_tune(["convitac"], "synthetic", [0], "smoke", tmp_path / "o", 2, SMALL)
+    (setting,) = seen
+    assert setting.trial_config({}, 0).model.name == "test_convitac"
+    # test_convitac fixes 8 px patches (32 px frames, a 4x4 grid); create_convitac's default 16
+    # gave a 2x2 grid that the preset's token_grid 4 refuses, so every smoke trial failed
+    assert tune.untuned_params(setting)["model.kwargs.patch_size"] == 8
+    assert MODELS.get("test_convitac").defaults["patch_size"] == 8

@@ -319,12 +319,14 @@ def untuned_params(setting: Setting) -> dict[str, Any]:
     factory: dict[str, Any] = {}
     if setting.space["family"] == "convitac":
         from convitac.models.convitac import create_convitac
+        from convitac.registry import MODELS
 
         factory = {
             n: p.default
             for n, p in inspect.signature(create_convitac).parameters.items()
             if p.default is not inspect.Parameter.empty
-        }
+        }  # then what the registered size fixes (test_convitac: 8 px patches, not 16)
+        factory.update(getattr(MODELS.get(cfg.model.name), "defaults", {}))
     out: dict[str, Any] = {}
     for key, p in setting.space["params"].items():
         if key.startswith("model.kwargs."):

@@ -395,6 +395,7 @@ def _variant(**defaults: Any):  # type: ignore[no-untyped-def]
     def factory(**kwargs: Any) -> ConViTac:
         return create_convitac(**dict(defaults, **kwargs))
 
+    factory.defaults = dict(defaults)  # type: ignore[attr-defined]  # what the size fixes
     return factory
 
 
