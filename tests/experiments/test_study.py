@@ -369,3 +369,24 @@ def test_study_cells_decision_rule_checked_by_hand(load_benchmark):
     assert best is None and lines[-1] == "decision: no remedy"  # keeps touch, val behind cec
     with pytest.raises(SystemExit, match="no cells of variant 'none'"):
         mod.decide(rows, "none", "cec")
+
+
+def test_modality_curves_collect_epoch_rows_and_average_seeds_by_hand(tmp_path, load_benchmark):
+    mod = load_benchmark("modality_curves")
+    for seed, att in ((0, [0.5, 0.2]), (1, [0.5, 0.4])):
+        run = tmp_path / "runs" / f"seed{seed}" / "cec-0123abcd"
+        run.mkdir(parents=True)
+        lines = [{"stage": "train", "step": 3, "train_loss": 1.0}]  # a step row: skipped
+        lines += [
+            {"epoch": e, "val_accuracy": 0.5, "attention_touch": a, "grad_ratio_touch_vision": 2.0}
+            for e, a in enumerate(att)
+        ]
+        (run / "metrics.jsonl").write_text("\n".join(json.dumps(x) for x in lines))
+    (tmp_path / "runs" / "seed0" / "s1-abc").mkdir()  # Stage 1: no metrics read
+    rows = mod.collect(tmp_path)
+    assert len(rows) == 4 and {r["variant"] for r in rows} == {"cec"}
+    assert mod.curves(rows, "attention_touch")["cec"] == [
+        (0, 0.5, 0.5, 0.5),
+        (1, pytest.approx(0.3), 0.2, 0.4),
+    ]
+    assert mod.curves(rows, "val_accuracy")["cec"][1] == (1, 0.5, 0.5, 0.5)
