@@ -263,6 +263,10 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
     assert (tmp_path / "data_scaling.png").is_file()
     md = (tmp_path / "results.md").read_text()
     assert "(a world of 96 samples, 24 objects)" in md
+    n192, n96 = (rows[n, "cec"]["train_samples"] for n in (192, 96))
+    assert f"| variant | n=192 ({n192} train) | n=96 ({n96} train) |" in md  # the axes table
+    cec = [rows[n, "cec"]["test_accuracy"] for n in (192, 96)]
+    assert f"| cec | {cec[0]:.3f} ± 0.000 | {cec[1]:.3f} ± 0.000 |" in md.replace(" † 1", "")
     assert json.loads((tmp_path / "study.json").read_text())["data_sizes"] == [192, 96]
     with pytest.raises(UserError, match="--data-sizes must be positive"):
         data_points(cfg, [1.0], [0])

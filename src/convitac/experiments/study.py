@@ -389,6 +389,8 @@ def run_study(
     text = "".join(
         format_summary(summaries[p], at[p], reference, p.title or None, family) for p in points
     )
+    if len(points) > 1:  # one table along the data axes first, the sections per point after
+        text = format_axes(summaries, points, at) + text
     if tuned is not None:
         from convitac.experiments.tuned import tuned_note
 
@@ -419,6 +421,46 @@ def run_study(
         "summaries": summaries,
         "files": files,
     }
+
+
+def format_axes(
+    summaries: Mapping[Point, Mapping[str, Any]],
+    points: Sequence[Point],
+    at: Mapping[Point, Sequence[Mapping[str, Any]]],
+) -> str:
+    """The study along its data axes: per variant and point, test accuracy (mean ± std over
+    seeds), with the cells that did not train counted; the point's mean training samples in the
+    header where the cells recorded them."""
+    variants = list(dict.fromkeys(v for p in points for v in summaries[p]))
+    heads = []
+    for p in points:
+        label = " ".join(
+            ([f"n={p.samples}"] if p.samples is not None else [])
+            + ([f"{100 * p.fraction:g}% labels"] if p.fraction < 1 or p.samples is None else [])
+        )
+        seen = [r.get("train_samples") for r in at[p]]
+        counts = [float(x) for x in seen if x not in (None, "")]
+        if counts and len(counts) == len(seen):
+            label += f" ({sum(counts) / len(counts):.0f} train)"
+        heads.append(label)
+    lines = [
+        "# Along the data axes: test accuracy, mean ± std over seeds († n: cells not trained)",
+        "",
+        "| variant | " + " | ".join(heads) + " |",
+        "|---|" + "---|" * len(points),
+    ]
+    for v in variants:
+        cells = []
+        for p in points:
+            e = summaries[p].get(v)
+            if e is None:
+                cells.append("-")
+                continue
+            m, sd = e["test_accuracy"]
+            cell = f"{m:.3f} ± {_num(sd, '.3f')}"
+            cells.append(cell + (f" † {e['not_trained']}" if e["not_trained"] else ""))
+        lines.append(f"| {v} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n\n"
 
 
 def _write_meta(
