@@ -346,7 +346,7 @@ def test_one_seed_prints_no_interval_rather_than_nan():
     assert "nan" not in text
     assert "| b | 1 | +0.100 | - | 1/0/0 | - | +0.100 | - | 1/0/0 |" in text
     # no default hypothesis among a, b: the family is b - a; one seed has no t, no threshold
-    assert "| b - a | 1 | +0.100 | - | 1/0/0 | - | - | - | - | +0.100 | 1/0/0 |" in text
+    assert "| b - a | 1 | +0.100 | - | 1/0/0 | - | - | - | - | - | +0.100 | 1/0/0 |" in text
 
 
 def test_study_cells_decision_rule_checked_by_hand(load_benchmark):

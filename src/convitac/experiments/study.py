@@ -644,9 +644,10 @@ def format_summary(
         ]
         for h in found:
             t, va = h["test"], h["val"]
+            step = f"{h['step']} of {h['m']}" if h["step"] else "-"  # no step: one seed, no test
             lines.append(
                 f"| {h['a']} - {h['b']} | {t.k} | {t.mean:+.3f} | {_ci(t)} | {t.wtl} | "
-                f"{_num(h['t'])} | {h['step'] or '-'} of {h['m']} | {_num(h['t_step'])} | "
+                f"{_num(h['t'])} | {step} | {_num(h['t_step'])} | "
                 f"{_p(t.p)} | {_p(h['holm'])} | "
                 f"{va.mean:+.3f} | {va.wtl} |"
             )
