@@ -268,6 +268,10 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
     cec = [rows[n, "cec"]["test_accuracy"] for n in (192, 96)]
     assert f"| cec | {cec[0]:.3f} ± 0.000 | {cec[1]:.3f} ± 0.000 |" in md.replace(" † 1", "")
     assert json.loads((tmp_path / "study.json").read_text())["data_sizes"] == [192, 96]
+    # without --label-fractions the config's own share is the one point (it was overwritten by 1)
+    assert data_points(build_config(None, {"train.label_fraction": 0.25}), None, None) == [
+        data_points(cfg, [0.25], None)[0]
+    ]
     with pytest.raises(UserError, match="--data-sizes must be positive"):
         data_points(cfg, [1.0], [0])
     real = build_config(None, {**TINY, "data.dataset": "folder"})

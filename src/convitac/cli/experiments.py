@@ -219,9 +219,10 @@ def register(cmds: Commands) -> None:
         "--label-fractions",
         nargs="+",
         type=float,
-        default=[1.0],
+        default=None,
         help="labelled shares of the training objects for Stage 2 (label efficiency), e.g. "
-        "0.02 0.05 0.1 0.25 1; Stage 1 always sees every training pair",
+        "0.02 0.05 0.1 0.25 1; Stage 1 always sees every training pair (default: "
+        "train.label_fraction's one value)",
     )
     p.add_argument(
         "--data-sizes",

@@ -244,13 +244,16 @@ def with_tuned(
 
 
 def data_points(
-    cfg: Config, label_fractions: Sequence[float], data_sizes: Sequence[int] | None
+    cfg: Config, label_fractions: Sequence[float] | None, data_sizes: Sequence[int] | None
 ) -> list[Point]:
     """Every (world size, labelled share) pair, largest first; the first is the study's headline.
+    Without ``label_fractions`` the one share is the config's ``train.label_fraction``.
 
     A size scales ``synthetic.num_objects`` with ``synthetic.num_samples`` (rounded): the config's
     samples per object at every size, so a bigger world has more objects, not more views of the
     same ones."""
+    if label_fractions is None:
+        label_fractions = [cfg.train.label_fraction]
     fractions = sorted({float(f) for f in label_fractions}, reverse=True)
     if not fractions or any(not 0 < f <= 1 for f in fractions):
         raise UserError(f"--label-fractions must be in (0, 1], got {list(label_fractions)}")
@@ -301,7 +304,7 @@ def run_study(
     out: str | Path,
     reference: str | None = None,
     progress: bool = True,
-    label_fractions: Sequence[float] = (1.0,),
+    label_fractions: Sequence[float] | None = None,
     launch: Launch | None = None,
     command: str | None = None,
     hypotheses: Sequence[str] | None = None,
