@@ -121,12 +121,10 @@ def main() -> None:
     print()
     print("| variant | seeds | mean val acc | mean val touch swap loss |")
     print("|---|---|---|---|")
+    m = means(rows)
     for v in order:
-        mine = [r for r in rows if r["variant"] == v]
-        val = statistics.mean(r["val_accuracy"] for r in mine)
-        swap = [r["val_accuracy"] - r["val_touch_swapped_accuracy"] for r in mine
-                if r.get("val_touch_swapped_accuracy") is not None]  # fmt: skip
-        print(f"| {v} | {len(mine)} | {val:.3f} | {statistics.mean(swap):+.3f} |")
+        e = m[v]
+        print(f"| {v} | {len(e['seeds'])} | {e['val']:.3f} | {e['touch_swap']:+.3f} |")
     if args.decide:
         print()
         for line in decide(rows, *args.decide)[1]:

@@ -43,11 +43,6 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     per_variant = None
     folder = Path(args.tuned) if args.tuned else None
     if folder is not None and folder.is_dir() and not (folder / "best.json").exists():
-        if not any(folder.glob("*/best.json")):
-            raise UserError(
-                f"--tuned {folder}: neither one space's folder (OUT/SPACE/best.json) nor a "
-                "`convitac tune --out` folder (OUT/*/best.json); has its search finished a trial?"
-            )
         per_variant = args.tuned  # a `tune --out` folder: each variant takes its family's space
     elif args.tuned:
         from convitac.experiments.tuned import apply, read_best

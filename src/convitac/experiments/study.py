@@ -46,6 +46,7 @@ from convitac.config import Config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.launch import Launch, execute, jobs_for
 from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
+from convitac.experiments.tuned import family_of, take_space, tuned_note, tuned_spaces
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
 # the design notes of the README on val.
@@ -220,29 +221,6 @@ class Point:
         return "; ".join(parts)
 
 
-def with_tuned(
-    cfg: Config,
-    name: str,
-    over: Mapping[str, Any],
-    point: Point,
-    spaces: Sequence[dict[str, Any]],
-    used: dict[str, str | None],
-) -> Config:
-    """``cfg`` (a variant's cell) with the tuned overrides of the space that fits it, then the
-    variant's own overrides and its data point again; records the space in ``used``."""
-    from convitac.experiments.tuned import apply, family_of, match_space
-
-    info = match_space(spaces, family_of(cfg.model.name), cfg)
-    used[name] = info["space"] if info else None
-    if info is None:
-        return cfg
-    apply(cfg, info["overrides"])
-    for key, value in over.items():
-        override(cfg, key, value)
-    point.apply(cfg)
-    return cfg
-
-
 def data_points(
     cfg: Config, label_fractions: Sequence[float] | None, data_sizes: Sequence[int] | None
 ) -> list[Point]:
@@ -335,8 +313,6 @@ def run_study(
     spaces: list[dict[str, Any]] = []
     used: dict[str, str | None] = {}  # variant -> the tuned space it took
     if tuned is not None:
-        from convitac.experiments.tuned import tuned_spaces
-
         spaces = tuned_spaces(tuned)
     for name, over in parsed.items():
         bad = [k for k in over if k.split(".")[0] in ("data", "synthetic")]
@@ -359,8 +335,8 @@ def run_study(
                 for key, value in parsed[name].items():
                     override(c, key, value)
                 point.apply(c)
-                if spaces:
-                    c = with_tuned(c, name, parsed[name], point, spaces, used)
+                if spaces:  # the variant's own overrides define it: applied again on top
+                    used[name] = take_space(c, family_of(c.model.name), spaces, parsed[name])
                 c.run.progress = False if not progress else c.run.progress
                 js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
@@ -395,8 +371,6 @@ def run_study(
     if len(points) > 1:  # one table along the data axes first, the sections per point after
         text = format_axes(summaries, points, at) + text
     if tuned is not None:
-        from convitac.experiments.tuned import tuned_note
-
         text += tuned_note(tuned, spaces, used, "Variants")
     (out / "results.md").write_text(text)
     fractions = sorted({p.fraction for p in points}, reverse=True)

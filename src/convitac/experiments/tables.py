@@ -332,15 +332,9 @@ def with_tuned(
 ) -> Config:
     """``cfg`` with the tuned overrides of the space that fits ``row`` (the row's own overrides
     applied again after them: they define the row)."""
-    from convitac.experiments.tuned import apply, match_space
+    from convitac.experiments.tuned import take_space
 
-    info = match_space(spaces, row["model"], cfg)
-    used[row["name"]] = info["space"] if info else None
-    if info is None:
-        return cfg
-    apply(cfg, info["overrides"])
-    for key, value in (row.get("overrides") or {}).items():
-        override(cfg, key, value)
+    used[row["name"]] = take_space(cfg, row["model"], spaces, row.get("overrides") or {})
     return cfg
 
 

@@ -49,7 +49,10 @@ def tuned_spaces(folder: str | Path) -> list[dict[str, Any]]:
         raise UserError(f"--tuned {folder}: not a directory (a `convitac tune --out` folder)")
     found = [read_best(f) for f in sorted(folder.glob("*/best.json"))]
     if not found:
-        raise UserError(f"--tuned {folder}: no */best.json (written by `convitac tune`)")
+        raise UserError(
+            f"--tuned {folder}: neither one space's folder (OUT/SPACE/best.json) nor a "
+            "`convitac tune --out` folder (OUT/*/best.json); has its search finished a trial?"
+        )
     budgets = {i["space"]: i["finished_trials"] for i in found}
     if len(set(budgets.values())) > 1:
         raise UserError(
@@ -87,15 +90,27 @@ def match_space(
     return fits[0]
 
 
+def take_space(
+    cfg: Config, family: str, spaces: Sequence[dict[str, Any]], own: dict[str, Any]
+) -> str | None:
+    """``cfg`` (a table row's or study variant's cell) given the tuned overrides of the space of
+    ``family`` that fits it (:func:`match_space`), then its ``own`` overrides again, since they
+    define the row; returns the space's name, ``None`` (``cfg`` untouched) when none fits."""
+    info = match_space(spaces, family, cfg)
+    if info is None:
+        return None
+    apply(cfg, info["overrides"])
+    for key, value in own.items():
+        override(cfg, key, value)
+    return str(info["space"])
+
+
 def family_of(model_name: str) -> str:
-    """The tuning family (a ``tables`` row's ``model``) of a registered model name:
-    ``convitac_micro`` -> ``convitac``, ``vtfsa_micro`` and ``test_vtfsa`` -> ``vtfsa``."""
+    """The tuning family (a ``tables`` row's ``model``) of a registered model name, the inverse
+    of ``tables.model_name``'s sizes: ``convitac_*`` -> ``convitac``, ``vtfsa_micro`` and
+    ``test_vtfsa`` -> ``vtfsa``."""
     name = model_name.removeprefix("test_")
-    if name.startswith("convitac"):
-        return "convitac"
-    for size in ("_micro", "_tiny", "_small"):
-        name = name.removesuffix(size)
-    return name
+    return "convitac" if name.startswith("convitac") else name.removesuffix("_micro")
 
 
 def tuned_note(
