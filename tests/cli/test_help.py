@@ -50,3 +50,14 @@ def test_help_of_every_command_is_unchanged(monkeypatch, capsys):
     assert sorted(texts) == sorted(want), "commands added or removed"
     for cmd, text in want.items():
         assert texts[cmd] == text, f"`convitac {cmd} --help` changed"
+
+
+def test_study_help_names_every_built_in_variant(monkeypatch, capsys):
+    from convitac.experiments.study import VARIANTS
+
+    monkeypatch.setenv("COLUMNS", "1000")  # one line per option, no wrapping to split a name
+    with pytest.raises(SystemExit):
+        main(["study", "--help"])
+    line = next(s for s in capsys.readouterr().out.splitlines() if "built-in variants" in s)
+    listed = line.split("comma- or space-separated:")[1].split("(default")[0]
+    assert sorted(v.strip() for v in listed.split(",")) == sorted(VARIANTS)

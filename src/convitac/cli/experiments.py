@@ -187,7 +187,7 @@ def register(cmds: Commands) -> None:
         nargs="+",
         default=["no_cec,learned,random_frozen,cec"],
         help="built-in variants, comma- or space-separated: no_cec, learned, random_frozen, cec, "
-        "cec_residual, cec_per_modality_proj, cec_stage1_aug",
+        "cec_cheap, cec_full, cec_residual, cec_per_modality_proj, cec_stage1_aug",
     )
     p.add_argument(
         "--variant",
