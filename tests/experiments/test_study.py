@@ -398,3 +398,22 @@ def test_modality_curves_collect_epoch_rows_and_average_seeds_by_hand(tmp_path, 
         (1, pytest.approx(0.3), 0.2, 0.4),
     ]
     assert mod.curves(rows, "val_accuracy")["cec"][1] == (1, 0.5, 0.5, 0.5)
+
+
+def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load_benchmark):
+    mod = load_benchmark("stage1_loss")
+    run = tmp_path / "study" / "runs" / "seed3" / "s1-abc"
+    run.mkdir(parents=True)
+    (run / "config.yaml").write_text("contrastive:\n  batch_size: 16\n")
+    rows = [
+        {"stage": "dino", "epoch": 0, "step": 2, "train_loss": 9.0, "epochs_run": 1},
+        {"stage": "pretrain", "epoch": 0, "step": 4, "train_loss": 3.7, "epochs_run": 1},
+        {"stage": "pretrain", "epoch": 1, "step": 8, "train_loss": 3.1, "epochs_run": 2},
+    ]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (tmp_path / "study" / "runs" / "seed3" / "no_cec-def").mkdir()  # a Stage-2 run: not read
+    got = mod.stage1_runs(tmp_path / "study")
+    assert got == [{
+        "out": "study", "seed": 3, "run": "s1-abc", "batch_size": 16, "steps": 8, "epochs": 2,
+        "first_loss": 3.7, "last_loss": 3.1, "chance": round(math.log(31), 3),
+    }]  # fmt: skip
