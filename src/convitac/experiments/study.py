@@ -335,8 +335,9 @@ def run_study(
                 for key, value in parsed[name].items():
                     override(c, key, value)
                 point.apply(c)
-                if spaces:  # the variant's own overrides define it: applied again on top
+                if spaces:  # the variant's own overrides define it: applied again on top,
                     used[name] = take_space(c, family_of(c.model.name), spaces, parsed[name])
+                    point.apply(c)  # and so do the study's data axes
                 c.run.progress = False if not progress else c.run.progress
                 js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
