@@ -2,10 +2,13 @@
 
 With ``B`` pairs per batch each of the ``2B`` embeddings has one positive among ``2B - 1``
 candidates, so an encoder that has learnt no alignment scores ``ln(2B - 1)`` (5.54 at ``B`` =
-128). Reads ``OUT/runs/seed<S>/s1-*/metrics.jsonl`` and ``config.yaml`` (the runs a study or a
+128). Runs that log Stage 1's val score (since 2026-12-24) add the last epoch's val NT-Xent over
+the ``N`` val pairs against its chance ``ln(2N - 1)``, the val retrieval top-1 and the "not
+trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`); older runs leave them empty. Reads ``OUT/runs/seed<S>/s1-*/metrics.jsonl`` and ``config.yaml`` (the runs a study or a
 tune writes; run directories are not committed, so the CSV is what a report commits)::
 
     python benchmarks/stage1_loss.py runs/modality-sim runs/modality-v3 --csv stage1_loss.csv
+    python benchmarks/stage1_loss.py runs/s1-budget   # the runs of `convitac pretrain --run.out_dir runs/s1-budget`
 """
 
 from __future__ import annotations
@@ -18,6 +21,8 @@ from pathlib import Path
 
 import yaml
 
+from convitac.engine.pretrain import ENCODER_FILE, stage1_not_trained
+
 FIELDS = [
     "out",
     "seed",
@@ -28,13 +33,21 @@ FIELDS = [
     "first_loss",
     "last_loss",
     "chance",
+    "val_nt_xent",
+    "val_chance",
+    "val_top1",
+    "not_trained",
 ]
 
 
 def stage1_runs(out: Path) -> list[dict]:
-    """One row per Stage-1 run under ``out`` (a study's ``runs/`` or a tune's ``pretrain/runs/``)."""
+    """One row per Stage-1 run under ``out``: a study's ``runs/``, a tune's ``pretrain/runs/``, or
+    ``convitac pretrain`` runs (``out`` itself or the run folders in it)."""
     rows = []
-    for run in sorted(out.glob("**/runs/seed*/s1-*")):
+    runs = sorted(out.glob("**/runs/seed*/s1-*"))  # a study's or a tune's Stage-1 jobs
+    # and `convitac pretrain` runs: OUT itself or the runs directly in it, E^c's file beside them
+    runs += [r for r in (out, *sorted(out.iterdir())) if (r / ENCODER_FILE).is_file()]
+    for run in runs:
         metrics = run / "metrics.jsonl"
         if not metrics.is_file():
             continue
@@ -42,10 +55,24 @@ def stage1_runs(out: Path) -> list[dict]:
         epochs = [r for r in epochs if r.get("stage") == "pretrain" and "train_loss" in r]
         if not epochs:
             continue
-        batch = int(yaml.safe_load((run / "config.yaml").read_text())["contrastive"]["batch_size"])
+        config = yaml.safe_load((run / "config.yaml").read_text())
+        batch = int(config["contrastive"]["batch_size"])
+        last = epochs[-1]
+        val = (
+            {
+                "val_nt_xent": round(float(last["val_nt_xent"]), 3),
+                "val_chance": round(float(last["val_nt_xent_chance"]), 3),
+                "val_top1": round(float(last["val_top1"]), 4),
+                "not_trained": stage1_not_trained(last["val_nt_xent"], last["val_nt_xent_chance"]),
+            }
+            if "val_nt_xent" in last
+            else dict.fromkeys(("val_nt_xent", "val_chance", "val_top1", "not_trained"), "")
+        )
         rows.append({
             "out": out.name,
-            "seed": int(run.parent.name[4:]),
+            "seed": int(run.parent.name[4:])
+            if run.parent.name.startswith("seed")
+            else int(config.get("run", {}).get("seed", 0)),
             "run": run.name,
             "batch_size": batch,
             "steps": int(epochs[-1]["step"]),
@@ -53,6 +80,7 @@ def stage1_runs(out: Path) -> list[dict]:
             "first_loss": round(float(epochs[0]["train_loss"]), 3),
             "last_loss": round(float(epochs[-1]["train_loss"]), 3),
             "chance": round(math.log(2 * batch - 1), 3),
+            **val,
         })  # fmt: skip
     return rows
 
@@ -66,13 +94,15 @@ def main() -> None:
     if not rows:
         raise SystemExit(f"no Stage-1 run with a metrics.jsonl under {[str(o) for o in args.outs]}")
     print(
-        "| out | seed | batch | steps | epochs | NT-Xent, first epoch | last epoch | chance ln(2B-1) |"
+        "| out | seed | run | batch | steps | epochs | NT-Xent, first epoch | last epoch "
+        "| chance ln(2B-1) | val NT-Xent | val chance ln(2N-1) | val top-1 | not trained |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
-            f"| {r['out']} | {r['seed']} | {r['batch_size']} | {r['steps']} | {r['epochs']} "
-            f"| {r['first_loss']:.3f} | {r['last_loss']:.3f} | {r['chance']:.3f} |"
+            f"| {r['out']} | {r['seed']} | {r['run']} | {r['batch_size']} | {r['steps']} "
+            f"| {r['epochs']} | {r['first_loss']:.3f} | {r['last_loss']:.3f} | {r['chance']:.3f} "
+            f"| {r['val_nt_xent']} | {r['val_chance']} | {r['val_top1']} | {r['not_trained']} |"
         )
     if args.csv:
         with args.csv.open("w", newline="") as f:

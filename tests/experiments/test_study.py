@@ -57,6 +57,13 @@ def test_tiny_study_writes_files_and_statistics_match_a_hand_computation(tmp_pat
     )
     # one Stage 1 per seed, shared by the variants that need it
     assert len(list((tmp_path / "runs" / "seed0").glob("s1-*"))) == 1
+    # its val score travels to the cells that condition on it, with the "not trained" mark
+    cec = [r for r in rows if r["variant"] == "cec"]
+    assert all(float(r["stage1_val_nt_xent_chance"]) > 0 for r in cec)
+    assert all(r["stage1_val_nt_xent"] == "" for r in rows if r["variant"] == "no_cec")
+    marked = [r for r in cec if r["stage1_not_trained"] == "True"]
+    warning = f"**{len(marked)} of 6 cells condition on a Stage-1 encoder that did not train**"
+    assert (warning in md) == bool(marked)
     # resumable: a rerun finds every cell done and trains nothing
     before = (tmp_path / "results.csv").read_text()
     again = run_study(cfg, variants, [0, 1], tmp_path, progress=False)
@@ -413,7 +420,28 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (tmp_path / "study" / "runs" / "seed3" / "no_cec-def").mkdir()  # a Stage-2 run: not read
     got = mod.stage1_runs(tmp_path / "study")
+    no_val = dict.fromkeys(("val_nt_xent", "val_chance", "val_top1", "not_trained"), "")
     assert got == [{
         "out": "study", "seed": 3, "run": "s1-abc", "batch_size": 16, "steps": 8, "epochs": 2,
-        "first_loss": 3.7, "last_loss": 3.1, "chance": round(math.log(31), 3),
+        "first_loss": 3.7, "last_loss": 3.1, "chance": round(math.log(31), 3), **no_val,
     }]  # fmt: skip
+    # a `convitac pretrain` run with Stage 1's val score: read from its last epoch, and marked
+    single = tmp_path / "budget" / "e5"
+    single.mkdir(parents=True)
+    (single / "config.yaml").write_text("contrastive:\n  batch_size: 8\nrun:\n  seed: 7\n")
+    (single / "contrastive_encoder.safetensors").write_bytes(b"")
+    chance = math.log(79)
+    rows = [
+        {"stage": "pretrain", "step": 3, "train_loss": 2.9, "epochs_run": 1,
+         "val_nt_xent": 4.0, "val_nt_xent_chance": chance, "val_top1": 0.05},
+        {"stage": "pretrain", "step": 6, "train_loss": 2.5, "epochs_run": 2,
+         "val_nt_xent": 4.3, "val_nt_xent_chance": chance, "val_top1": 0.0125},
+    ]  # fmt: skip
+    (single / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    (got,) = mod.stage1_runs(tmp_path / "budget")
+    assert (got["seed"], got["run"], got["steps"], got["last_loss"]) == (7, "e5", 6, 2.5)
+    assert (got["val_nt_xent"], got["val_chance"], got["val_top1"]) == (4.3, 4.369, 0.0125)
+    assert got["not_trained"] is True  # 4.3 > 0.9 * ln(79) = 3.93
+    rows[-1]["val_nt_xent"] = 3.5
+    (single / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert mod.stage1_runs(tmp_path / "budget")[0]["not_trained"] is False

@@ -47,16 +47,18 @@ ENCODER_FILE = "contrastive_encoder.safetensors"
 
 
 def paired_frames(
-    vision: torch.Tensor, touch: torch.Tensor, keep_first: bool = False
+    vision: torch.Tensor, touch: torch.Tensor, keep_first: bool = False, middle: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """One random frame per sample from each sequence, at the same relative time.
 
     (B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, 3, H, W), (B, 3, H, W); with ``keep_first`` the
     touch frame comes with its sequence's first frame, (B, 2, 3, H, W) (for a background
-    subtracted against it: :class:`~convitac.data.preprocess.Preprocess` reads frame 0).
+    subtracted against it: :class:`~convitac.data.preprocess.Preprocess` reads frame 0). With
+    ``middle`` the frame is the middle one of the vision sequence instead of a random one (the
+    same pairs every epoch: Stage 1's val score).
     """
     b, nv, nt = vision.shape[0], vision.shape[1], touch.shape[1]
-    jv = torch.randint(nv, (b,))
+    jv = torch.full((b,), nv // 2, dtype=torch.long) if middle else torch.randint(nv, (b,))
     jt = (jv * nt) // nv
     rows = torch.arange(b)
     if keep_first:
@@ -64,18 +66,93 @@ def paired_frames(
     return vision[rows, jv], touch[rows, jt]
 
 
-def unit_pair(pre: Any, fabric: Any, batch: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor]:
+def unit_pair(
+    pre: Any, fabric: Any, batch: dict[str, Any], middle: bool = False
+) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`paired_frames` of a batch on the device, as [0, 1] floats through ``pre``'s
     :meth:`~convitac.data.preprocess.Preprocess.unit` (the touch frame background-subtracted
     against its sequence's first frame when ``data.background`` is ``first``)."""
-    v, t = paired_frames(batch["vision"], batch["touch"], pre.background == "first")
+    v, t = paired_frames(batch["vision"], batch["touch"], pre.background == "first", middle)
     v = pre.unit(fabric.to_device(v), "vision")
     t = pre.unit(fabric.to_device(t), "touch")
     return v, (t[:, -1] if t.ndim == 5 else t)
 
 
+# Stage 1 "did not train": its val NT-Xent is within this share of chance, ln(2N - 1). World v3's
+# preset ends 27 % below chance; the sim preset's 30 epochs end 3 % below (2026-12-24).
+STAGE1_UNTRAINED_SHARE = 0.1
+
+
+def stage1_not_trained(val_nt_xent: object, chance: object) -> bool:
+    """Whether a Stage 1's val NT-Xent lies within :data:`STAGE1_UNTRAINED_SHARE` of chance, i.e.
+    E^c learnt (almost) no cross-modal alignment that holds on val (``False`` when unknown)."""
+    if val_nt_xent in (None, "") or chance in (None, ""):
+        return False
+    loss, ref = float(val_nt_xent), float(chance)  # type: ignore[arg-type]
+    return loss > (1.0 - STAGE1_UNTRAINED_SHARE) * ref
+
+
+@torch.no_grad()
+def stage1_val_score(
+    encoder: Any, dataset: Any, pre: Any, fabric: Any, temperature: float, batch_size: int
+) -> dict[str, float]:
+    """E^c's cross-modal alignment on held-out pairs, without augmentation, in ``eval()`` (as
+    CEC uses it): every val sample's middle vision frame and its touch frame at the same time.
+
+    - ``val_nt_xent``: NT-Xent over the whole val set at once, with ``val_nt_xent_chance`` =
+      ``ln(2N - 1)``, what an encoder with no alignment scores (the projector normalises each
+      modality over the val set, as training does over its batch);
+    - ``val_top1``: cross-modal retrieval from the mean-pooled backbone tokens (what the fusion's
+      queries are made of), cosine similarity, the share of samples whose paired frame of the other
+      modality is the nearest, both directions averaged; chance ``val_top1_chance`` = 1 / N.
+
+    Pure of the training state: the encoder's mode and buffers are kept and the global RNG is
+    untouched.
+    """
+    from convitac.data.loader import BatchLoader
+
+    raw = encoder.module if hasattr(encoder, "module") else encoder
+    was_training = raw.training
+    raw.eval()
+    pooled: dict[str, list[torch.Tensor]] = {"v": [], "t": []}
+    for batch in BatchLoader(dataset, batch_size):
+        v, t = unit_pair(pre, fabric, batch, middle=True)
+        for key, x, modality in (("v", v, "vision"), ("t", t, "touch")):
+            pooled[key].append(raw.forward_tokens(pre.norm(x, modality)).mean(1))
+    raw.train(was_training)
+    f = {k: torch.cat(v) for k, v in pooled.items()}
+    # The projector sees each modality as one batch, as in training (one pass per modality, so
+    # its BatchNorm normalises each with its own statistics; in eval() mode the running averages
+    # mix both and bring back the vision/touch offset). A copy, so no running statistic moves.
+    projector = copy.deepcopy(raw.projector).train()
+    z = {k: projector(x).float() for k, x in f.items()}
+    n = f["v"].shape[0]
+    sim = (
+        torch.nn.functional.normalize(f["v"].float(), dim=1)
+        @ torch.nn.functional.normalize(f["t"].float(), dim=1).T
+    )
+    target = torch.arange(n, device=sim.device)
+    top1 = 0.5 * (
+        float((sim.argmax(1) == target).float().mean())
+        + float((sim.argmax(0) == target).float().mean())
+    )
+    return {
+        "val_nt_xent": float(NTXentLoss(temperature)(z["v"], z["t"])),
+        "val_nt_xent_chance": math.log(max(2 * n - 1, 1)),
+        "val_top1": top1,
+        "val_top1_chance": 1.0 / n,
+    }
+
+
 def _fit_stage1(
-    cfg: Config, fabric: Any, model: Any, optimizer: Any, loader: Any, step: Any, run_dir: RunDir
+    cfg: Config,
+    fabric: Any,
+    model: Any,
+    optimizer: Any,
+    loader: Any,
+    step: Any,
+    run_dir: RunDir,
+    on_epoch_end: Any = None,
 ) -> dict[str, Any]:
     """The ``contrastive`` section's schedule through the shared loop (E^c and the baselines)."""
     c = cfg.contrastive
@@ -94,11 +171,15 @@ def _fit_stage1(
         ckpt_every=cfg.run.ckpt_every,
         progress=cfg.run.progress,
         resume=cfg.run.resume,
+        on_epoch_end=on_epoch_end,
     )
 
 
 def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run Stage 1; returns ``{"run_dir", "encoder", "loss"}`` (encoder path on disk).
+    """Run Stage 1; returns ``{"run_dir", "encoder", "loss", "val_nt_xent", "val_nt_xent_chance",
+    "val_top1", "not_trained"}`` (encoder path on disk; the val score of the last epoch, see
+    :func:`stage1_val_score`, ``None`` without a val split; ``not_trained`` from
+    :func:`stage1_not_trained`).
 
     For a self-supervised baseline this is :func:`pretrain_baseline` (``encoder`` is then its
     export directory).
@@ -168,15 +249,46 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             # learning on the synthetic world (see the README's notes on Stage 1).
             return loss_fn(encoder(views(v, "vision")), encoder(views(t, "touch"))), {}
 
-        summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir)
+        val = splits.get("val")
+
+        def score(epoch: int) -> dict[str, float]:
+            if val is None or len(val) < 2:
+                return {}
+            return stage1_val_score(encoder, val, pre, fabric, c.temperature, c.batch_size)
+
+        summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir, score)
         path = run_dir.path / ENCODER_FILE
+        untrained = stage1_not_trained(
+            summary.get("val_nt_xent"), summary.get("val_nt_xent_chance")
+        )
         if fabric.is_global_zero:
             save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
-            fabric.print(
-                f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}; encoder written to {path}"
+            on_val = (
+                f", val NT-Xent {summary['val_nt_xent']:.4f} (chance {summary['val_nt_xent_chance']:.4f}), "
+                f"val top-1 {summary['val_top1']:.3f} (chance {summary['val_top1_chance']:.3f})"
+                if "val_nt_xent" in summary
+                else ""
             )
+            fabric.print(
+                f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}{on_val}; "
+                f"encoder written to {path}"
+            )
+            if untrained:
+                fabric.print(
+                    f"warning: stage 1 did not train: its val NT-Xent is within "
+                    f"{STAGE1_UNTRAINED_SHARE:.0%} of chance; CEC would condition on an encoder with "
+                    "almost no cross-modal alignment (give it more steps: --contrastive.epochs)"
+                )
         fabric.barrier()
-        return {"run_dir": run_dir.path, "encoder": Path(path), "loss": summary.get("train_loss")}
+        return {
+            "run_dir": run_dir.path,
+            "encoder": Path(path),
+            "loss": summary.get("train_loss"),
+            "val_nt_xent": summary.get("val_nt_xent"),
+            "val_nt_xent_chance": summary.get("val_nt_xent_chance"),
+            "val_top1": summary.get("val_top1"),
+            "not_trained": untrained,
+        }
 
 
 # --------------------------------------------------------------------------------------------

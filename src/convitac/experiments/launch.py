@@ -174,6 +174,11 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+# Stage 1's val score kept in its row and in the rows of the cells that use its encoder
+# (:func:`convitac.engine.pretrain.stage1_val_score`; ``stage1_not_trained`` beside them).
+STAGE1_SCORE = ("val_nt_xent", "val_nt_xent_chance", "val_top1")
+
+
 def compute(job: Job, out: Path) -> dict[str, Any]:
     """Run ``job`` (its Stage 1 must be in the store) and return its result row."""
     from convitac.engine.pretrain import pretrain
@@ -193,7 +198,10 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
         raise RuntimeError(f"job {job.key} needs {job.needs}, which is not in {out} yet")
     row: dict[str, Any] = {"kind": job.kind, "model": cfg.model.name, "task": cfg.data.task}
     if job.kind == "stage1":
-        row["path"] = str(pretrain(cfg, splits)["encoder"])
+        stage1 = pretrain(cfg, splits)
+        row["path"] = str(stage1["encoder"])
+        row |= {f"stage1_{k}": stage1.get(k) for k in STAGE1_SCORE}
+        row["stage1_not_trained"] = bool(stage1.get("not_trained"))
     elif job.kind == "ssl":
         row["path"] = str(pretrain(cfg, splits)["run_dir"])
     elif job.kind == "probe":
@@ -203,6 +211,9 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
         encoder = needed["path"] if needed else None
         row |= _metrics(train(cfg, encoder, splits))
         row["stage1_s"] = float(needed["wall_s"]) if needed else 0.0
+        if needed and needed.get("kind") == "stage1":  # the encoder it conditioned on: trained?
+            row |= {f"stage1_{k}": needed.get(f"stage1_{k}") for k in STAGE1_SCORE}
+            row["stage1_not_trained"] = bool(needed.get("stage1_not_trained"))
     row["wall_s"] = time.perf_counter() - t0
     row["seed"] = cfg.run.seed
     return row

@@ -10,8 +10,9 @@ family-wise error rate without assuming the tests independent) and the reports p
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 from scipy import stats as _scipy
 
@@ -124,3 +125,32 @@ def holm_threshold(k: int, m: int, alpha: float = 0.05, step: int = 1) -> float:
     if not 1 <= step <= m:
         raise ValueError(f"Holm step must be in 1..{m}, got {step}")
     return float(_scipy.t.ppf(1 - alpha / (2 * (m - step + 1)), k - 1))
+
+
+def stage1_untrained(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The cells among ``rows`` whose Stage-1 encoder did not train (``stage1_not_trained``):
+    ``{"n", "of", "losses", "chance"}`` (their encoders' val NT-Xent and its chance), or ``None``."""
+    bad = [r for r in rows if str(r.get("stage1_not_trained", "")).lower() in ("1", "true")]
+    if not bad:
+        return None
+    return {
+        "n": len(bad),
+        "of": len(rows),
+        "losses": sorted({round(float(r["stage1_val_nt_xent"]), 2) for r in bad}),
+        "chance": float(bad[0]["stage1_val_nt_xent_chance"]),
+    }
+
+
+def stage1_warning(info: Mapping[str, Any] | None) -> list[str]:
+    """Markdown lines for :func:`stage1_untrained`'s count (none when every encoder trained)."""
+    if not info:
+        return []
+    from convitac.engine.pretrain import STAGE1_UNTRAINED_SHARE
+
+    losses = ", ".join(f"{x:.2f}" for x in info["losses"])
+    return [
+        f"**{info['n']} of {info['of']} cells condition on a Stage-1 encoder that did not train** "
+        f"(val NT-Xent {losses}, within {STAGE1_UNTRAINED_SHARE:.0%} of chance "
+        f"{info['chance']:.2f}): their CEC conditions on almost no cross-modal alignment.",
+        "",
+    ]

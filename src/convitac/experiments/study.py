@@ -45,7 +45,15 @@ from tqdm import tqdm
 from convitac.config import Config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.launch import Launch, execute, jobs_for
-from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
+from convitac.experiments.stats import (
+    holm,
+    holm_threshold,
+    mean_std,
+    not_trained,
+    paired,
+    stage1_untrained,
+    stage1_warning,
+)
 from convitac.experiments.tuned import family_of, take_space, tuned_note, tuned_spaces
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
@@ -104,6 +112,9 @@ COLUMNS = [
     "trainable_mib",
     "wall_s",
     "stage1_s",
+    "stage1_val_nt_xent",
+    "stage1_val_nt_xent_chance",
+    "stage1_not_trained",
     "cell",
 ]
 
@@ -591,6 +602,7 @@ def format_summary(
             "which are not evidence where they rest on them.",
             "",
         ]
+    lines += stage1_warning(stage1_untrained(rows))
     lines += [
         "| variant | K | val acc | test acc | test macro-F1 | best epoch (1-based) | epochs run | not trained | params MiB | train s/cell |",
         "|---|---|---|---|---|---|---|---|---|---|",

@@ -1,0 +1,151 @@
+"""Stage 1's val score: cross-modal alignment on held-out pairs, and the "not trained" mark."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from convitac.engine.pretrain import (
+    STAGE1_UNTRAINED_SHARE,
+    pretrain,
+    stage1_not_trained,
+    stage1_val_score,
+)
+from convitac.losses.ntxent import NTXentLoss
+
+from .test_engine import _cfg
+
+
+class _Fabric:
+    def to_device(self, x):
+        return x
+
+
+class _Pre:
+    background = "none"
+
+    def unit(self, x, modality):
+        return x.float() / 255.0
+
+    def norm(self, x, modality):
+        return x
+
+
+class _ColourEncoder(nn.Module):
+    """Tokens = each frame's mean colour (one token); the projector a fixed linear map."""
+
+    def __init__(self):
+        super().__init__()
+        self.projector = nn.Linear(3, 3, bias=False)
+        with torch.no_grad():
+            self.projector.weight.copy_(torch.tensor([[1.0, 0, 0], [0, 2.0, 0], [0.5, 0, 1.0]]))
+
+    def forward_tokens(self, x):
+        return x.mean((2, 3))[:, None, :]
+
+
+class _Pairs:
+    """``n`` samples whose touch frames are the vision frames of ``order`` (flat colours)."""
+
+    def __init__(self, n, order):
+        g = torch.Generator().manual_seed(0)
+        colours = torch.randint(0, 256, (n, 3), generator=g, dtype=torch.uint8)
+        frames = colours[:, None, :, None, None].expand(n, 2, 3, 4, 4).contiguous()
+        self.vision, self.touch = frames, frames[order].contiguous()
+
+    def __len__(self):
+        return len(self.vision)
+
+    def get_batch(self, idx):
+        idx = torch.as_tensor(idx)
+        return {"vision": self.vision[idx], "touch": self.touch[idx]}
+
+
+def _score(data):
+    return stage1_val_score(_ColourEncoder(), data, _Pre(), _Fabric(), 0.2, 8)
+
+
+def test_val_score_is_nt_xent_and_retrieval_of_the_middle_frames_against_a_reference():
+    n = 20
+    aligned, shuffled = _Pairs(n, torch.arange(n)), _Pairs(n, torch.roll(torch.arange(n), 1))
+    good, bad = _score(aligned), _score(shuffled)
+    assert good["val_top1"] == 1.0 and bad["val_top1"] == 0.0
+    assert good["val_top1_chance"] == pytest.approx(1 / n)
+    assert good["val_nt_xent_chance"] == pytest.approx(math.log(2 * n - 1))
+    # the reference: Eq. 4's cross-modal NT-Xent of the projected mean colours, written out here
+    enc = _ColourEncoder()
+    for data, got in ((aligned, good), (shuffled, bad)):
+        v = data.vision[:, 1].float().mean((2, 3)) / 255.0
+        t = data.touch[:, 1].float().mean((2, 3)) / 255.0
+        z = nn.functional.normalize(torch.cat([enc.projector(v), enc.projector(t)]), dim=1)
+        sim = z @ z.T / 0.2
+        sim.fill_diagonal_(-math.inf)
+        pos = torch.cat([torch.arange(n, 2 * n), torch.arange(n)])
+        ref = float((torch.logsumexp(sim, 1) - sim[torch.arange(2 * n), pos]).mean().detach())
+        assert got["val_nt_xent"] == pytest.approx(ref, rel=1e-5)
+        assert got["val_nt_xent"] == pytest.approx(
+            float(NTXentLoss(0.2)(enc.projector(v), enc.projector(t))), rel=1e-5
+        )
+    assert good["val_nt_xent"] < bad["val_nt_xent"]
+
+
+def test_the_val_score_leaves_mode_buffers_and_rng_alone():
+    enc = _ColourEncoder().train()
+    enc.projector = nn.Sequential(nn.Linear(3, 3), nn.BatchNorm1d(3))  # as E^c's projector
+    buffers = {k: v.clone() for k, v in enc.state_dict().items()}
+    torch.manual_seed(5)
+    expected = torch.rand(3)
+    torch.manual_seed(5)
+    score = stage1_val_score(enc, _Pairs(10, torch.arange(10)), _Pre(), _Fabric(), 0.2, 4)
+    assert enc.training and torch.equal(torch.rand(3), expected)
+    assert all(torch.equal(v, enc.state_dict()[k]) for k, v in buffers.items())
+    assert np.isfinite(score["val_nt_xent"])
+
+
+def test_the_projector_normalises_each_modality_on_its_own():
+    """A touch stream offset by a constant from vision aligns once each modality is batch
+    normalised alone (training's per-modality passes), not under running statistics of both."""
+    enc = _ColourEncoder()
+    enc.projector = nn.Sequential(nn.Linear(3, 3), nn.BatchNorm1d(3, affine=False)).eval()
+    with torch.no_grad():
+        enc.projector[0].weight.copy_(torch.eye(3))
+        enc.projector[0].bias.zero_()
+    data = _Pairs(16, torch.arange(16))
+    data.touch = (data.touch.int() // 2 + 100).to(torch.uint8)  # same order, other scale + offset
+    pooled = {k: getattr(data, k)[:, 1].float().mean((2, 3)) / 255.0 for k in ("vision", "touch")}
+    with torch.no_grad():  # eval(): one set of statistics for both modalities
+        mixed = float(NTXentLoss(0.2)(*(enc.projector(x) for x in pooled.values())))
+    score = stage1_val_score(enc.eval(), data, _Pre(), _Fabric(), 0.2, 8)
+    assert score["val_nt_xent"] < 0.5 * score["val_nt_xent_chance"]
+    assert score["val_nt_xent"] < mixed - 1.0
+
+
+def test_stage1_not_trained_marks_a_val_loss_near_chance():
+    chance = math.log(255)
+    assert stage1_not_trained(chance, chance)
+    assert stage1_not_trained((1 - STAGE1_UNTRAINED_SHARE / 2) * chance, chance)
+    assert not stage1_not_trained((1 - 2 * STAGE1_UNTRAINED_SHARE) * chance, chance)
+    assert not stage1_not_trained(None, chance) and not stage1_not_trained("", chance)
+
+
+def test_pretrain_logs_the_val_score_every_epoch_without_changing_training(tmp_path, tiny_data):
+    splits = {
+        "train": tiny_data.subset(np.arange(160)),
+        "val": tiny_data.subset(np.arange(160, 200)),
+    }
+    over = {"contrastive.epochs": 2, "run.name": "a"}
+    with_val = pretrain(_cfg(tmp_path, **over), splits)
+    rows = [json.loads(x) for x in (with_val["run_dir"] / "metrics.jsonl").read_text().splitlines()]
+    epochs = [r for r in rows if "epochs_run" in r]
+    assert len(epochs) == 2 and all(0.0 <= r["val_top1"] <= 1.0 for r in epochs)
+    assert all(r["val_nt_xent_chance"] == pytest.approx(math.log(79)) for r in epochs)
+    assert with_val["val_nt_xent"] == epochs[-1]["val_nt_xent"]
+    assert with_val["not_trained"] == stage1_not_trained(
+        with_val["val_nt_xent"], with_val["val_nt_xent_chance"]
+    )
+    without = pretrain(_cfg(tmp_path, **{**over, "run.name": "b"}), {"train": splits["train"]})
+    assert without["val_nt_xent"] is None and not without["not_trained"]
+    assert without["loss"] == with_val["loss"]  # the score reads val, it does not train on it
