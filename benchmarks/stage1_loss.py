@@ -4,11 +4,14 @@ With ``B`` pairs per batch each of the ``2B`` embeddings has one positive among 
 candidates, so an encoder that has learnt no alignment scores ``ln(2B - 1)`` (5.54 at ``B`` =
 128). Runs that log Stage 1's val score (since 2026-12-24) add the last epoch's val NT-Xent over
 the ``N`` val pairs against its chance ``ln(2N - 1)``, the val retrieval top-1 and the "not
-trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`); older runs leave them empty. Reads ``OUT/runs/seed<S>/s1-*/metrics.jsonl`` and ``config.yaml`` (the runs a study or a
-tune writes; run directories are not committed, so the CSV is what a report commits)::
+trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`); older runs leave them
+empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` and
+``config.yaml`` of ``OUT/runs/seed<S>/s1-*`` (a study or a tune) and of ``convitac pretrain`` runs
+(``OUT`` itself or the run folders in it); run directories are not committed, so the CSVs are
+what a report commits::
 
     python benchmarks/stage1_loss.py runs/modality-sim runs/modality-v3 --csv stage1_loss.csv
-    python benchmarks/stage1_loss.py runs/s1-budget   # the runs of `convitac pretrain --run.out_dir runs/s1-budget`
+    python benchmarks/stage1_loss.py runs/s1-budget --csv stage1_val.csv --curves stage1_val_curves.csv
 """
 
 from __future__ import annotations
@@ -40,19 +43,33 @@ FIELDS = [
 ]
 
 
+def _runs(out: Path) -> list[Path]:
+    runs = sorted(out.glob("**/runs/seed*/s1-*"))  # a study's or a tune's Stage-1 jobs
+    # and `convitac pretrain` runs: OUT itself or the runs directly in it, E^c's file beside them
+    return runs + [r for r in (out, *sorted(out.iterdir())) if (r / ENCODER_FILE).is_file()]
+
+
+def _epochs(run: Path) -> list[dict]:
+    metrics = run / "metrics.jsonl"
+    if not metrics.is_file():
+        return []
+    rows = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    return [r for r in rows if r.get("stage") == "pretrain" and "train_loss" in r]
+
+
+def _seed(run: Path) -> int:
+    if run.parent.name.startswith("seed"):
+        return int(run.parent.name[4:])
+    config = yaml.safe_load((run / "config.yaml").read_text())
+    return int(config.get("run", {}).get("seed", 0))
+
+
 def stage1_runs(out: Path) -> list[dict]:
     """One row per Stage-1 run under ``out``: a study's ``runs/``, a tune's ``pretrain/runs/``, or
     ``convitac pretrain`` runs (``out`` itself or the run folders in it)."""
     rows = []
-    runs = sorted(out.glob("**/runs/seed*/s1-*"))  # a study's or a tune's Stage-1 jobs
-    # and `convitac pretrain` runs: OUT itself or the runs directly in it, E^c's file beside them
-    runs += [r for r in (out, *sorted(out.iterdir())) if (r / ENCODER_FILE).is_file()]
-    for run in runs:
-        metrics = run / "metrics.jsonl"
-        if not metrics.is_file():
-            continue
-        epochs = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
-        epochs = [r for r in epochs if r.get("stage") == "pretrain" and "train_loss" in r]
+    for run in _runs(out):
+        epochs = _epochs(run)
         if not epochs:
             continue
         config = yaml.safe_load((run / "config.yaml").read_text())
@@ -70,18 +87,45 @@ def stage1_runs(out: Path) -> list[dict]:
         )
         rows.append({
             "out": out.name,
-            "seed": int(run.parent.name[4:])
-            if run.parent.name.startswith("seed")
-            else int(config.get("run", {}).get("seed", 0)),
+            "seed": _seed(run),
             "run": run.name,
             "batch_size": batch,
-            "steps": int(epochs[-1]["step"]),
-            "epochs": int(epochs[-1]["epochs_run"]),
+            "steps": int(last["step"]),
+            "epochs": int(last["epochs_run"]),
             "first_loss": round(float(epochs[0]["train_loss"]), 3),
-            "last_loss": round(float(epochs[-1]["train_loss"]), 3),
+            "last_loss": round(float(last["train_loss"]), 3),
             "chance": round(math.log(2 * batch - 1), 3),
             **val,
         })  # fmt: skip
+    return rows
+
+
+CURVE_FIELDS = [
+    "out",
+    "seed",
+    "run",
+    "epoch",
+    "train_loss",
+    "val_nt_xent",
+    "val_nt_xent_chance",
+    "val_top1",
+]
+
+
+def stage1_curves(out: Path) -> list[dict]:
+    """Every epoch of every Stage-1 run under ``out`` that logs the val score (1-based epochs)."""
+    rows = []
+    for run in _runs(out):
+        for e in _epochs(run):
+            if "val_nt_xent" in e:
+                rows.append({
+                    "out": out.name, "seed": _seed(run), "run": run.name,
+                    "epoch": int(e["epochs_run"]),
+                    "train_loss": round(float(e["train_loss"]), 4),
+                    "val_nt_xent": round(float(e["val_nt_xent"]), 4),
+                    "val_nt_xent_chance": round(float(e["val_nt_xent_chance"]), 4),
+                    "val_top1": round(float(e["val_top1"]), 4),
+                })  # fmt: skip
     return rows
 
 
@@ -89,6 +133,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("outs", nargs="+", type=Path, help="study or tune --out folders")
     ap.add_argument("--csv", type=Path, help="also write the rows here")
+    ap.add_argument("--curves", type=Path, help="and every epoch's val score of each run here")
     args = ap.parse_args()
     rows = [r for out in args.outs for r in stage1_runs(out)]
     if not rows:
@@ -109,6 +154,11 @@ def main() -> None:
             w = csv.DictWriter(f, fieldnames=FIELDS)
             w.writeheader()
             w.writerows(rows)
+    if args.curves:
+        with args.curves.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
+            w.writeheader()
+            w.writerows(row for out in args.outs for row in stage1_curves(out))
 
 
 if __name__ == "__main__":

@@ -445,3 +445,9 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     rows[-1]["val_nt_xent"] = 3.5
     (single / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert mod.stage1_runs(tmp_path / "budget")[0]["not_trained"] is False
+    curves = mod.stage1_curves(tmp_path / "budget")
+    assert [(c["epoch"], c["val_nt_xent"], c["val_top1"]) for c in curves] == [
+        (1, 4.0, 0.05),
+        (2, 3.5, 0.0125),
+    ]
+    assert mod.stage1_curves(tmp_path / "study") == []  # no val score logged there

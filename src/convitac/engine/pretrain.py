@@ -78,8 +78,10 @@ def unit_pair(
     return v, (t[:, -1] if t.ndim == 5 else t)
 
 
-# Stage 1 "did not train": its val NT-Xent is within this share of chance, ln(2N - 1). World v3's
-# preset ends 27 % below chance; the sim preset's 30 epochs end 3 % below (2026-12-24).
+# Stage 1 "did not train": its val NT-Xent is within this share of chance, ln(2N - 1). For scale:
+# an encoder that put every frame of one material (of 8, evenly) on one point and could tell
+# nothing else apart would score ln(2N / 8 - 1), about 30 % below chance at the worlds' val sizes
+# (N = 320 and 595), so the mark means less than a third of even that alignment holds on val.
 STAGE1_UNTRAINED_SHARE = 0.1
 
 
@@ -276,8 +278,10 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             if untrained:
                 fabric.print(
                     f"warning: stage 1 did not train: its val NT-Xent is within "
-                    f"{STAGE1_UNTRAINED_SHARE:.0%} of chance; CEC would condition on an encoder with "
-                    "almost no cross-modal alignment (give it more steps: --contrastive.epochs)"
+                    f"{STAGE1_UNTRAINED_SHARE:.0%} of chance, so CEC would condition on an encoder "
+                    "with almost no cross-modal alignment that holds on held-out objects (see "
+                    "metrics.csv: a val NT-Xent rising while the training loss falls is "
+                    "memorising the training pairs; more epochs make that worse)"
                 )
         fabric.barrier()
         return {
