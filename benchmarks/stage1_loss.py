@@ -11,7 +11,7 @@ empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` 
 what a report commits::
 
     python benchmarks/stage1_loss.py runs/modality-sim runs/modality-v3 --csv stage1_loss.csv
-    python benchmarks/stage1_loss.py runs/s1-budget --csv stage1_val.csv --curves stage1_val_curves.csv
+    python benchmarks/stage1_loss.py runs/s1-budget --csv stage1_val.csv --curves stage1_val_curves.csv --png stage1_val.png
 """
 
 from __future__ import annotations
@@ -129,11 +129,47 @@ def stage1_curves(out: Path) -> list[dict]:
     return rows
 
 
+def plot_curves(curves: list[dict], path: Path) -> None:
+    """Per run, training and val NT-Xent over epochs, each as its distance to its own chance
+    (``chance - loss``: above 0 the encoder aligns, below it ranks the true pair worse than none)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs: dict[tuple, list[dict]] = {}
+    for c in curves:
+        runs.setdefault((c["out"], c["seed"], c["run"]), []).append(c)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), sharey=False)
+    for key, rows in sorted(runs.items()):
+        run = key[2] if len({k[:2] for k in runs}) == 1 else "/".join(map(str, key))
+        ep = [r["epoch"] for r in rows]
+        batch_chance = math.log(255)  # the training batch's chance at B = 128 (the presets')
+        (line,) = axes[0].plot(ep, [batch_chance - r["train_loss"] for r in rows], label=run)
+        axes[1].plot(
+            ep, [r["val_nt_xent_chance"] - r["val_nt_xent"] for r in rows], color=line.get_color()
+        )
+    for ax, title in zip(
+        axes,
+        ("training pairs: ln(255) - NT-Xent", "val pairs: ln(2N - 1) - val NT-Xent"),
+        strict=True,
+    ):
+        ax.axhline(0, color="grey", lw=0.8, ls="--")
+        ax.set_xlabel("epoch")
+        ax.set_title(title, fontsize=9)
+    axes[0].set_ylabel("below chance (nats)")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("outs", nargs="+", type=Path, help="study or tune --out folders")
     ap.add_argument("--csv", type=Path, help="also write the rows here")
     ap.add_argument("--curves", type=Path, help="and every epoch's val score of each run here")
+    ap.add_argument("--png", type=Path, help="and draw those curves against chance here")
     args = ap.parse_args()
     rows = [r for out in args.outs for r in stage1_runs(out)]
     if not rows:
@@ -154,11 +190,14 @@ def main() -> None:
             w = csv.DictWriter(f, fieldnames=FIELDS)
             w.writeheader()
             w.writerows(rows)
+    curves = [row for out in args.outs for row in stage1_curves(out)]
     if args.curves:
         with args.curves.open("w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=CURVE_FIELDS)
             w.writeheader()
-            w.writerows(row for out in args.outs for row in stage1_curves(out))
+            w.writerows(curves)
+    if args.png and curves:
+        plot_curves(curves, args.png)
 
 
 if __name__ == "__main__":

@@ -451,3 +451,5 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
         (2, 3.5, 0.0125),
     ]
     assert mod.stage1_curves(tmp_path / "study") == []  # no val score logged there
+    mod.plot_curves(curves, tmp_path / "curves.png")
+    assert (tmp_path / "curves.png").stat().st_size > 0
