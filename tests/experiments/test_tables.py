@@ -329,3 +329,36 @@ def test_a_presets_model_kwargs_reach_convitac_rows_only():
             built.add(c.model.name)
     assert len(built) == 7  # the six baselines and ConViTac
     assert base.model.kwargs == {"patch_size": 8}  # the base is not changed
+
+
+def test_cells_on_an_untrained_stage1_are_counted_with_their_encoders_val_loss():
+    from convitac.experiments.tables import format_table, summarize_table
+
+    spec = {**TABLE, "rows": [*TABLE["rows"], {"name": "ConViTac", "model": "convitac"}]}
+    rows = []
+    for seed in (0, 1):
+        for name in ("Concat", "STAM", "SSVTP", "ConViTac"):
+            stage1 = {}
+            if name == "ConViTac":  # seed 0's encoder did not train, seed 1's did
+                loss = 6.41 if seed == 0 else 4.2
+                stage1 = {
+                    "stage1_val_nt_xent": loss,
+                    "stage1_val_nt_xent_chance": 6.46,
+                    "stage1_not_trained": str(loss > 0.9 * 6.46),
+                }
+            rows.append({
+                "row": name, "column": "material", "seed": seed, "test_accuracy": 0.5,
+                "val_accuracy": 0.5, "test_chance": 0.125, "best_epoch": 5, "epochs_run": 10,
+                **stage1,
+            })  # fmt: skip
+    summary = summarize_table(spec, rows, "synthetic")
+    assert summary["stage1_untrained"] == {"n": 1, "of": 8, "losses": [6.41], "chance": 6.46}
+    md = format_table(spec, summary, "synthetic", "smoke", [0, 1])
+    assert (
+        "**1 of 8 cells condition on a Stage-1 encoder that did not train** (val NT-Xent 6.41" in md
+    )
+    for r in rows:
+        r.pop("stage1_not_trained", None)
+    assert "Stage-1 encoder" not in format_table(
+        spec, summarize_table(spec, rows, "synthetic"), "synthetic", "smoke", [0, 1]
+    )

@@ -52,15 +52,9 @@ from tqdm import tqdm
 from convitac.config import Config, build_config, override, validate
 from convitac.errors import UserError, read_text
 from convitac.experiments.launch import Launch, execute, jobs_for
-from convitac.experiments.stats import (
-    holm,
-    holm_threshold,
-    mean_std,
-    not_trained,
-    paired,
-    stage1_untrained,
-    stage1_warning,
-)
+from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
+from convitac.experiments.stats import stage1_untrained as _stage1_untrained
+from convitac.experiments.stats import stage1_warning as _stage1_warning
 from convitac.experiments.store import ResultStore
 
 TABLE_IDS = (1, 2, 3, 4, 5)
@@ -455,7 +449,7 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
     seeds = sorted({int(r["seed"]) for r in rows})
     ref = spec["reference"]
     out: dict[str, Any] = {"cells": {}, "chance": {}, "seeds": seeds, "alias": {}, "family": {}}
-    out["stage1_untrained"] = stage1_untrained(rows)  # cells whose CEC's encoder did not train
+    out["stage1_untrained"] = _stage1_untrained(rows)  # cells whose CEC's encoder did not train
     for col in spec["columns"][data]:
         task = col["task"]
         chance = [float(by[k]["test_chance"]) for k in by if k[1] == task and k[0] == ref]
@@ -544,7 +538,7 @@ def format_table(
             "the means and the comparisons, which are not evidence where they rest on them.",
             "",
         ]
-    lines += stage1_warning(summary.get("stage1_untrained"))
+    lines += _stage1_warning(summary.get("stage1_untrained"))
     head = "| Method |"
     rule = "|---|"
     for c in cols:
