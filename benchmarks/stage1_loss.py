@@ -39,8 +39,14 @@ FIELDS = [
     "val_nt_xent",
     "val_chance",
     "val_top1",
+    "val_label_top1",
+    "val_label_chance",
     "not_trained",
 ]
+
+
+def _round(x: object) -> object:
+    return "" if x is None else round(float(x), 4)  # type: ignore[arg-type]
 
 
 def _runs(out: Path) -> list[Path]:
@@ -80,10 +86,22 @@ def stage1_runs(out: Path) -> list[dict]:
                 "val_nt_xent": round(float(last["val_nt_xent"]), 3),
                 "val_chance": round(float(last["val_nt_xent_chance"]), 3),
                 "val_top1": round(float(last["val_top1"]), 4),
+                "val_label_top1": _round(last.get("val_label_top1")),
+                "val_label_chance": _round(last.get("val_label_chance")),
                 "not_trained": stage1_not_trained(last["val_nt_xent"], last["val_nt_xent_chance"]),
             }
             if "val_nt_xent" in last
-            else dict.fromkeys(("val_nt_xent", "val_chance", "val_top1", "not_trained"), "")
+            else dict.fromkeys(
+                (
+                    "val_nt_xent",
+                    "val_chance",
+                    "val_top1",
+                    "val_label_top1",
+                    "val_label_chance",
+                    "not_trained",
+                ),
+                "",
+            )
         )
         rows.append({
             "out": out.name,
@@ -109,6 +127,7 @@ CURVE_FIELDS = [
     "val_nt_xent",
     "val_nt_xent_chance",
     "val_top1",
+    "val_label_top1",
 ]
 
 
@@ -125,6 +144,7 @@ def stage1_curves(out: Path) -> list[dict]:
                     "val_nt_xent": round(float(e["val_nt_xent"]), 4),
                     "val_nt_xent_chance": round(float(e["val_nt_xent_chance"]), 4),
                     "val_top1": round(float(e["val_top1"]), 4),
+                    "val_label_top1": _round(e.get("val_label_top1")),
                 })  # fmt: skip
     return rows
 
@@ -176,14 +196,16 @@ def main() -> None:
         raise SystemExit(f"no Stage-1 run with a metrics.jsonl under {[str(o) for o in args.outs]}")
     print(
         "| out | seed | run | batch | steps | epochs | NT-Xent, first epoch | last epoch "
-        "| chance ln(2B-1) | val NT-Xent | val chance ln(2N-1) | val top-1 | not trained |"
+        "| chance ln(2B-1) | val NT-Xent | val chance ln(2N-1) | val top-1 | val same-label top-1 "
+        "(chance) | not trained |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['out']} | {r['seed']} | {r['run']} | {r['batch_size']} | {r['steps']} "
             f"| {r['epochs']} | {r['first_loss']:.3f} | {r['last_loss']:.3f} | {r['chance']:.3f} "
-            f"| {r['val_nt_xent']} | {r['val_chance']} | {r['val_top1']} | {r['not_trained']} |"
+            f"| {r['val_nt_xent']} | {r['val_chance']} | {r['val_top1']} "
+            f"| {r['val_label_top1']} ({r['val_label_chance']}) | {r['not_trained']} |"
         )
     if args.csv:
         with args.csv.open("w", newline="") as f:

@@ -48,20 +48,25 @@ class _ColourEncoder(nn.Module):
 
 
 class _Pairs:
-    """``n`` samples whose touch frames are the vision frames of ``order`` (flat colours)."""
+    """``n`` samples whose touch frames are the vision frames of ``order`` (flat colours), with
+    ``labels`` for the task ``material`` when given."""
 
-    def __init__(self, n, order):
+    def __init__(self, n, order, labels=None):
         g = torch.Generator().manual_seed(0)
         colours = torch.randint(0, 256, (n, 3), generator=g, dtype=torch.uint8)
         frames = colours[:, None, :, None, None].expand(n, 2, 3, 4, 4).contiguous()
         self.vision, self.touch = frames, frames[order].contiguous()
+        self.labels = labels
 
     def __len__(self):
         return len(self.vision)
 
     def get_batch(self, idx):
         idx = torch.as_tensor(idx)
-        return {"vision": self.vision[idx], "touch": self.touch[idx]}
+        batch = {"vision": self.vision[idx], "touch": self.touch[idx]}
+        if self.labels is not None:
+            batch["labels"] = {"material": self.labels[idx]}
+        return batch
 
 
 def _score(data):
@@ -90,6 +95,28 @@ def test_val_score_is_nt_xent_and_retrieval_of_the_middle_frames_against_a_refer
             float(NTXentLoss(0.2)(enc.projector(v), enc.projector(t))), rel=1e-5
         )
     assert good["val_nt_xent"] < bad["val_nt_xent"]
+
+
+def test_label_retrieval_counts_a_nearest_frame_of_the_same_class():
+    n = 20
+    labels = torch.arange(n) // 4  # five classes of four
+    within = torch.tensor([4 * (i // 4) + (i + 1) % 4 for i in range(n)])  # the next of its class
+    data = _Pairs(n, within, labels)
+    score = stage1_val_score(_ColourEncoder(), data, _Pre(), _Fabric(), 0.2, 8, task="material")
+    assert score["val_top1"] == 0.0 and score["val_label_top1"] == 1.0
+    assert score["val_label_chance"] == pytest.approx(5 * (1 / 5) ** 2)
+    across = _Pairs(n, torch.roll(torch.arange(n), 4), labels)  # every touch frame of another class
+    assert _score_task(across)["val_label_top1"] == 0.0
+    unlabelled = labels.clone()
+    unlabelled[:4] = -1  # samples without the task's label are left out of the label count
+    part = _Pairs(n, within, unlabelled)
+    got = stage1_val_score(_ColourEncoder(), part, _Pre(), _Fabric(), 0.2, 8, task="material")
+    assert got["val_label_top1"] == 1.0 and got["val_label_chance"] == pytest.approx(0.25)
+    assert "val_label_top1" not in _score(data)  # no task: no label count
+
+
+def _score_task(data):
+    return stage1_val_score(_ColourEncoder(), data, _Pre(), _Fabric(), 0.2, 8, task="material")
 
 
 def test_the_val_score_leaves_mode_buffers_and_rng_alone():
@@ -141,6 +168,7 @@ def test_pretrain_logs_the_val_score_every_epoch_without_changing_training(tmp_p
     rows = [json.loads(x) for x in (with_val["run_dir"] / "metrics.jsonl").read_text().splitlines()]
     epochs = [r for r in rows if "epochs_run" in r]
     assert len(epochs) == 2 and all(0.0 <= r["val_top1"] <= 1.0 for r in epochs)
+    assert all(0.0 <= r["val_label_top1"] <= 1.0 and r["val_label_chance"] > 0 for r in epochs)
     assert all(r["val_nt_xent_chance"] == pytest.approx(math.log(79)) for r in epochs)
     assert with_val["val_nt_xent"] == epochs[-1]["val_nt_xent"]
     assert with_val["not_trained"] == stage1_not_trained(

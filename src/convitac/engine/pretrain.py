@@ -94,9 +94,27 @@ def stage1_not_trained(val_nt_xent: object, chance: object) -> bool:
     return loss > (1.0 - STAGE1_UNTRAINED_SHARE) * ref
 
 
+def _retrieval_top1(a: torch.Tensor, b: torch.Tensor, labels: torch.Tensor | None = None) -> float:
+    """Cross-modal nearest-neighbour retrieval by cosine similarity, both directions averaged:
+    the share of rows whose nearest row of the other modality is their own pair or, with
+    ``labels``, has their label."""
+    sim = torch.nn.functional.normalize(a, dim=1) @ torch.nn.functional.normalize(b, dim=1).T
+    target = labels if labels is not None else torch.arange(len(a), device=sim.device)
+    found = (sim.argmax(1), sim.argmax(0))
+    if labels is not None:
+        found = (labels[found[0]], labels[found[1]])
+    return 0.5 * sum(float((f == target).float().mean()) for f in found)
+
+
 @torch.no_grad()
 def stage1_val_score(
-    encoder: Any, dataset: Any, pre: Any, fabric: Any, temperature: float, batch_size: int
+    encoder: Any,
+    dataset: Any,
+    pre: Any,
+    fabric: Any,
+    temperature: float,
+    batch_size: int,
+    task: str | None = None,
 ) -> dict[str, float]:
     """E^c's cross-modal alignment on held-out pairs, without augmentation, in ``eval()`` (as
     CEC uses it): every val sample's middle vision frame and its touch frame at the same time.
@@ -105,8 +123,14 @@ def stage1_val_score(
       ``ln(2N - 1)``, what an encoder with no alignment scores (the projector normalises each
       modality over the val set, as training does over its batch);
     - ``val_top1``: cross-modal retrieval from the mean-pooled backbone tokens (what the fusion's
-      queries are made of), cosine similarity, the share of samples whose paired frame of the other
-      modality is the nearest, both directions averaged; chance ``val_top1_chance`` = 1 / N.
+      queries are made of), each modality standardised over the val set (its own offset and
+      scale removed, as the projector's BatchNorm and the attention's projections can), cosine
+      similarity: the share of samples whose paired frame of the other modality is the nearest,
+      both directions averaged; chance ``val_top1_chance`` = 1 / N;
+    - with ``task`` (a task the val samples are labelled for): ``val_label_top1``, the same
+      retrieval counted as found when the nearest frame has the sample's label (over the
+      labelled samples), chance ``val_label_chance`` = the sum of squared class shares. The
+      labels only read the result; Stage 1 never trains on them.
 
     Pure of the training state: the encoder's mode and buffers are kept and the global RNG is
     untouched.
@@ -117,10 +141,13 @@ def stage1_val_score(
     was_training = raw.training
     raw.eval()
     pooled: dict[str, list[torch.Tensor]] = {"v": [], "t": []}
+    labels: list[torch.Tensor] = []
     for batch in BatchLoader(dataset, batch_size):
         v, t = unit_pair(pre, fabric, batch, middle=True)
         for key, x, modality in (("v", v, "vision"), ("t", t, "touch")):
             pooled[key].append(raw.forward_tokens(pre.norm(x, modality)).mean(1))
+        if task is not None and task in batch.get("labels", {}):
+            labels.append(torch.as_tensor(batch["labels"][task]))
     raw.train(was_training)
     f = {k: torch.cat(v) for k, v in pooled.items()}
     # The projector sees each modality as one batch, as in training (one pass per modality, so
@@ -129,21 +156,22 @@ def stage1_val_score(
     projector = copy.deepcopy(raw.projector).train()
     z = {k: projector(x).float() for k, x in f.items()}
     n = f["v"].shape[0]
-    sim = (
-        torch.nn.functional.normalize(f["v"].float(), dim=1)
-        @ torch.nn.functional.normalize(f["t"].float(), dim=1).T
-    )
-    target = torch.arange(n, device=sim.device)
-    top1 = 0.5 * (
-        float((sim.argmax(1) == target).float().mean())
-        + float((sim.argmax(0) == target).float().mean())
-    )
-    return {
+    std = {
+        k: (x.float() - x.float().mean(0)) / x.float().std(0).clamp_min(1e-6) for k, x in f.items()
+    }
+    out = {
         "val_nt_xent": float(NTXentLoss(temperature)(z["v"], z["t"])),
         "val_nt_xent_chance": math.log(max(2 * n - 1, 1)),
-        "val_top1": top1,
+        "val_top1": _retrieval_top1(std["v"], std["t"]),
         "val_top1_chance": 1.0 / n,
     }
+    y = torch.cat(labels).to(std["v"].device) if labels else None
+    if y is not None and len(y) == n and int((y >= 0).sum()) >= 2:
+        keep = y >= 0
+        share = torch.bincount(y[keep]).float() / int(keep.sum())
+        out["val_label_top1"] = _retrieval_top1(std["v"][keep], std["t"][keep], y[keep])
+        out["val_label_chance"] = float((share**2).sum())
+    return out
 
 
 def _fit_stage1(
@@ -179,7 +207,7 @@ def _fit_stage1(
 
 def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
     """Run Stage 1; returns ``{"run_dir", "encoder", "loss", "val_nt_xent", "val_nt_xent_chance",
-    "val_top1", "not_trained"}`` (encoder path on disk; the val score of the last epoch, see
+    "val_top1", "val_label_top1", "not_trained"}`` (encoder path on disk; the val score of the last epoch, see
     :func:`stage1_val_score`, ``None`` without a val split; ``not_trained`` from
     :func:`stage1_not_trained`).
 
@@ -256,7 +284,9 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         def score(epoch: int) -> dict[str, float]:
             if val is None or len(val) < 2:
                 return {}
-            return stage1_val_score(encoder, val, pre, fabric, c.temperature, c.batch_size)
+            return stage1_val_score(
+                encoder, val, pre, fabric, c.temperature, c.batch_size, cfg.data.task
+            )
 
         summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir, score)
         path = run_dir.path / ENCODER_FILE
@@ -268,6 +298,12 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             on_val = (
                 f", val NT-Xent {summary['val_nt_xent']:.4f} (chance {summary['val_nt_xent_chance']:.4f}), "
                 f"val top-1 {summary['val_top1']:.3f} (chance {summary['val_top1_chance']:.3f})"
+                + (
+                    f", val same-{cfg.data.task} top-1 {summary['val_label_top1']:.3f} "
+                    f"(chance {summary['val_label_chance']:.3f})"
+                    if "val_label_top1" in summary
+                    else ""
+                )
                 if "val_nt_xent" in summary
                 else ""
             )
@@ -291,6 +327,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             "val_nt_xent": summary.get("val_nt_xent"),
             "val_nt_xent_chance": summary.get("val_nt_xent_chance"),
             "val_top1": summary.get("val_top1"),
+            "val_label_top1": summary.get("val_label_top1"),
             "not_trained": untrained,
         }
 
