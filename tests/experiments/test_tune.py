@@ -256,3 +256,37 @@ def test_the_untuned_trial_takes_the_registered_sizes_own_defaults(tmp_path, mon
     # gave a 2x2 grid that the preset's token_grid 4 refuses, so every smoke trial failed
     assert tune.untuned_params(setting)["model.kwargs.patch_size"] == 8
     assert MODELS.get("test_convitac").defaults["patch_size"] == 8
+
+
+def test_a_resumed_worker_draws_new_configurations_and_the_pruner_waits(tmp_path, monkeypatch):
+    from convitac.errors import UserError
+    from convitac.experiments import tune
+
+    seen = []
+    monkeypatch.setattr(tune, "_workers", lambda setting, launch: seen.append(setting))
+    monkeypatch.setattr(tune, "write_outputs", lambda *a: {})
+    space = _space(tmp_path)
+    run_tune([str(space)], "synthetic", [0], "smoke", tmp_path / "o", 16, SMALL)
+    run_tune([str(space)], "synthetic", [0], "smoke", tmp_path / "o", 16, SMALL, prune_after=3)
+    setting, three = seen
+    assert setting.prune_after == tune.PRUNE_AFTER == 10 and three.prune_after == 3
+    # 3 was every study's pruning warm-up before it could be set: those names stay as they were
+    spec, base = load_space(space), build_config(None, {})
+    old = tune.study_name(spec, base, {}, [0], 16, "median", 0, 8)
+    assert tune.study_name(spec, base, {}, [0], 16, "median", 0, 8, 3) == old
+    assert tune.study_name(spec, base, {}, [0], 16, "median", 0, 8, 10) != old
+    with pytest.raises(UserError, match="--prune-after must be >= 0, got -1"):
+        run_tune([str(space)], "synthetic", [0], "smoke", tmp_path / "o", 16, SMALL, prune_after=-1)
+
+    storage = optuna.storages.InMemoryStorage()
+    monkeypatch.setattr(tune, "make_storage", lambda url: storage)
+    study = tune.open_study(setting)
+    assert study.pruner._n_warmup_steps == 10  # what the median pruner is given
+    dist = optuna.distributions.FloatDistribution(0.0, 1.0)
+    first = [study.ask({"x": dist}).params["x"] for _ in range(3)]  # a fresh study: reproducible
+    fresh = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=setting.sampler_seed))
+    assert first == [fresh.ask({"x": dist}).params["x"] for _ in range(3)]
+    # the rerun after a stop opens the same study: its random start-up does not repeat those draws
+    again = [tune.open_study(setting).ask({"x": dist}).params["x"] for _ in range(1)]
+    assert again[0] not in first
+    assert tune.sampler_seed_for(0, 1, 0) == 1 and tune.sampler_seed_for(0, 1, 3) != 1

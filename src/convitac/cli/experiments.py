@@ -133,6 +133,7 @@ def cmd_tune(args: argparse.Namespace, cfg: Config) -> int:
         args.sampler_seed,
         command_line(),
         args.startup_trials,
+        args.prune_after,
     )
     for name, info in res.items():
         print(
@@ -317,6 +318,13 @@ def register(cmds: Commands) -> None:
         "--pruner",
         default="median",
         help="median | hyperband | none: fed each epoch's val accuracy",
+    )
+    p.add_argument(
+        "--prune-after",
+        type=int,
+        default=None,
+        help="epochs every trial trains before the pruner may stop it (default 10: the first "
+        "epochs of a ViT are noise around chance)",
     )
     p.add_argument("--sampler-seed", type=int, default=0, help="the TPE sampler's seed")
     p.add_argument(

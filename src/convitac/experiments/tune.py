@@ -147,6 +147,13 @@ def suggest(trial: Any, params: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# Epochs every trial trains before the pruner may stop it. The ViT families' val accuracy stays
+# near chance for their first epochs on the sim world (0.13-0.25 at epochs 1-5 in trials that
+# ended at 0.68-0.80), so a median taken there ranks trials on noise; 10 is half the smallest
+# epoch cap the shipped spaces draw (20). The first searches pruned from epoch 4 (3 here).
+PRUNE_AFTER = 10
+
+
 # ---- one trial ----------------------------------------------------------------------------------
 @dataclass
 class Setting:
@@ -163,6 +170,7 @@ class Setting:
     pruner: str
     sampler_seed: int
     startup: int  # random trials before TPE models the results (startup_trials)
+    prune_after: int = PRUNE_AFTER  # epochs every trial runs before the pruner may stop it
 
     def row(self) -> dict[str, Any]:
         s = self.space
@@ -286,25 +294,41 @@ def finished_trials(study: Any) -> list[Any]:
 
 
 def open_study(setting: Setting, worker: int = 0) -> Any:
+    """Open (or create) the space's study for ``worker``.
+
+    The sampler's seed is ``sampler_seed + worker`` on a new study, so a fresh search is
+    reproducible; a worker that joins a study with trials in it (a rerun after a stop, a second
+    ``tune`` process) also mixes in how many there are, else its seeded random start-up would
+    draw again the configurations the first run already tried (seen 2026-12-24: a resumed search
+    repeated three of its first trials)."""
     optuna = optuna_module()
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    sampler = optuna.samplers.TPESampler(
-        seed=setting.sampler_seed + worker, n_startup_trials=setting.startup
-    )
+    warmup = setting.prune_after
     pruner = {
-        "median": lambda: optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=3),
-        "hyperband": lambda: optuna.pruners.HyperbandPruner(min_resource=3),
+        "median": lambda: optuna.pruners.MedianPruner(n_startup_trials=4, n_warmup_steps=warmup),
+        "hyperband": lambda: optuna.pruners.HyperbandPruner(min_resource=max(1, warmup)),
         "none": lambda: optuna.pruners.NopPruner(),
     }[setting.pruner]()
     with locked(Path(setting.out)):  # workers starting together on a new database: one creates it
-        return optuna.create_study(
+        study = optuna.create_study(
             storage=make_storage(setting.storage),
             study_name=setting.study_name,
             direction="maximize",
-            sampler=sampler,
+            sampler=optuna.samplers.TPESampler(seed=setting.sampler_seed + worker),
             pruner=pruner,
             load_if_exists=True,
         )
+        existing = len(study.get_trials(deepcopy=False))
+    study.sampler = optuna.samplers.TPESampler(
+        seed=sampler_seed_for(setting.sampler_seed, worker, existing),
+        n_startup_trials=setting.startup,
+    )
+    return study
+
+
+def sampler_seed_for(base: int, worker: int, existing: int) -> int:
+    """``base + worker`` for a new study; another seed per number of trials already in it."""
+    return base + worker + 100_003 * existing
 
 
 def untuned_params(setting: Setting) -> dict[str, Any]:
@@ -437,13 +461,16 @@ def startup_trials(trials: int, asked: int | None = None) -> int:
 
 
 def study_name(space: dict[str, Any], base: Config, budget: dict[str, Any], seeds: Sequence[int],
-               trials: int, pruner: str, sampler_seed: int, startup: int = 4) -> str:  # fmt: skip
+               trials: int, pruner: str, sampler_seed: int, startup: int = 4,
+               prune_after: int = 3) -> str:  # fmt: skip
     """The space's name and a hash of everything its trials depend on."""
     from convitac.experiments.launch import _identity
 
     ident = [space, _identity(base), budget, list(seeds), trials, pruner, sampler_seed]
     if startup != 4:  # 4 was every study's before it could be set: their names stay as they were
         ident.append({"startup_trials": startup})
+    if prune_after != 3:  # as for startup: 3 was every study's before it could be set
+        ident.append({"prune_after": prune_after})
     blob = json.dumps(ident, sort_keys=True, default=str)
     return f"{space['name']}-{hashlib.sha1(blob.encode()).hexdigest()[:10]}"
 
@@ -463,10 +490,13 @@ def run_tune(
     sampler_seed: int = 0,
     command: str | None = None,
     startup: int | None = None,
+    prune_after: int | None = None,
 ) -> dict[str, Any]:
     """Tune every space with ``trials`` finished trials each; returns ``{space: best.json dict}``.
 
-    ``startup``: TPE's random start-up trials (default :func:`startup_trials` of ``trials``)."""
+    ``startup``: TPE's random start-up trials (default :func:`startup_trials` of ``trials``).
+    ``prune_after``: epochs every trial trains before the pruner may stop it (default
+    :data:`PRUNE_AFTER`)."""
     from convitac.experiments.tables import base_config, load_budget
 
     optuna_module()
@@ -475,6 +505,9 @@ def run_tune(
     if pruner not in PRUNERS:
         raise UserError(f"--pruner must be one of {', '.join(PRUNERS)}, got {pruner!r}")
     startup = startup_trials(trials, startup)
+    prune_after = PRUNE_AFTER if prune_after is None else prune_after
+    if prune_after < 0:
+        raise UserError(f"--prune-after must be >= 0, got {prune_after}")
     if not seeds:
         raise UserError("--seeds: at least one seed")
     launch = launch or Launch()
@@ -501,12 +534,13 @@ def run_tune(
             out=str(out),
             trials=trials,
             study_name=study_name(
-                space, base, budget, seeds, trials, pruner, sampler_seed, startup
+                space, base, budget, seeds, trials, pruner, sampler_seed, startup, prune_after
             ),
             storage=url,
             pruner=pruner,
             sampler_seed=sampler_seed,
             startup=startup,
+            prune_after=prune_after,
         )
         setting.trial_config({}, seeds[0])  # the family and its base build a valid config
         settings.append(setting)
