@@ -206,10 +206,10 @@ def _fit_stage1(
 
 
 def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Run Stage 1; returns ``{"run_dir", "encoder", "loss", "val_nt_xent", "val_nt_xent_chance",
-    "val_top1", "val_label_top1", "not_trained"}`` (encoder path on disk; the val score of the last epoch, see
-    :func:`stage1_val_score`, ``None`` without a val split; ``not_trained`` from
-    :func:`stage1_not_trained`).
+    """Run Stage 1; returns ``{"run_dir", "encoder", "loss", "val_nt_xent",
+    "val_nt_xent_chance", "val_top1", "val_label_top1", "not_trained"}``: the encoder's path on
+    disk, the last epoch's training loss and val score (:func:`stage1_val_score`; ``None``
+    without a val split) and :func:`stage1_not_trained` of it.
 
     For a self-supervised baseline this is :func:`pretrain_baseline` (``encoder`` is then its
     export directory).

@@ -176,7 +176,7 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
 
 # Stage 1's val score kept in its row and in the rows of the cells that use its encoder
 # (:func:`convitac.engine.pretrain.stage1_val_score`; ``stage1_not_trained`` beside them).
-STAGE1_SCORE = ("val_nt_xent", "val_nt_xent_chance", "val_top1")
+STAGE1_SCORE = ("val_nt_xent", "val_nt_xent_chance", "val_top1", "val_label_top1")
 
 
 def compute(job: Job, out: Path) -> dict[str, Any]:
@@ -212,8 +212,9 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
         row |= _metrics(train(cfg, encoder, splits))
         row["stage1_s"] = float(needed["wall_s"]) if needed else 0.0
         if needed and needed.get("kind") == "stage1":  # the encoder it conditioned on: trained?
+            # (None where the Stage-1 row predates the score: unknown, not trained or untrained)
             row |= {f"stage1_{k}": needed.get(f"stage1_{k}") for k in STAGE1_SCORE}
-            row["stage1_not_trained"] = bool(needed.get("stage1_not_trained"))
+            row["stage1_not_trained"] = needed.get("stage1_not_trained")
     row["wall_s"] = time.perf_counter() - t0
     row["seed"] = cfg.run.seed
     return row
