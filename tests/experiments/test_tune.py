@@ -61,6 +61,7 @@ def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeyp
     res = run_tune([str(space)], "synthetic", [0], "smoke", out, 3, SMALL)
     info = res["tiny"]
     assert info["finished_trials"] == 3 and info["trials"] == 3
+    assert info["pruner"] == "median" and info["prune_after"] == 10  # the budget, as searched
     study = _study(out)
     # one scoring per trial, of train and val only: the test split never reaches the model
     assert scored == [["train", "val"]] * 3

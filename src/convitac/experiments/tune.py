@@ -648,7 +648,9 @@ def write_outputs(
         "preset": base_name,
         "preset_overrides": over,
         "pruner": setting.pruner,
-        "sampler": f"TPE (seed {setting.sampler_seed} + worker index)",
+        "prune_after": setting.prune_after,
+        "sampler": f"TPE (seed {setting.sampler_seed} + worker index, + a joining worker's "
+        "trial count)",
         "startup_trials": setting.startup,
         "study_name": setting.study_name,
         "storage": setting.storage,
