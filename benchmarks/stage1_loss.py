@@ -36,6 +36,9 @@ FIELDS = [
     "first_loss",
     "last_loss",
     "chance",
+]
+# the last epoch's val score (empty for a run from before Stage 1 logged one)
+VAL_FIELDS = [
     "val_nt_xent",
     "val_chance",
     "val_top1",
@@ -43,6 +46,7 @@ FIELDS = [
     "val_label_chance",
     "not_trained",
 ]
+FIELDS += VAL_FIELDS
 
 
 def _round(x: object) -> object:
@@ -91,17 +95,7 @@ def stage1_runs(out: Path) -> list[dict]:
                 "not_trained": stage1_not_trained(last["val_nt_xent"], last["val_nt_xent_chance"]),
             }
             if "val_nt_xent" in last
-            else dict.fromkeys(
-                (
-                    "val_nt_xent",
-                    "val_chance",
-                    "val_top1",
-                    "val_label_top1",
-                    "val_label_chance",
-                    "not_trained",
-                ),
-                "",
-            )
+            else dict.fromkeys(VAL_FIELDS, "")
         )
         rows.append({
             "out": out.name,

@@ -420,17 +420,9 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (tmp_path / "study" / "runs" / "seed3" / "no_cec-def").mkdir()  # a Stage-2 run: not read
     got = mod.stage1_runs(tmp_path / "study")
-    no_val = dict.fromkeys(
-        (
-            "val_nt_xent",
-            "val_chance",
-            "val_top1",
-            "val_label_top1",
-            "val_label_chance",
-            "not_trained",
-        ),
-        "",
-    )
+    no_val = {key: "" for key in mod.VAL_FIELDS}
+    assert set(mod.VAL_FIELDS) == {"val_nt_xent", "val_chance", "val_top1", "val_label_top1",
+                                   "val_label_chance", "not_trained"}  # fmt: skip
     assert got == [{
         "out": "study", "seed": 3, "run": "s1-abc", "batch_size": 16, "steps": 8, "epochs": 2,
         "first_loss": 3.7, "last_loss": 3.1, "chance": round(math.log(31), 3), **no_val,
