@@ -314,12 +314,11 @@ def open_study(setting: Setting, worker: int = 0) -> Any:
             storage=make_storage(setting.storage),
             study_name=setting.study_name,
             direction="maximize",
-            sampler=optuna.samplers.TPESampler(seed=setting.sampler_seed + worker),
             pruner=pruner,
             load_if_exists=True,
         )
         existing = len(study.get_trials(deepcopy=False))
-    study.sampler = optuna.samplers.TPESampler(
+    study.sampler = optuna.samplers.TPESampler(  # seeded once the study's trials are known
         seed=sampler_seed_for(setting.sampler_seed, worker, existing),
         n_startup_trials=setting.startup,
     )
