@@ -62,6 +62,7 @@ def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeyp
     info = res["tiny"]
     assert info["finished_trials"] == 3 and info["trials"] == 3
     assert info["pruner"] == "median" and info["prune_after"] == 10  # the budget, as searched
+    assert info["task"] == build_config(None, SMALL).data.task  # the task whose val it searched
     study = _study(out)
     # one scoring per trial, of train and val only: the test split never reaches the model
     assert scored == [["train", "val"]] * 3
@@ -214,6 +215,37 @@ def test_tables_take_the_fitting_space_and_refuse_unequal_budgets(tmp_path):
     )
     with pytest.raises(ValueError, match="unequal tuning budgets"):
         tuned_spaces(tmp_path)
+
+
+def test_the_tuned_note_names_the_searched_task_and_the_columns_that_take_it(tmp_path):
+    from convitac.experiments.tuned import tuned_note
+
+    (tmp_path / "stam").mkdir()
+    (tmp_path / "stam" / "best.json").write_text(json.dumps({
+        "space": "stam", "family": "stam", "overrides": {"train.lr": 0.002},
+        "finished_trials": 16, "value": 0.5, "trial": 1,
+    }))  # fmt: skip  # an older best.json, without "task": best.yaml beside it says
+    (tmp_path / "stam" / "best.yaml").write_text("# header\ndata:\n  task: material\n")
+    (tmp_path / "vtfsa").mkdir()
+    (tmp_path / "vtfsa" / "best.json").write_text(json.dumps({
+        "space": "vtfsa", "family": "vtfsa", "overrides": {}, "task": "material",
+        "finished_trials": 16, "value": 0.6, "trial": 0,
+    }))  # fmt: skip
+    spaces = tuned_spaces(tmp_path)
+    assert [s["task"] for s in spaces] == ["material", "material"]
+    used = {"STAM": "stam", "VTFSA": "vtfsa", "Calandra et al.": None}
+    note = tuned_note(tmp_path, spaces, used, tasks=["material", "grasp", "roughness", "grasp"])
+    assert "- `stam` (stam): 16 finished trials on `material`, best val 0.500 (trial 1)" in note
+    assert (
+        "The `grasp`, `roughness` columns take the configurations searched on `material`'s val"
+        in note
+    )
+    assert "Untuned rows (no tuned space of their family): Calandra et al." in note
+    same = tuned_note(tmp_path, spaces, used, tasks=["material"])
+    assert "columns take" not in same and "column takes" not in same
+    (tmp_path / "stam" / "best.yaml").unlink()  # neither says: no task named, nothing claimed
+    assert "task" in read_best(tmp_path / "stam") and read_best(tmp_path / "stam")["task"] is None
+    assert "column" not in tuned_note(tmp_path, [read_best(tmp_path / "stam")], {}, tasks=["grasp"])
 
 
 def test_startup_trials_default_to_half_the_budget_and_reach_the_sampler(tmp_path, monkeypatch):

@@ -383,7 +383,7 @@ def run_study(
     if len(points) > 1:  # one table along the data axes first, the sections per point after
         text = format_axes(summaries, points, at) + text
     if tuned is not None:
-        text += tuned_note(tuned, spaces, used, "Variants")
+        text += tuned_note(tuned, spaces, used, "Variants", tasks=[cfg.data.task])
     (out / "results.md").write_text(text)
     fractions = sorted({p.fraction for p in points}, reverse=True)
     sizes = sorted({p.samples for p in points if p.samples is not None}, reverse=True)

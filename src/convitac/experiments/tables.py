@@ -326,7 +326,8 @@ def run_tables(
     if tuned is not None:
         from convitac.experiments.tuned import tuned_note
 
-        text += tuned_note(tuned, spaces, used)
+        columns = [col["task"] for s in runnable for col in s["columns"][data]]
+        text += tuned_note(tuned, spaces, used, tasks=columns)
     readme.write_text(text)
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}

@@ -645,6 +645,7 @@ def write_outputs(
         "seeds": setting.seeds,
         "budget": budget_name,
         "preset": base_name,
+        "task": setting.base["data"]["task"],
         "preset_overrides": over,
         "pruner": setting.pruner,
         "prune_after": setting.prune_after,

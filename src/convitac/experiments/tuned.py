@@ -38,7 +38,21 @@ def read_best(path: str | Path) -> dict[str, Any]:
         raise UserError(f"--tuned {file}: not a readable best.json ({e})") from None
     if not isinstance(info, dict) or "overrides" not in info or "family" not in info:
         raise UserError(f"--tuned {file}: not written by `convitac tune` (no family/overrides)")
+    if "task" not in info:  # written before best.json recorded it: best.yaml's data.task
+        info["task"] = _searched_task(file.with_name("best.yaml"))
     return info
+
+
+def _searched_task(best_yaml: Path) -> str | None:
+    import yaml
+
+    try:
+        saved = yaml.safe_load(best_yaml.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError, UnicodeDecodeError):
+        return None
+    data = saved.get("data") if isinstance(saved, dict) else None
+    task = data.get("task") if isinstance(data, dict) else None
+    return str(task) if task is not None else None
 
 
 def tuned_spaces(folder: str | Path) -> list[dict[str, Any]]:
@@ -118,14 +132,29 @@ def tuned_note(
     spaces: Sequence[dict[str, Any]],
     used: dict[str, str | None],
     what: str = "Rows",
+    tasks: Sequence[str] = (),
 ) -> str:
-    """The Markdown that says which tuned space each row (or study variant) took, and which none."""
+    """The Markdown that says which tuned space each row (or study variant) took, and which none;
+    ``tasks`` (the columns' or the study's) are compared with the task each space was searched
+    on, so a column that takes another task's configuration says so."""
     lines = ["", f"Tuned configurations from `{tuned}` (`convitac tune`, val only):", ""]
     for s in spaces:
+        on = f" on `{s['task']}`" if s.get("task") else ""
         lines.append(
-            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials, best val "
-            f"{s['value']:.3f} (trial {s['trial']}): "
+            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials{on}, best "
+            f"val {s['value']:.3f} (trial {s['trial']}): "
             + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
+        )
+    searched = sorted({str(s["task"]) for s in spaces if s.get("task")})
+    other = [t for t in dict.fromkeys(tasks) if searched and t not in searched]
+    if other:
+        lines.append("")
+        names = ", ".join(f"`{t}`" for t in other)
+        verb = "column takes" if len(other) == 1 else "columns take"
+        lines.append(
+            f"The {names} {verb} the configurations searched on "
+            + ", ".join(f"`{t}`" for t in searched)
+            + "'s val, not searched again per task."
         )
     took = {r: sp for r, sp in used.items() if sp}
     lines.append("")
