@@ -303,6 +303,7 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
         (tuned / name / "best.json").write_text(json.dumps({
             "space": name, "family": family, "space_overrides": over, "finished_trials": 16,
             "overrides": {"train.lr": lr, "train.weight_decay": 0.01}, "value": 0.5, "trial": 3,
+            **({"task": "grasp"} if name == "vtfsa" else {}),  # searched on another task's val
         }))  # fmt: skip
     seen = {}
 
@@ -331,6 +332,9 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
     md = (tmp_path / "s" / "results.md").read_text()
     assert "Variants and the space they took: no_cec: `convitac_no_cec`; cec: `convitac`" in md
     assert "Untuned variants (no tuned space of their family): calandra" in md
+    task = build_config(None, TINY).data.task
+    assert "- `vtfsa` (vtfsa): 16 finished trials on `grasp`, best val 0.500" in md
+    assert f"The `{task}` task takes the configurations searched on `grasp`'s val" in md
     took = json.loads((tmp_path / "s" / "study.json").read_text())["tuned"]["variants"]
     assert took["vtfsa"] == "vtfsa" and took["calandra"] is None and took["fast"] == "convitac"
     lr = {name: c["train"]["lr"] for name, c in seen.items()}

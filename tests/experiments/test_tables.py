@@ -161,6 +161,37 @@ def test_tasks_narrow_the_columns_and_a_later_full_run_reuses_their_cells(tmp_pa
         )
 
 
+def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns(tmp_path):
+    import json
+
+    two_cols = {
+        "synthetic": [{"task": "material", "paper": "TaG"}, {"task": "grasp", "paper": "FoS"}]
+    }
+    path = _yaml(tmp_path, dict(TABLE, pairs=[], rows=TABLE["rows"][:2], columns=two_cols))
+    tuned = tmp_path / "tune" / "convitac_no_cec"
+    tuned.mkdir(parents=True)
+    (tuned / "best.json").write_text(json.dumps({
+        "space": "convitac_no_cec", "family": "convitac", "finished_trials": 4, "trial": 2,
+        "space_overrides": {"model.conditioning": "none"}, "task": "material", "value": 0.5,
+        "overrides": {"train.lr": 0.0025, "train.weight_decay": 0.01},
+    }))  # fmt: skip
+    out = tmp_path / "out"
+    run_tables([str(path)], "synthetic", [0], "smoke", out, FAST, progress=False,
+               tuned=tmp_path / "tune")  # fmt: skip
+    lrs = {}
+    for f in (out / "runs").glob("seed0/*/config.yaml"):
+        cfg = yaml.safe_load(f.read_text())
+        lrs[f.parent.name] = (cfg["train"]["lr"], cfg["train"]["weight_decay"])
+    concat = [v for k, v in lrs.items() if k.startswith("concat")]
+    stam = [v for k, v in lrs.items() if k.startswith("stam")]
+    assert len(concat) == 2 and set(concat) == {(0.0025, 0.01)}  # both columns tuned alike
+    assert stam and (0.0025, 0.01) not in stam  # no space of its family: untuned
+    readme = (out / "README.md").read_text()
+    assert "Rows and the space they took: Concat: `convitac_no_cec`" in readme
+    assert "Untuned rows (no tuned space of their family): STAM" in readme
+    assert "The `grasp` column takes the configurations searched on `material`'s val" in readme
+
+
 def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):
     preset = tmp_path / "small_world.yaml"
     preset.write_text(

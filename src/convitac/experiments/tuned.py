@@ -150,7 +150,8 @@ def tuned_note(
     if other:
         lines.append("")
         names = ", ".join(f"`{t}`" for t in other)
-        verb = "column takes" if len(other) == 1 else "columns take"
+        noun = "column" if what == "Rows" else "task"
+        verb = f"{noun} takes" if len(other) == 1 else f"{noun}s take"
         lines.append(
             f"The {names} {verb} the configurations searched on "
             + ", ".join(f"`{t}`" for t in searched)
