@@ -323,3 +323,52 @@ def test_a_resumed_worker_draws_new_configurations_and_the_pruner_waits(tmp_path
     again = [tune.open_study(setting).ask({"x": dist}).params["x"] for _ in range(1)]
     assert again[0] not in first
     assert tune.sampler_seed_for(0, 1, 0) == 1 and tune.sampler_seed_for(0, 1, 3) != 1
+
+
+def test_a_worker_waits_for_the_pretraining_another_worker_is_computing(tmp_path, monkeypatch):
+    # Two workers of a probe's space start on a fresh --out: one claims the shared pretraining,
+    # the other must wait for it (it had asserted the result was there and crashed the search).
+    import socket
+    import threading
+
+    from convitac.experiments import launch, tune
+    from convitac.experiments.store import ResultStore
+
+    seen = []
+    monkeypatch.setattr(tune, "_workers", lambda setting, launch: seen.append(setting))
+    monkeypatch.setattr(tune, "write_outputs", lambda *a: {})
+    probe_space = {"family": "ssvtp", "params": {"probe.lr": {"type": "float", "low": 1e-3,
+                                                                "high": 1e-1, "log": True}}}  # fmt: skip
+    out = tmp_path / "o"
+    run_tune([str(_space(tmp_path, probe_space))], "synthetic", [0], "smoke", out, 2, SMALL)
+    (setting,) = seen
+    pre = ResultStore(out / "pretrain")
+    calls, probed = [], []
+
+    def other_worker_holds_it(job, root, threads=None):
+        calls.append(job.key)
+        claim = pre.claims / f"{job.key}.claim"
+        claim.parent.mkdir(parents=True, exist_ok=True)
+        owner = {"host": socket.gethostname(), "pid": os.getppid(), "time": time.time()}
+        claim.write_text(json.dumps(owner))  # a live process of this host holds it
+
+        def finish():
+            time.sleep(0.3)
+            pre.put(job.key, {"path": "pretrained-by-the-other-worker"})
+            claim.unlink()
+
+        threading.Thread(target=finish).start()
+        return "claimed"
+
+    monkeypatch.setattr(launch, "run_one", other_worker_holds_it)
+    monkeypatch.setattr(launch, "WAIT_POLL_S", 0.05)
+    monkeypatch.setattr(launch, "_splits", lambda cfg: {"train": None, "val": None, "test": None})
+    monkeypatch.setattr(
+        "convitac.engine.probe.probe",
+        lambda cfg, needed, splits, out_dir: (
+            probed.append((needed, sorted(splits))) or {"val": {"accuracy": 0.25}}
+        ),
+    )
+    assert tune.run_trial(setting, 0, {}, lambda epoch, value: None) == [0.25]
+    assert len(calls) == 1  # it waited instead of computing the pretraining a second time
+    assert probed == [("pretrained-by-the-other-worker", ["train", "val"])]  # never test

@@ -199,7 +199,14 @@ def run_trial(
     """Train (or probe) the trial's configuration on each seed; the val accuracies, per seed."""
     from convitac.engine.probe import probe
     from convitac.engine.train import train
-    from convitac.experiments.launch import _splits, jobs_for, kind_of, run_one
+    from convitac.experiments.launch import (
+        Launch,
+        _splits,
+        jobs_for,
+        kind_of,
+        run_one,
+        wait_for_others,
+    )
     from convitac.experiments.store import ResultStore
 
     out = Path(setting.out)
@@ -212,8 +219,11 @@ def run_trial(
         jobs = jobs_for(cfg, cfg.run.name)
         needed = None
         if len(jobs) == 2:  # its Stage 1 / pretraining: once, shared by every trial and space
-            run_one(jobs[0], out / "pretrain")
-            row = ResultStore(out / "pretrain").get(jobs[0].key)
+            pre = ResultStore(out / "pretrain")
+            while jobs[0].key not in pre:  # another worker may be computing it: wait for it
+                run_one(jobs[0], pre.root)
+                wait_for_others(pre, [jobs[0]], pre.root, Launch())
+            row = pre.get(jobs[0].key)
             assert row is not None, jobs[0].key
             needed = row["path"]
         splits = _val_only(_splits(cfg))
