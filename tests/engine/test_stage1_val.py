@@ -92,7 +92,7 @@ def test_val_score_is_nt_xent_and_retrieval_of_the_middle_frames_against_a_refer
         ref = float((torch.logsumexp(sim, 1) - sim[torch.arange(2 * n), pos]).mean().detach())
         assert got["val_nt_xent"] == pytest.approx(ref, rel=1e-5)
         assert got["val_nt_xent"] == pytest.approx(
-            float(NTXentLoss(0.2)(enc.projector(v), enc.projector(t))), rel=1e-5
+            float(NTXentLoss(0.2)(enc.projector(v), enc.projector(t)).detach()), rel=1e-5
         )
     assert good["val_nt_xent"] < bad["val_nt_xent"]
 
