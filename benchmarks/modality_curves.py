@@ -79,6 +79,10 @@ def plot(rows: list[dict], path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), dpi=110)
     seeds = len({r["seed"] for r in rows})
+    # one colour per variant in both panels (a variant missing from one panel, e.g. `no_cec`
+    # without CEC's attention, would otherwise shift the others' colours there)
+    cycle = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colour = {v: cycle[i % len(cycle)] for i, v in enumerate(sorted({r["variant"] for r in rows}))}
     panels = (
         ("attention_touch", "CEC attention on the touch keys (val)", False),
         ("grad_ratio_touch_vision", "gradient norm, touch / vision encoder (train)", True),
@@ -86,9 +90,9 @@ def plot(rows: list[dict], path: Path) -> None:
     for ax, (key, title, log) in zip(axes, panels, strict=True):
         for v, pts in curves(rows, key).items():
             e = [p[0] + 1 for p in pts]
-            (line,) = ax.plot(e, [p[1] for p in pts], label=v, lw=1.4)
+            ax.plot(e, [p[1] for p in pts], label=v, lw=1.4, color=colour[v])
             ax.fill_between(e, [p[2] for p in pts], [p[3] for p in pts], alpha=0.12,
-                            color=line.get_color())  # fmt: skip
+                            color=colour[v])  # fmt: skip
         if log:
             ax.set_yscale("log")
             ax.axhline(1.0, color="k", lw=0.6)
