@@ -1,0 +1,125 @@
+# convitac tune: the best of 16 finished trials of search space 'calandra' (trial 16, val accuracy 0.8656).
+# Its tuned keys: {"train.augment": false, "train.batch_size": 64, "train.epochs": 30, "train.label_smoothing": 0.047280073030053715, "train.lr": 0.0023596804406764596, "train.warmup_epochs": 2.0609817738904557, "train.weight_decay": 0.017746831810960886}
+# Seed 0's configuration; `convitac train --config THIS` reproduces its val.
+description: tuned calandra (convitac tune, trial 16)
+data:
+  dataset: synthetic
+  root: null
+  cache: null
+  protocol: default
+  task: material
+  image_size: 64
+  vision_frames: 3
+  touch_frames: 3
+  frame_stride: 1
+  window_stride: 1
+  vision_key: null
+  touch_key: null
+  labels: task
+  label_map: null
+  background: none
+  normalize: imagenet
+  test_fraction: 0.2
+  val_fraction: 0.2
+  split_seed: 0
+  split_file: null
+  properties_csv: null
+  skip_missing: false
+  allow_duplicates: false
+  allow_outside_root: false
+  num_workers: 0
+synthetic:
+  world: sim
+  version: 3
+  num_samples: 1600
+  num_objects: 320
+  num_materials: 8
+  distractors: 2
+  confuser_prob: 0.9
+  probes: 2
+  single_probe_prob: 0.7
+  jitter: 0.25
+  nuisance: 1.0
+  urdf_share: 0.25
+  cache: /work/out/simcache
+  workers: 2
+  noise: 0.03
+  label_noise: 0.1
+  seed: 0
+model:
+  name: calandra_micro
+  fusion: concat
+  conditioning: both
+  conditioning_source: stage1
+  cec_tokens: patch
+  cec_residual: false
+  cec_shared_proj: true
+  cec_frames: 1
+  cec_image_size: 32
+  cec_pool_residual: false
+  cec_attend: joint
+  token_grid: null
+  embed_dim: null
+  depth: null
+  drop_rate: null
+  vision_weights: null
+  touch_weights: null
+  touch_format: auto
+  freeze_touch: false
+  touch_offset: 5
+  kwargs: {}
+contrastive:
+  encoder: vit_micro
+  weights: null
+  temperature: 0.2
+  intra_modal: false
+  augment: false
+  epochs: 15
+  batch_size: 128
+  lr: 0.001
+  weight_decay: 0.05
+  warmup_epochs: 1.0
+  dino_epochs: 0
+  dino_out_dim: 256
+  dino_momentum: 0.996
+train:
+  optimizer: adamw
+  lr: 0.0023596804406764596
+  weight_decay: 0.017746831810960886
+  momentum: 0.9
+  epochs: 30
+  patience: null
+  min_epochs: 0
+  label_fraction: 1.0
+  batch_size: 64
+  warmup_epochs: 2.0609817738904557
+  schedule: cosine
+  grad_clip: 1.0
+  label_smoothing: 0.047280073030053715
+  augment: false
+  augment_strength: 0.15
+  cache_contrastive: true
+  modality_dropout: 0.0
+  aux_heads: 0.0
+  ogm_alpha: 0.0
+  ogm_noise: true
+probe:
+  preset: mvitac
+  features: null
+  epochs: null
+  lr: null
+  batch_size: 256
+  trunk: pretrained
+run:
+  seed: 0
+  accelerator: auto
+  devices: '1'
+  num_nodes: 1
+  strategy: auto
+  sync_batchnorm: false
+  precision: 32-true
+  attention: auto
+  compile: false
+  threads: null
+  log_every: 20
+  ckpt_every: 0
