@@ -286,7 +286,7 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
         data_points(real, [1.0], [800])
 
 
-def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch):
+def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch, capsys):
     from convitac.experiments import study
     from convitac.experiments.tuned import family_of
 
@@ -329,6 +329,8 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
                 "fast:model.conditioning=both,train.lr=0.01", "calandra:model.name=test_calandra"]  # fmt: skip
     run_study(build_config(None, TINY), variants, [0], tmp_path / "s", progress=False,
               data_sizes=[96, 192], tuned=tuned)  # fmt: skip
+    err = capsys.readouterr().err  # said before anything runs, not only in the report after
+    assert f"note: {tuned} has no tuned space of the family of the variants calandra:" in err
     md = (tmp_path / "s" / "results.md").read_text()
     assert "Variants and the space they took: no_cec: `convitac_no_cec`; cec: `convitac`" in md
     assert "Untuned variants (no tuned space of their family): calandra" in md

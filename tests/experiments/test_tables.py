@@ -161,7 +161,7 @@ def test_tasks_narrow_the_columns_and_a_later_full_run_reuses_their_cells(tmp_pa
         )
 
 
-def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns(tmp_path):
+def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns(tmp_path, capsys):
     import json
 
     two_cols = {
@@ -178,6 +178,8 @@ def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns
     out = tmp_path / "out"
     run_tables([str(path)], "synthetic", [0], "smoke", out, FAST, progress=False,
                tuned=tmp_path / "tune")  # fmt: skip
+    err = capsys.readouterr().err  # a row left untuned is said before anything runs
+    assert f"note: {tmp_path / 'tune'} has no tuned space of the family of the rows STAM:" in err
     lrs = {}
     for f in (out / "runs").glob("seed0/*/config.yaml"):
         cfg = yaml.safe_load(f.read_text())

@@ -34,6 +34,7 @@ import csv
 import itertools
 import json
 import math
+import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from datetime import datetime
@@ -54,7 +55,13 @@ from convitac.experiments.stats import (
     stage1_untrained,
     stage1_warning,
 )
-from convitac.experiments.tuned import family_of, take_space, tuned_note, tuned_spaces
+from convitac.experiments.tuned import (
+    family_of,
+    take_space,
+    tuned_note,
+    tuned_spaces,
+    untuned_warning,
+)
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
 # the design notes of the README on val.
@@ -353,6 +360,8 @@ def run_study(
                 js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
                 cells.append((seed, point, name, js[-1].key))
+    if tuned is not None and (warning := untuned_warning(tuned, used, "variants")):
+        print(warning, file=sys.stderr)
     total = len({j.key for j in jobs})
     bar = tqdm(total=total, desc="study", unit="job", disable=not progress)
 

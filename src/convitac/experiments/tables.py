@@ -277,6 +277,11 @@ def run_tables(
                     js = jobs_for(c, f"seed{seed}/{_slug(row['name'])}-{col['task']}")
                     jobs += js
                     cells.append((s, row, col, seed, js[-1].key))
+    if tuned is not None and spaces:
+        from convitac.experiments.tuned import untuned_warning
+
+        if warning := untuned_warning(tuned, used):
+            print(warning, file=sys.stderr)
     t_start = time.perf_counter()
     bar = tqdm(total=len({j.key for j in jobs}), desc="tables", unit="job", disable=not progress)
 

@@ -127,6 +127,20 @@ def family_of(model_name: str) -> str:
     return "convitac" if name.startswith("convitac") else name.removesuffix("_micro")
 
 
+def untuned_warning(tuned: str | Path, used: dict[str, str | None], what: str = "rows") -> str:
+    """The line printed before anything runs when ``--tuned DIR`` has no space for some rows (or
+    study variants): they would otherwise run the preset's recipe with only the README to say
+    so, after hours. Empty when every one found its space."""
+    untuned = [r for r, sp in used.items() if not sp]
+    if not untuned:
+        return ""
+    return (
+        f"note: {tuned} has no tuned space of the family of the {what} {'; '.join(untuned)}: "
+        "they run untuned (search them with `convitac tune --space ...`, or expect the README "
+        "to list them as untuned)"
+    )
+
+
 def tuned_note(
     tuned: str | Path,
     spaces: Sequence[dict[str, Any]],
