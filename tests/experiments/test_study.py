@@ -286,6 +286,33 @@ def test_data_sizes_scale_objects_alike_and_give_each_size_its_own_stage1(tmp_pa
         data_points(real, [1.0], [800])
 
 
+def test_data_scaling_plot_draws_each_seed_and_keeps_the_interval_inside_0_1(tmp_path, monkeypatch):
+    """A bimodal row (one seed collapsed, two trained) has a t interval past both bounds at 3
+    seeds: the band stops at 0 and 1, each seed's cell is drawn, and chance is a line."""
+    from matplotlib.figure import Figure
+
+    from convitac.experiments.study import plot_data_scaling
+
+    seen = []
+    monkeypatch.setattr(Figure, "savefig", lambda fig, path, **k: seen.append(fig))
+    rows = [
+        {"variant": v, "seed": s, "num_samples": n, "train_samples": n * 0.6,
+         "test_accuracy": acc, "test_chance": 0.125, "best_epoch": 20, "epochs_run": 40}
+        for n in (800, 1600)
+        for v, accs in (("cec", (0.1, 0.95, 0.95)), ("no_cec", (0.8, 0.82, 0.84)))
+        for s, acc in enumerate(accs)
+    ]  # fmt: skip
+    plot_data_scaling(rows, ["no_cec", "cec"], tmp_path / "d.png")
+    (ax,) = seen[0].axes
+    assert ax.get_ylim() == (0.0, 1.02)
+    bands = [c.get_paths()[0].vertices[:, 1] for c in ax.collections]
+    assert len(bands) == 2 and all(b.min() >= 0.0 and b.max() <= 1.0 for b in bands)
+    assert bands[1].max() == 1.0 and bands[1].min() == 0.0  # cec's interval is clipped
+    dots = sorted(sorted(line.get_ydata()) for line in ax.lines if line.get_linestyle() == "None")
+    assert [0.1, 0.95, 0.95] in dots and [0.8, 0.82, 0.84] in dots and len(dots) == 4
+    assert any(list(line.get_ydata()) == [0.125, 0.125] for line in ax.lines)  # chance
+
+
 def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch, capsys):
     from convitac.experiments import study
     from convitac.experiments.tuned import family_of

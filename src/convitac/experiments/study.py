@@ -867,6 +867,7 @@ def _plot_axis(
     for v in variants:
         xs, ys, lo, hi = [], [], [], []
         marks = []
+        dots: list[tuple[float, list[float]]] = []
         for point, x in where.items():
             cells = [r for r in rows if r["variant"] == v and float(r[key]) == point]
             vals = [float(r["test_accuracy"]) for r in cells]
@@ -879,15 +880,22 @@ def _plot_axis(
             half = t_quantile_975(len(vals) - 1) * s / math.sqrt(len(vals)) if len(vals) > 1 else 0
             xs.append(x)
             ys.append(m)
-            lo.append(m - half)
-            hi.append(m + half)
+            lo.append(max(m - half, 0.0))  # an accuracy's interval stops at its bounds
+            hi.append(min(m + half, 1.0))
+            dots.append((x, vals))
         (line,) = ax.plot(xs, ys, "o-", label=v)
-        ax.fill_between(xs, lo, hi, alpha=0.15)
+        ax.fill_between(xs, lo, hi, alpha=0.15, color=line.get_color())
+        for x, vals in dots:  # each seed's cell: a mean of 3 can hide a bimodal row
+            ax.plot([x] * len(vals), vals, ".", color=line.get_color(), alpha=0.5, ms=5)
         for x, bad, n in marks:
             y = ys[xs.index(x)]
             ax.plot([x], [y], "x", color="red", ms=9, mew=2)
             ax.annotate(f"{bad}/{n} not trained", (x, y), fontsize=6, color=line.get_color(),
                         xytext=(4, -10), textcoords="offset points")  # fmt: skip
+    chance = {float(r["test_chance"]) for r in rows if r.get("test_chance") not in (None, "")}
+    if len(chance) == 1:  # one task: its chance level is the floor to read against
+        ax.axhline(chance.pop(), color="grey", ls="--", lw=0.8, label="chance")
+    ax.set_ylim(0.0, 1.02)
     ax.set_xscale("log")
     ax.set_xticks(list(where.values()), [ticks[p] for p in where])
     ax.minorticks_off()
