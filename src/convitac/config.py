@@ -77,6 +77,8 @@ class SyntheticConfig:
     num_samples: int = 3000
     num_objects: int = 400  # distinct physical objects; splits are by object
     num_materials: int = 8  # 8, 12 or 16: blocks of 2 appearances x 2 micro-geometries
+    shared: str = "block"  # none | block | most | all: how much of the material both modalities see
+    contact: str = "scene"  # scene (distractors, probes as set) | single: one object, one probe
     distractors: int = 2  # other objects in the camera view (0-3)
     confuser_prob: float = 0.9  # chance a distractor shows the touched block's other appearance
     probes: int = 2  # v3: probes pressing objects in multi-probe scenes (the touch is one's)
@@ -84,6 +86,7 @@ class SyntheticConfig:
     jitter: float = 0.25  # v3: within-class variability (tint, stripe/grating frequency, rotation)
     nuisance: float = 1.0  # sim: scale of the per-sample nuisances (viewpoint, light, sensor, ...)
     urdf_share: float = 0.25  # sim: share of objects that are pybullet_data random_urdfs meshes
+    feel_strength: float = 1.0  # sim: scale of the felt micro-geometry's height (1: today's)
     cache: str | None = None  # sim: chunk cache root; chunks in ROOT/<hash of the settings>
     workers: int = 1  # sim: processes rendering missing chunks
     noise: float = 0.03  # pixel noise std (0..1 scale)
@@ -131,6 +134,7 @@ class ContrastiveConfig:
     temperature: float = 0.1
     intra_modal: bool = False  # add augmented same-modality views as extra positives
     augment: bool = True  # batched SimCLR augmentation
+    frame: str = "random"  # random | middle: the frame of each sequence a pair takes (val alike)
     epochs: int = 10
     batch_size: int = 64
     lr: float = 1e-3
@@ -395,6 +399,7 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "synthetic.jitter": (0, 3, True, True),
     "synthetic.nuisance": (0, 2, True, True),
     "synthetic.urdf_share": (0, 1, True, True),
+    "synthetic.feel_strength": (0, 10, False, True),
     "synthetic.workers": (1, math.inf, True, True),
     "model.cec_frames": (1, math.inf, True, True),
     "model.cec_image_size": (8, math.inf, True, True),
@@ -437,6 +442,9 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
 CHOICES: dict[str, tuple[str, ...]] = {
     "data.task": TASKS,
     "synthetic.world": ("procedural", "sim"),
+    "synthetic.shared": ("none", "block", "most", "all"),
+    "synthetic.contact": ("scene", "single"),
+    "contrastive.frame": ("random", "middle"),
     "data.normalize": ("imagenet", "dataset"),
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),

@@ -52,14 +52,19 @@ __all__ = [
 
 
 def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> SyntheticWorld:
-    """The synthetic world ``synthetic`` describes (``world``, ``version`` and its settings)."""
+    """The synthetic world ``synthetic`` describes (``world``, ``version`` and its settings).
+
+    ``contact: single`` is one knob for an unambiguous contact: the touched object alone in view
+    and one probe pressing it (``distractors`` 0, ``probes`` 1), whatever those keys say.
+    """
+    single = synthetic.contact == "single"
     kwargs: dict[str, Any] = dict(
         num_materials=synthetic.num_materials,
         num_objects=synthetic.num_objects,
         image_size=data.image_size,
         vision_frames=data.vision_frames,
         touch_frames=data.touch_frames,
-        distractors=synthetic.distractors,
+        distractors=0 if single else synthetic.distractors,
         confuser_prob=synthetic.confuser_prob,
         noise=synthetic.noise,
         label_noise=synthetic.label_noise,
@@ -68,6 +73,8 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
         val_fraction=data.val_fraction,
         split_seed=data.split_seed,
     )
+    if synthetic.shared != "block":  # today's worlds are built exactly as before
+        kwargs["shared"] = synthetic.shared
     if synthetic.world == "sim":
         from convitac.data.worlds.sim.world import SimWorld
 
@@ -75,6 +82,7 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
             **kwargs,
             nuisance=synthetic.nuisance,
             urdf_share=synthetic.urdf_share,
+            feel_strength=synthetic.feel_strength,
             cache=synthetic.cache,
             workers=synthetic.workers,
         )
@@ -86,8 +94,8 @@ def world_from_config(data: DataConfig, synthetic: SyntheticConfig) -> Synthetic
 
     return ProbeWorld(
         **kwargs,
-        probes=synthetic.probes,
-        single_probe_prob=synthetic.single_probe_prob,
+        probes=1 if single else synthetic.probes,
+        single_probe_prob=1.0 if single else synthetic.single_probe_prob,
         jitter=synthetic.jitter,
     )
 

@@ -17,6 +17,7 @@ material. Two label rules for hardness and roughness:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -86,3 +87,87 @@ def material_table(num_materials: int, rule: str = "felt") -> MaterialTable:
         f"{COLOURS[int(appearance[k])][0]}-{FEELS[int(feel[k])]}" for k in range(num_materials)
     )
     return MaterialTable(appearance, feel, hardness, roughness, names)
+
+
+# ---- how much of a material both modalities carry ---------------------------------------------
+SHARED_LEVELS = ("none", "block", "most", "all")
+
+
+@dataclass(frozen=True)
+class ObjectFactors:
+    """What the camera and the tactile sensor are shown of each object, at one ``shared`` level.
+
+    ``appearance[o]`` is the class the camera renders for object ``o``, ``feel[o]`` the class the
+    sensor renders, ``shared[o]`` the part of its material that both determine (the *shared
+    class*: a function of the appearance class and, equally, of the feel class). With material
+    ``m = 4b + 2i + j`` (``nb = K / 4`` blocks) and a per-object *print* ``u`` where a level needs
+    one:
+
+    ``none``
+        appearance ``2u + i``, feel ``2((u + b) mod nb) + j`` with ``u`` uniform in ``0..nb-1``:
+        the block is a one-time pad split between the two (either alone says nothing of ``b``),
+        so the modalities share no material information (shared class constant, 0 bits);
+    ``block`` (today's worlds, the default)
+        appearance ``2b + i``, feel ``2b + j``: both carry the block, ``log2 nb`` bits;
+    ``most``
+        appearance ``4b + 2i + u``, feel ``4b + 2i + (u XOR j)`` with ``u`` a fair bit: both carry
+        ``(b, i)``, ``log2 K - 1`` bits; ``j`` needs the two together;
+    ``all``
+        appearance = feel = ``m``: each modality alone names the material (its single-modality
+        limit is 1; ``data limits`` says so).
+
+    Labels never change with the level (they are functions of the material), so every level
+    keeps the tasks; the single-modality limits move with it and are computed from the sampler.
+    """
+
+    level: str
+    appearance: torch.Tensor  # (O,) appearance class per object
+    feel: torch.Tensor  # (O,) feel class per object
+    shared: torch.Tensor  # (O,) shared class per object
+    num_appearances: int
+    num_feels: int
+    num_shared: int
+
+
+def object_factors(
+    object_material: torch.Tensor, num_materials: int, level: str = "block", seed: int = 0
+) -> ObjectFactors:
+    """Each object's appearance, feel and shared class at ``level`` (see :class:`ObjectFactors`).
+
+    ``block`` draws nothing (today's worlds, sample for sample); the others draw the per-object
+    print ``u`` from their own generator, balanced within each material.
+    """
+    if level not in SHARED_LEVELS:
+        raise UserError(
+            f"synthetic.shared must be one of {', '.join(SHARED_LEVELS)}; got {level!r}"
+        )
+    k, m = num_materials, object_material
+    nb = k // 4
+    b, i, j = m // 4, (m // 2) % 2, m % 2
+    if level == "block":
+        return ObjectFactors(level, 2 * b + i, 2 * b + j, b, k // 2, k // 2, nb)
+    if level == "all":
+        return ObjectFactors(level, m.clone(), m.clone(), m.clone(), k, k, k)
+    g = torch.Generator().manual_seed(seed * 7919 + 41)
+    n_print = nb if level == "none" else 2
+    u = torch.empty_like(m)
+    for mat in range(k):  # balanced: each material's objects cycle through the prints
+        objs = torch.nonzero(m == mat).flatten()
+        u[objs] = torch.randperm(len(objs), generator=g) % n_print
+    if level == "none":
+        return ObjectFactors(
+            level, 2 * u + i, 2 * ((u + b) % nb) + j, torch.zeros_like(m), k // 2, k // 2, 1
+        )
+    return ObjectFactors(level, 4 * b + 2 * i + u, 4 * b + 2 * i + (u ^ j), 2 * b + i, k, k, k // 2)
+
+
+def shared_bits(num_materials: int, level: str) -> float:
+    """Bits of a (uniformly drawn) material that the camera and the touch both carry at ``level``."""
+    if level not in SHARED_LEVELS:
+        raise UserError(f"shared level must be one of {SHARED_LEVELS}, got {level!r}")
+    return {
+        "none": 0.0,
+        "block": math.log2(num_materials // 4),
+        "most": math.log2(num_materials // 2),
+        "all": math.log2(num_materials),
+    }[level]

@@ -49,7 +49,7 @@ import numpy as np
 import torch
 
 from convitac.data.worlds.limits import binned, combine, cross_fitted
-from convitac.data.worlds.materials import COLOURS, material_table, rendered_properties
+from convitac.data.worlds.materials import material_table, rendered_properties
 from convitac.data.worlds.procedural import SyntheticWorld
 from convitac.errors import UserError
 
@@ -124,9 +124,8 @@ class ProbeWorld(SyntheticWorld):
         # Contact onsets live on one time axis for both streams: slot k starts at time (k+1)/n,
         # camera frame t is at time (t+1)/Nv and tactile frame t at (t+1)/Nt.
         self.onset_slots = min(self.vision_frames, self.touch_frames)
-        k, n_classes = self.num_materials, self.num_materials // 2
-        self.materials = material_table(k, "paired")
-        self._hard_of_feel, self._rough_of_feel = rendered_properties(n_classes)
+        self.materials = material_table(self.num_materials, "paired")
+        self._hard_of_feel, self._rough_of_feel = rendered_properties(self.factors.num_feels)
         self._bump_amp = 0.15 + 0.55 * self._rough_of_feel.float()
         self._noise_amp = 0.05 + 0.35 * self._rough_of_feel.float()
         # Per-object variability: the stripe and grating frequencies, the stripe orientation and
@@ -142,7 +141,7 @@ class ProbeWorld(SyntheticWorld):
         self.object_tint = self.object_tint * (0.9 + 0.2 * torch.rand(n, 1, generator=og))
         ref = torch.Generator().manual_seed(12345)
         o = torch.randint(n, (4096,), generator=ref)
-        f = self.materials.feel[self.object_material[o]]
+        f = self.object_feel[o]
         depth = 0.35 + 0.65 * torch.rand(4096, generator=ref)
         self._grasp_tau = float(self._grip_margin_v3(o, f, depth).median())
 
@@ -168,7 +167,6 @@ class ProbeWorld(SyntheticWorld):
         other = self._pool[split, d_mat, (torch.rand(d_mat.shape, generator=g) * size).long()]
         slot_obj = torch.cat([obj[:, None], other], 1)  # (B, S)
         slots = slot_obj.shape[1]
-        slot_mat = self.object_material[slot_obj]
         quad = torch.stack([torch.randperm(4, generator=g)[:slots] for _ in range(b)])
         cx = 0.27 + 0.46 * (quad % 2).float() + 0.05 * (torch.rand(b, slots, generator=g) - 0.5)
         cy = 0.34 + 0.40 * (quad // 2).float() + 0.05 * (torch.rand(b, slots, generator=g) - 0.5)
@@ -189,7 +187,7 @@ class ProbeWorld(SyntheticWorld):
         place = place[:, :slots]
         jit = 0.3 * radius * (torch.rand(b, slots, generator=g) - 0.5)
         contact = torch.stack([cx + PLACE_X[place] * radius, cy + jit], 2)
-        feel = self.materials.feel[mat]
+        feel = self.object_feel[obj]
         rotation = 0.26 * self.jitter * (torch.rand(b, generator=g) - 0.5)  # about +/- 7 deg
         offset = 0.2 * (torch.rand(b, 2, generator=g) - 0.5)
         margin = self._grip_margin_v3(obj, feel, press[:, 0])
@@ -200,7 +198,7 @@ class ProbeWorld(SyntheticWorld):
             obj=obj,
             material=mat,
             slot_object=slot_obj,
-            appearance=self.materials.appearance[slot_mat],
+            appearance=self.object_appearance[slot_obj],
             centre=torch.stack([cx, cy], 2),
             probed=probed,
             onset=onset,
@@ -249,10 +247,7 @@ class ProbeWorld(SyntheticWorld):
         sc = self.sample_scenes(g, obj)
         depth_bin = binned(sc.press, 8, 0.35, 1.0)
         size_bin = binned(self.object_radius[sc.slot_object], 8, 0.13, 0.20)
-        free = torch.where(sc.probed, torch.zeros_like(sc.appearance), 1 + sc.appearance)
-        under = torch.where(sc.probed, 1 + sc.appearance, torch.zeros_like(sc.appearance))
-        # Vision: one code per slot, sorted, so the slot order (which carries the answer) is lost.
-        vision_material = combine(*under.sort(1).values.unbind(1), *free.sort(1).values.unbind(1))
+        material_keys = self._material_keys_of(sc)
         pressed = torch.where(sc.probed, 1 + depth_bin * 8 + size_bin, torch.zeros_like(depth_bin))
         vision_grasp = combine(*pressed.sort(1).values.unbind(1))  # appearance says nothing of it
         touch_grasp = combine(sc.feel, depth_bin[:, 0], sc.place[:, 0])
@@ -264,13 +259,29 @@ class ProbeWorld(SyntheticWorld):
             ("hardness", mt.hardness[sc.material]),
             ("roughness", mt.roughness[sc.material]),
         ):
-            out[task] = cross_fitted(
-                {"vision": vision_material, "touch": sc.feel, "both": sc.material}, y
-            )
+            out[task] = cross_fitted(material_keys, y)
         out["grasp"] = cross_fitted(
             {"vision": vision_grasp, "touch": touch_grasp, "both": both_grasp}, sc.grasp
         )
         return out
+
+    @staticmethod
+    def _material_keys_of(sc: Scenes) -> dict[str, torch.Tensor]:
+        """What each modality observes of the material in scenes ``sc``: vision the appearance
+        under every probe and of every other object (one code per slot, sorted, so the slot
+        order, which carries the answer, is lost), touch the feel class, both the material."""
+        free = torch.where(sc.probed, torch.zeros_like(sc.appearance), 1 + sc.appearance)
+        under = torch.where(sc.probed, 1 + sc.appearance, torch.zeros_like(sc.appearance))
+        vision = combine(*under.sort(1).values.unbind(1), *free.sort(1).values.unbind(1))
+        return {"vision": vision, "touch": sc.feel, "both": sc.material}
+
+    def material_keys(
+        self, num_scenes: int = 1_000_000, seed: int = 0
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        g = torch.Generator().manual_seed(seed)
+        obj = torch.randint(self.num_objects, (num_scenes,), generator=g)
+        sc = self.sample_scenes(g, obj)
+        return self._material_keys_of(sc), sc.material
 
     # ---- rendering ----------------------------------------------------------------------------
     def _render_chunk(self, chunk_index: int) -> dict[str, Any]:
@@ -327,7 +338,7 @@ class ProbeWorld(SyntheticWorld):
         radius = self.object_radius[sc.slot_object]
         shape = self.object_shape[sc.slot_object]
         tint = self.object_tint[sc.slot_object]  # (B, S, 3)
-        colour_of = torch.tensor([c for _, c in COLOURS[: self.num_materials // 2]])
+        colour_of = self._colour
         masks = []
         for j in range(slots):
             app = sc.appearance[:, j]

@@ -50,6 +50,7 @@ from convitac.data.worlds.materials import (
     feel_alike,
     look_alike,
     material_table,
+    object_factors,
     rendered_properties,
 )
 from convitac.errors import UserError
@@ -100,6 +101,7 @@ class SyntheticWorld:
         test_fraction: float = 0.2,
         val_fraction: float = 0.2,
         split_seed: int = 0,
+        shared: str = "block",
     ) -> None:
         if num_objects < num_materials:
             raise UserError(
@@ -125,27 +127,24 @@ class SyntheticWorld:
         self.seed = seed
 
         k = num_materials
-        n_classes = k // 2  # appearance classes, and feel classes
         g = torch.Generator().manual_seed(seed * 7919 + 1)
         # Hardness and roughness are functions of the feel class f = 2b + j: rough = j, and
         # hard = j XOR (b odd), so within every appearance one material is hard and one soft, and
         # hardness differs from roughness and from its complement whenever there are two blocks.
         self.materials = material_table(k, "felt")
-        _, rough_of_feel = rendered_properties(n_classes)
-        # Appearance classes: colour, pattern frequency (cycles per image), orientation, contrast.
-        self._colour = torch.tensor([c for _, c in COLOURS[:n_classes]])  # (A, 3)
-        self._pat_freq = torch.linspace(3.0, 7.0, n_classes)[torch.randperm(n_classes, generator=g)]
-        self._pat_theta = torch.arange(n_classes) * (math.pi / n_classes)
-        # Micro-geometry classes: grating frequency (cycles per sensor), orientation, amplitudes.
-        self._grat_freq = torch.linspace(4.0, 9.0, n_classes)[
-            torch.randperm(n_classes, generator=g)
-        ]
-        self._grat_theta = torch.arange(n_classes) * (math.pi / n_classes) + 0.3
-        self._bump_amp = 0.15 + 0.55 * rough_of_feel.float()
-        self._noise_amp = 0.05 + 0.35 * rough_of_feel.float()
+        if shared != "block" and getattr(self, "version", 2) == 2:
+            raise UserError(
+                f"synthetic.shared {shared!r} needs world v3 or the sim world (world v2 has only "
+                "'block')"
+            )
+        self.shared = shared
+        self.object_material = torch.arange(num_objects) % k
+        # What the camera and the sensor are shown of each object (the shared-information axis).
+        self.factors = object_factors(self.object_material, k, shared, seed)
+        self.object_appearance, self.object_feel = self.factors.appearance, self.factors.feel
+        self._class_tables(g)
         # Objects: material, radius (fraction of image), surface curvature, mass, friction.
         og = torch.Generator().manual_seed(seed * 7919 + 2)
-        self.object_material = torch.arange(num_objects) % k
         self.object_radius = 0.13 + 0.07 * torch.rand(num_objects, generator=og)
         self.object_curv = 1.2 + 1.6 * torch.rand(num_objects, generator=og)
         self.object_shape = (
@@ -171,6 +170,40 @@ class SyntheticWorld:
         self._banks = self._make_banks()
 
     # ----------------------------------------------------------------------------------------
+    def _class_tables(self, g: torch.Generator) -> None:
+        """What each appearance class and each feel class is rendered with.
+
+        Appearance: colour, stripe frequency (cycles per image) and orientation. Feel: grating
+        frequency (cycles per sensor) and orientation, bump and noise amplitudes (from the feel's
+        micro-roughness class). At ``block`` and ``none`` the two sets of classes are drawn
+        independently (today's worlds). At ``most`` and ``all`` the shared class is carried by
+        one physical property both sense: the printed stripes follow the felt grating (the same
+        orientation, up to the sensor's fixed 0.3 rad mount, and the same frequency rank); the
+        colour carries the camera's private part and the micro-roughness the sensor's.
+        """
+        fa = self.factors
+        na, nf = fa.num_appearances, fa.num_feels
+        _, rough_of_feel = rendered_properties(nf)
+        if fa.level in ("block", "none"):
+            self._colour = torch.tensor([c for _, c in COLOURS[:na]])  # (A, 3)
+            self._pat_freq = torch.linspace(3.0, 7.0, na)[torch.randperm(na, generator=g)]
+            self._pat_theta = torch.arange(na) * (math.pi / na)
+            self._grat_freq = torch.linspace(4.0, 9.0, nf)[torch.randperm(nf, generator=g)]
+            self._grat_theta = torch.arange(nf) * (math.pi / nf) + 0.3
+        else:
+            ns = fa.num_shared
+            rank = torch.randperm(ns, generator=g).float() / max(ns - 1, 1)  # frequency rank
+            theta = torch.arange(ns) * (math.pi / ns)
+            of_app = torch.arange(na) // (na // ns)  # shared class of each appearance class
+            of_feel = torch.arange(nf) // (nf // ns)
+            self._colour = torch.tensor([COLOURS[a % len(COLOURS)][1] for a in range(na)])
+            self._pat_freq = 3.0 + 4.0 * rank[of_app]
+            self._pat_theta = theta[of_app]
+            self._grat_freq = 4.0 + 5.0 * rank[of_feel]
+            self._grat_theta = theta[of_feel] + 0.3
+        self._bump_amp = 0.15 + 0.55 * rough_of_feel.float()
+        self._noise_amp = 0.05 + 0.35 * rough_of_feel.float()
+
     def _split_objects(self, test_fraction: float, val_fraction: float, seed: int) -> torch.Tensor:
         """(num_objects,) split index (0 train, 1 val, 2 test), stratified by material."""
         if not 0 <= test_fraction < 1 or not 0 <= val_fraction < 1:
@@ -250,15 +283,8 @@ class SyntheticWorld:
         ``error_<column>`` is three binomial standard errors of that column (a 99.7% half-width).
         Grasp depends on continuous quantities (press depth, size): see :meth:`_grasp_limits`.
         """
-        g = torch.Generator().manual_seed(seed)
         mt = self.materials
-        mat = torch.randint(self.num_materials, (num_scenes,), generator=g)
-        d_app = mt.appearance[self.sample_scene_materials(g, mat)].sort(1).values  # multiset
-        a = int(mt.appearance.max()) + 1
-        code = mt.appearance[mat].clone()
-        for c in range(d_app.shape[1]):
-            code = code * a + d_app[:, c]
-        keys = {"vision": code, "touch": mt.feel[mat], "both": mat}
+        keys, mat = self.material_keys(num_scenes, seed)
         out: dict[str, dict[str, float]] = {}
         for task, y in (
             ("material", mat),
@@ -268,6 +294,73 @@ class SyntheticWorld:
             out[task] = cross_fitted(keys, y)
         out["grasp"] = self._grasp_limits(num_scenes, seed)
         return out
+
+    def material_keys(
+        self, num_scenes: int = 1_000_000, seed: int = 0
+    ) -> tuple[dict[str, torch.Tensor], torch.Tensor]:
+        """What each modality observes of the material, as integer keys per Monte-Carlo scene
+        (``vision``, ``touch``, ``both``), and the touched material: the observations
+        :meth:`limits` and :meth:`shared_information` read."""
+        g = torch.Generator().manual_seed(seed)
+        go = torch.Generator().manual_seed(seed + 7)  # which object of each material (own stream)
+        mat = torch.randint(self.num_materials, (num_scenes,), generator=g)
+        d_mat = self.sample_scene_materials(g, mat)
+        app, feel = self.object_appearance, self.object_feel
+        d_app = app[self.object_of(d_mat, go)].sort(1).values  # multiset
+        a = int(app.max()) + 1
+        obj = self.object_of(mat, go)
+        code = app[obj].clone()
+        for c in range(d_app.shape[1]):
+            code = code * a + d_app[:, c]
+        return {"vision": code, "touch": feel[obj], "both": mat}, mat
+
+    def shared_information(self, num_scenes: int = 1_000_000, seed: int = 0) -> dict[str, float]:
+        """How much of the material the two modalities share, in bits.
+
+        - ``material_bits``: the material's entropy (``log2 K``, materials uniform);
+        - ``shared_bits``: what both the appearance class and the feel class determine (the
+          ``shared`` level's shared class, exact from the generative factors);
+        - ``pair_bits``: the mutual information between what one camera frame and one tactile
+          frame show of the material (Monte-Carlo over the scene sampler, plug-in): below
+          ``shared_bits`` where the camera does not say which object is felt.
+        """
+        from convitac.data.worlds.limits import mutual_information_bits
+
+        keys, _ = self.material_keys(num_scenes, seed)
+        return {
+            "material_bits": math.log2(self.num_materials),  # materials are drawn uniformly
+            "shared_bits": self._shared_entropy(),
+            "pair_bits": mutual_information_bits(keys["vision"], keys["touch"]),
+        }
+
+    def _shared_entropy(self) -> float:
+        """Entropy (bits) of the shared class of a uniformly drawn material."""
+        from convitac.data.worlds.limits import entropy_bits
+
+        first = torch.arange(self.num_materials)  # object m is made of material m
+        return entropy_bits(self.factors.shared[first])  # a function of the material alone
+
+    def shared_classes(self, object_ids: Any) -> torch.Tensor:
+        """(N,) the shared class of each sample, from its ``object_id`` meta (``objNNN``)."""
+        obj = torch.tensor([int(str(o)[3:]) for o in object_ids])
+        return self.factors.shared[obj]
+
+    def val_shared(self, num_samples: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The shared class and the material of each val sample among the first
+        ``num_samples`` (from the touched objects alone: nothing is rendered)."""
+        obj = torch.cat(
+            [self._touched_objects(c) for c in range((num_samples - 1) // self.chunk + 1)]
+        )[:num_samples]
+        obj = obj[self.object_split[obj] == 1]
+        return self.factors.shared[obj], self.object_material[obj]
+
+    def object_of(self, mat: torch.Tensor, g: torch.Generator) -> torch.Tensor:
+        """A uniformly drawn object of each material in ``mat`` (any shape; objects ``m``,
+        ``m + K``, ``m + 2K``, ... are made of material ``m``)."""
+        k = self.num_materials
+        count = (self.num_objects - 1 - mat) // k + 1
+        pick = (torch.rand(mat.shape, generator=g) * count).long()
+        return mat + k * pick
 
     def _grasp_limits(self, num_scenes: int, seed: int) -> dict[str, float]:
         """Grasp's caps: vision sees the touched object's appearance and size, touch its feel and
@@ -285,10 +378,9 @@ class SyntheticWorld:
         mat = self.object_material[obj]
         size = binned(self.object_radius[obj], 8, 0.13, 0.20)
         depth_bin = binned(depth, 8, lo, hi)
-        mt = self.materials
         keys = {
-            "vision": combine(mt.appearance[mat], size),
-            "touch": combine(mt.feel[mat], depth_bin),
+            "vision": combine(self.object_appearance[obj], size),
+            "touch": combine(self.object_feel[obj], depth_bin),
             "both": combine(mat, depth_bin, size),
         }
         return cross_fitted(keys, grasp)

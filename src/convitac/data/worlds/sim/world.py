@@ -79,6 +79,7 @@ class SimWorld(SyntheticWorld):
         *args: Any,
         nuisance: float = 1.0,
         urdf_share: float = 0.25,
+        feel_strength: float = 1.0,
         cache: str | None = None,
         workers: int = 1,
         progress: bool = True,
@@ -88,12 +89,19 @@ class SimWorld(SyntheticWorld):
         if args:
             raise TypeError("SimWorld takes keyword arguments only (workers rebuild it from them)")
         super().__init__(**kwargs)
-        self._kwargs = {**kwargs, "nuisance": nuisance, "urdf_share": urdf_share}
+        self._kwargs = {
+            **kwargs,
+            "nuisance": nuisance,
+            "urdf_share": urdf_share,
+            "feel_strength": feel_strength,
+        }
         if self.image_size < 32:
             raise UserError(f"the sim world renders at >= 32 px, got image_size {self.image_size}")
         if not 0 <= nuisance <= 2:
             raise UserError(f"synthetic.nuisance must be in [0, 2], got {nuisance}")
-        self.nuisance, self.urdf_share = nuisance, urdf_share
+        if not 0 < feel_strength <= 10:
+            raise UserError(f"synthetic.feel_strength must be in (0, 10], got {feel_strength}")
+        self.nuisance, self.urdf_share, self.feel_strength = nuisance, urdf_share, feel_strength
         self.workers, self.progress = max(1, workers), progress
         self.specs = assets.draw_objects(self.num_objects, self.seed, urdf_share)
         size = torch.tensor([s.size for s in self.specs])
@@ -129,6 +137,9 @@ class SimWorld(SyntheticWorld):
             "nuisance": self.nuisance,
             "urdf_share": self.urdf_share,
             "splits": [self.test_fraction, self.val_fraction, self.split_seed],
+            # keys past today's only when set, so today's worlds keep their caches
+            **({"shared": self.shared} if self.shared != "block" else {}),
+            **({"feel_strength": self.feel_strength} if self.feel_strength != 1.0 else {}),
         }
 
     def key(self) -> str:
@@ -197,8 +208,8 @@ class SimWorld(SyntheticWorld):
             specs.append(
                 SceneSpec(
                     objects=objects,
-                    appearances=tuple(int(mt.appearance[self.object_material[o]]) for o in objects),
-                    feel=int(mt.feel[mat[i]]),
+                    appearances=tuple(int(self.object_appearance[o]) for o in objects),
+                    feel=int(self.object_feel[obj[i]]),
                     positions=positions,
                     yaws=tuple(float(x) for x in rng.uniform(0, 2 * math.pi, n)),
                     approach=approach,
@@ -251,7 +262,10 @@ class SimWorld(SyntheticWorld):
         elif swap == "appearance":
             specs = [_replace(s, appearances=tuple(a ^ 1 for a in s.appearances)) for s in specs]
         scene = _scene_for(self)
-        frames = [render_sample(scene, s, self.vision_frames, self.touch_frames) for s in specs]
+        frames = [
+            render_sample(scene, s, self.vision_frames, self.touch_frames, self.feel_strength)
+            for s in specs
+        ]
         out: dict[str, Any] = {
             "vision": np.stack([f["vision"] for f in frames]),
             "touch": np.stack([f["touch"] for f in frames]),
@@ -388,7 +402,7 @@ def _scene_for(world: SimWorld) -> Any:
     key = world.key()
     if key not in _SCENES:
         _SCENES.clear()
-        apps = world.materials.appearance[world.object_material].tolist()
+        apps = world.object_appearance.tolist()
         textures = [(o, a ^ swap) for o, a in enumerate(apps) for swap in (0, 1)]
         _SCENES[key] = SimScene(world.specs, world.image_size, textures)
     return _SCENES[key]
@@ -402,8 +416,11 @@ def _render_and_store(state: dict[str, Any], index: int) -> int:
     return index
 
 
-def render_sample(scene: Any, spec: Any, nv: int, nt: int) -> dict[str, Any]:
-    """One sample's camera and tactile frames, contact pixels, contact mask and press depths."""
+def render_sample(
+    scene: Any, spec: Any, nv: int, nt: int, feel_strength: float = 1.0
+) -> dict[str, Any]:
+    """One sample's camera and tactile frames, contact pixels, contact mask and press depths
+    (``feel_strength`` scales the felt micro-geometry's height)."""
     from PIL import Image
 
     s = scene.size
@@ -426,7 +443,7 @@ def render_sample(scene: Any, spec: Any, nv: int, nt: int) -> dict[str, Any]:
     family, hard = assets.feel_family(spec.feel)
     give = 1.0 if hard else 0.7  # a soft object yields: shallower and smoother for the travel
     micro = assets.micro_geometry(spec.feel, scene.specs[spec.objects[0]], local).reshape(h, w)
-    hm = heights - give * micro * (heights < 9)
+    hm = heights - give * feel_strength * micro * (heights < 9)
     hm = hm - hm.min()
     sensor = scene.taxim(spec.calibration)
     touch, depths = [], []
