@@ -64,7 +64,49 @@ def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
             f"bound of the optimum); label noise {world.label_noise} caps every column at "
             f"{1 - world.label_noise:.2f}"
         )
+    print_alignment_limits(world, cfg, args.scenes, args.seed, args.val_size)
     return 0
+
+
+def print_alignment_limits(
+    world: Any, cfg: Config, scenes: int, seed: int, val_size: int | None
+) -> None:
+    """What Stage 1 can align on ``world``: the shared information and the val ceiling."""
+    import torch
+
+    from convitac.data.worlds.limits import stage1_ceiling
+
+    info = world.shared_information(scenes, seed)
+    print(
+        f"Shared information (synthetic.shared {world.shared}, contact {cfg.synthetic.contact}): "
+        f"the material holds {info['material_bits']:.2f} bits; its appearance class and its feel "
+        f"class both determine {info['shared_bits']:.2f} bits; one camera frame and one tactile "
+        f"frame share {info['pair_bits']:.3f} bits of it (Monte-Carlo, plug-in"
+        + ("; less than the shared bits: the camera does not always say which object is felt)"
+           if info["pair_bits"] < info["shared_bits"] - 0.02 else ")")
+    )  # fmt: skip
+    if val_size:
+        material = torch.arange(val_size) % world.num_materials  # a balanced val set
+        shared, where = world.factors.shared[material], f"a balanced val set of {val_size} pairs"
+    else:
+        shared, material = world.val_shared(cfg.synthetic.num_samples)
+        where = (
+            f"this config's val split ({len(shared)} pairs of {cfg.synthetic.num_samples} samples)"
+        )
+    if len(shared) < 2:
+        print("Stage-1 ceiling: the val split has fewer than 2 pairs")
+        return
+    c = stage1_ceiling(shared, material)
+    below = 1 - c["nt_xent"] / c["nt_xent_chance"]
+    print(
+        f"Stage-1 ceiling on {where}, for an encoder that captures all the shared material "
+        f"content and nothing else: val NT-Xent {c['nt_xent']:.4f} (chance "
+        f"{c['nt_xent_chance']:.4f}, {below:.1%} below it), instance top-1 {c['top1']:.4f} "
+        f"(chance {c['top1_chance']:.4f}), same-material top-1 {c['label_top1']:.3f} (chance "
+        f"{c['label_chance']:.3f}). It counts the material only: cues both frames show of the "
+        "press itself (its depth, timing, place) are not counted, so an encoder may beat the "
+        "instance top-1 by them; `pretrain` reports the share of this ceiling it captures."
+    )
 
 
 def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
@@ -174,6 +216,13 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument("--scenes", type=positive_int, default=1_000_000, help="Monte-Carlo scene draws")
     p.add_argument("--seed", type=int, default=0, help="seed of the Monte-Carlo draws")
+    p.add_argument(
+        "--val-size",
+        type=positive_int,
+        default=None,
+        help="the Stage-1 ceiling for a balanced val set of this many pairs (default: the "
+        "config's own val split)",
+    )
     p = cmds.add(
         "show",
         "write a contact sheet PNG of samples",

@@ -54,3 +54,55 @@ def cross_fitted(keys: dict[str, torch.Tensor], y: torch.Tensor) -> dict[str, fl
         row[name] = p
         row[f"error_{name}"] = 3 * math.sqrt(max(p * (1 - p), 0.25 / n) / n)
     return row
+
+
+# ---- what Stage 1 can align: the shared information and its ceiling ---------------------------
+def entropy_bits(x: torch.Tensor) -> float:
+    """Plug-in entropy (bits) of integer observations ``x``."""
+    p = torch.bincount(torch.unique(x, return_inverse=True)[1]).double() / len(x)
+    return abs(float(-(p * p.log2()).sum()))  # abs: no -0.0 for a constant
+
+
+def mutual_information_bits(a: torch.Tensor, b: torch.Tensor) -> float:
+    """Plug-in mutual information (bits) between integer observations ``a`` and ``b`` (biased
+    upwards by about ``(#a values - 1)(#b values - 1) / (2 n ln 2)`` bits)."""
+    return max(entropy_bits(a) + entropy_bits(b) - entropy_bits(combine(a, b)), 0.0)
+
+
+def stage1_ceiling(shared: torch.Tensor, labels: torch.Tensor | None = None) -> dict[str, float]:
+    """The best val alignment of an encoder that captures the shared content and nothing else.
+
+    ``shared`` (N,) is each val pair's shared class (what both its frames determine); such an
+    encoder gives every frame of one class the same embedding in both modalities, so it cannot
+    rank a pair above the other pairs of its class. Over the val set as one batch of ``N`` pairs:
+
+    - ``nt_xent``: the infimum of NT-Xent (any temperature): each anchor ties its positive with
+      the ``2 n_s - 2`` other frames of its class, ``mean ln(2 n_s - 1)`` (chance ``ln(2N - 1)``);
+    - ``top1``: cross-modal retrieval of the own pair, ties broken at random, ``mean 1 / n_s``;
+    - ``label_top1`` (with ``labels``): retrieval of a frame with the same label,
+      ``mean c_{s, y} / n_s`` (``c_{s, y}`` the pairs of class ``s`` and label ``y``).
+    """
+    n = len(shared)
+    _, inv, counts = torch.unique(shared, return_inverse=True, return_counts=True)
+    n_s = counts[inv].double()
+    out = {
+        "nt_xent": float(torch.log(2 * n_s - 1).mean()),
+        "nt_xent_chance": math.log(max(2 * n - 1, 1)),
+        "top1": float((1 / n_s).mean()),
+        "top1_chance": 1.0 / n,
+    }
+    if labels is not None:
+        joint = combine(inv, labels)
+        _, jinv, jcounts = torch.unique(joint, return_inverse=True, return_counts=True)
+        out["label_top1"] = float((jcounts[jinv].double() / n_s).mean())
+        share = torch.bincount(torch.unique(labels, return_inverse=True)[1]).double() / n
+        out["label_chance"] = float((share**2).sum())
+    return out
+
+
+def captured(value: float | None, chance: float, ceiling: float) -> float | None:
+    """The share of the way from chance to the ceiling that ``value`` covers (``None`` when the
+    ceiling is chance: nothing is shared, so nothing can be captured)."""
+    if value is None or abs(chance - ceiling) < 1e-9:
+        return None
+    return (chance - value) / (chance - ceiling)
