@@ -4,8 +4,8 @@ With ``B`` pairs per batch each of the ``2B`` embeddings has one positive among 
 candidates, so an encoder that has learnt no alignment scores ``ln(2B - 1)`` (5.54 at ``B`` =
 128). Runs that log Stage 1's val score (since 2026-12-24) add the last epoch's val NT-Xent over
 the ``N`` val pairs against its chance ``ln(2N - 1)``, the val retrieval top-1 and the "not
-trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`); older runs leave them
-empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` and
+trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`, the permutation test, with
+its p and, on a world, the share of the Stage-1 ceiling captured); older runs leave them empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` and
 ``config.yaml`` of ``OUT/runs/seed<S>/s1-*`` (a study or a tune) and of ``convitac pretrain`` runs
 (``OUT`` itself or the run folders in it); run directories are not committed, so the CSVs are
 what a report commits::
@@ -44,6 +44,8 @@ VAL_FIELDS = [
     "val_top1",
     "val_label_top1",
     "val_label_chance",
+    "val_perm_p",
+    "val_captured",
     "not_trained",
 ]
 FIELDS += VAL_FIELDS
@@ -92,7 +94,12 @@ def stage1_runs(out: Path) -> list[dict]:
                 "val_top1": round(float(last["val_top1"]), 4),
                 "val_label_top1": _round(last.get("val_label_top1")),
                 "val_label_chance": _round(last.get("val_label_chance")),
-                "not_trained": stage1_not_trained(last["val_nt_xent"], last["val_nt_xent_chance"]),
+                "val_perm_p": _round(last.get("val_perm_p")),
+                "val_captured": _round(last.get("val_captured")),
+                # the permutation test; a run from before it logged no p: unknown, left empty
+                "not_trained": stage1_not_trained(last["val_perm_p"])
+                if "val_perm_p" in last
+                else "",
             }
             if "val_nt_xent" in last
             else dict.fromkeys(VAL_FIELDS, "")

@@ -9,7 +9,10 @@ import torch
 from torch import nn
 
 from convitac.engine.pretrain import (
-    STAGE1_UNTRAINED_SHARE,
+    STAGE1_ALPHA,
+    STAGE1_PERMUTATIONS,
+    paired_frames,
+    permutation_p,
     pretrain,
     stage1_not_trained,
     stage1_val_score,
@@ -150,12 +153,66 @@ def test_the_projector_normalises_each_modality_on_its_own():
     assert score["val_nt_xent"] < mixed - 1.0
 
 
-def test_stage1_not_trained_marks_a_val_loss_near_chance():
-    chance = math.log(255)
-    assert stage1_not_trained(chance, chance)
-    assert stage1_not_trained((1 - STAGE1_UNTRAINED_SHARE / 2) * chance, chance)
-    assert not stage1_not_trained((1 - 2 * STAGE1_UNTRAINED_SHARE) * chance, chance)
-    assert not stage1_not_trained(None, chance) and not stage1_not_trained("", chance)
+def test_stage1_not_trained_is_the_permutation_test():
+    assert stage1_not_trained(1.0) and stage1_not_trained(2 * STAGE1_ALPHA)
+    assert not stage1_not_trained(STAGE1_ALPHA) and not stage1_not_trained(0.001)
+    assert not stage1_not_trained(None) and not stage1_not_trained("")
+    assert 1 / (STAGE1_PERMUTATIONS + 1) <= STAGE1_ALPHA / 10  # p resolves to below 0.01
+
+
+def test_permutation_p_against_a_brute_force_nt_xent_null():
+    """The statistic (mean paired cosine) orders pairings as NT-Xent over the whole set does:
+    p equals the share of shuffled pairings whose full NT-Xent is at most the true one's."""
+    g = torch.Generator().manual_seed(3)
+    zv = torch.randn(12, 4, generator=g)
+    zt = zv + 1.5 * torch.randn(12, 4, generator=g)  # weakly aligned
+    loss = NTXentLoss(0.2)
+    observed = float(loss(zv, zt))
+    gp = torch.Generator().manual_seed(0)
+    perms = torch.argsort(torch.rand(199, 12, generator=gp), 1)
+    brute = (1 + sum(float(loss(zv, zt[p])) <= observed + 1e-6 for p in perms)) / 200
+    assert permutation_p(zv, zt, 199, seed=0) == pytest.approx(brute)
+
+
+def test_the_mark_both_ways():
+    """Aligned pairs pass; the same encoder on shuffled pairs, and a constant encoder, fail."""
+    aligned = _Pairs(60, torch.arange(60))
+    shuffled = _Pairs(60, torch.randperm(60, generator=torch.Generator().manual_seed(1)))
+    kw = {"permutations": STAGE1_PERMUTATIONS}
+    good = stage1_val_score(_ColourEncoder(), aligned, _Pre(), _Fabric(), 0.2, 16, **kw)
+    bad = stage1_val_score(_ColourEncoder(), shuffled, _Pre(), _Fabric(), 0.2, 16, **kw)
+    assert good["val_perm_p"] == pytest.approx(1 / (STAGE1_PERMUTATIONS + 1))
+    assert not stage1_not_trained(good["val_perm_p"])
+    assert stage1_not_trained(bad["val_perm_p"])
+    constant = _ColourEncoder()
+    constant.forward_tokens = lambda x: torch.ones(len(x), 1, 3)
+    flat = stage1_val_score(constant, aligned, _Pre(), _Fabric(), 0.2, 16, **kw)
+    assert flat["val_perm_p"] == 1.0 and stage1_not_trained(flat["val_perm_p"])
+
+
+def test_the_val_score_reads_the_ceiling_as_a_captured_share():
+    data = _Pairs(40, torch.arange(40), labels=torch.arange(40) % 4)
+    perfect = {"nt_xent": 0.5, "top1": 1.0, "label_top1": 1.0}
+    score = stage1_val_score(
+        _ColourEncoder(), data, _Pre(), _Fabric(), 0.2, 8, task="material", ceiling=perfect
+    )
+    chance = score["val_nt_xent_chance"]
+    assert score["val_captured"] == pytest.approx((chance - score["val_nt_xent"]) / (chance - 0.5))
+    assert score["val_top1_captured"] == pytest.approx((score["val_top1"] - 1 / 40) / (1 - 1 / 40))
+    assert score["val_label_top1_ceiling"] == 1.0
+
+
+def test_the_val_frames_follow_stage_1s_frame_rule():
+    """``random``: frames drawn once from a fixed seed (the same pairs every call), vision and
+    touch at the same time; ``middle``: the middle frame."""
+    v = torch.arange(6 * 4).view(6, 4, 1, 1, 1).expand(6, 4, 3, 2, 2)
+    t = v[:, :2]  # half the frames: frame j of touch is at vision frame 2j
+    mid_v, mid_t = paired_frames(v, t, middle=True)
+    assert (mid_v[:, 0, 0, 0] % 4 == 2).all() and (mid_t[:, 0, 0, 0] % 4 == 1).all()
+    a = paired_frames(v, t, generator=torch.Generator().manual_seed(0))
+    b = paired_frames(v, t, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    assert torch.equal((a[0][:, 0, 0, 0] % 4) // 2, a[1][:, 0, 0, 0] % 4)
 
 
 def test_pretrain_logs_the_val_score_every_epoch_without_changing_training(tmp_path, tiny_data):
@@ -171,9 +228,8 @@ def test_pretrain_logs_the_val_score_every_epoch_without_changing_training(tmp_p
     assert all(0.0 <= r["val_label_top1"] <= 1.0 and r["val_label_chance"] > 0 for r in epochs)
     assert all(r["val_nt_xent_chance"] == pytest.approx(math.log(79)) for r in epochs)
     assert with_val["val_nt_xent"] == epochs[-1]["val_nt_xent"]
-    assert with_val["not_trained"] == stage1_not_trained(
-        with_val["val_nt_xent"], with_val["val_nt_xent_chance"]
-    )
+    assert all(0 < r["val_perm_p"] <= 1 for r in epochs)
+    assert with_val["not_trained"] == stage1_not_trained(with_val["val_perm_p"])
     without = pretrain(_cfg(tmp_path, **{**over, "run.name": "b"}), {"train": splits["train"]})
     assert without["val_nt_xent"] is None and not without["not_trained"]
     assert without["loss"] == with_val["loss"]  # the score reads val, it does not train on it

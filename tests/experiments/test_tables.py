@@ -373,11 +373,13 @@ def test_cells_on_an_untrained_stage1_are_counted_with_their_encoders_val_loss()
         for name in ("Concat", "STAM", "SSVTP", "ConViTac"):
             stage1 = {}
             if name == "ConViTac":  # seed 0's encoder did not train, seed 1's did
-                loss = 6.41 if seed == 0 else 4.2
+                loss, p = (6.41, 0.3) if seed == 0 else (4.2, 0.001)
                 stage1 = {
                     "stage1_val_nt_xent": loss,
                     "stage1_val_nt_xent_chance": 6.46,
-                    "stage1_not_trained": str(loss > 0.9 * 6.46),
+                    "stage1_val_perm_p": p,
+                    "stage1_val_captured": 0.05 if seed == 0 else 0.6,
+                    "stage1_not_trained": str(p > 0.01),
                 }
             rows.append({
                 "row": name, "column": "material", "seed": seed, "test_accuracy": 0.5,
@@ -385,13 +387,19 @@ def test_cells_on_an_untrained_stage1_are_counted_with_their_encoders_val_loss()
                 **stage1,
             })  # fmt: skip
     summary = summarize_table(spec, rows, "synthetic")
-    assert summary["stage1_untrained"] == {"n": 1, "of": 8, "losses": [6.41], "chance": 6.46}
+    assert summary["stage1_untrained"] == {
+        "n": 1, "of": 8, "losses": [6.41], "chance": 6.46, "p": [0.3]
+    }  # fmt: skip
     md = format_table(spec, summary, "synthetic", "smoke", [0, 1])
     assert (
-        "**1 of 8 cells condition on a Stage-1 encoder that did not train** (val NT-Xent 6.41" in md
+        "**1 of 8 cells condition on a Stage-1 encoder that did not train** (val pairs not told "
+        "apart from shuffled pairings, permutation p 0.300 > 0.01; val NT-Xent 6.41" in md
     )
+    assert "Stage 1 on val (2 encoders): 1 of 2 align held-out pairs" in md
+    assert "mean 32%, range 5% to 60%" in md
     for r in rows:
         r.pop("stage1_not_trained", None)
+        r.pop("stage1_val_perm_p", None)
     assert "Stage-1 encoder" not in format_table(
         spec, summarize_table(spec, rows, "synthetic"), "synthetic", "smoke", [0, 1]
     )

@@ -46,19 +46,28 @@ from convitac.models import create_contrastive_encoder
 ENCODER_FILE = "contrastive_encoder.safetensors"
 
 
+FRAME_RULES = ("random", "middle")
+
+
 def paired_frames(
-    vision: torch.Tensor, touch: torch.Tensor, keep_first: bool = False, middle: bool = False
+    vision: torch.Tensor,
+    touch: torch.Tensor,
+    keep_first: bool = False,
+    middle: bool = False,
+    generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """One random frame per sample from each sequence, at the same relative time.
+    """One frame per sample from each sequence, at the same relative time: a random one (from
+    ``generator`` when given), or with ``middle`` the middle one of the vision sequence.
 
     (B, Nv, 3, H, W), (B, Nt, 3, H, W) -> (B, 3, H, W), (B, 3, H, W); with ``keep_first`` the
     touch frame comes with its sequence's first frame, (B, 2, 3, H, W) (for a background
-    subtracted against it: :class:`~convitac.data.preprocess.Preprocess` reads frame 0). With
-    ``middle`` the frame is the middle one of the vision sequence instead of a random one (the
-    same pairs every epoch: Stage 1's val score).
+    subtracted against it: :class:`~convitac.data.preprocess.Preprocess` reads frame 0).
     """
     b, nv, nt = vision.shape[0], vision.shape[1], touch.shape[1]
-    jv = torch.full((b,), nv // 2, dtype=torch.long) if middle else torch.randint(nv, (b,))
+    if middle:
+        jv = torch.full((b,), nv // 2, dtype=torch.long)
+    else:
+        jv = torch.randint(nv, (b,), generator=generator)
     jt = (jv * nt) // nv
     rows = torch.arange(b)
     if keep_first:
@@ -67,31 +76,63 @@ def paired_frames(
 
 
 def unit_pair(
-    pre: Any, fabric: Any, batch: dict[str, Any], middle: bool = False
+    pre: Any,
+    fabric: Any,
+    batch: dict[str, Any],
+    middle: bool = False,
+    generator: torch.Generator | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """:func:`paired_frames` of a batch on the device, as [0, 1] floats through ``pre``'s
     :meth:`~convitac.data.preprocess.Preprocess.unit` (the touch frame background-subtracted
     against its sequence's first frame when ``data.background`` is ``first``)."""
-    v, t = paired_frames(batch["vision"], batch["touch"], pre.background == "first", middle)
+    v, t = paired_frames(
+        batch["vision"], batch["touch"], pre.background == "first", middle, generator
+    )
     v = pre.unit(fabric.to_device(v), "vision")
     t = pre.unit(fabric.to_device(t), "touch")
     return v, (t[:, -1] if t.ndim == 5 else t)
 
 
-# Stage 1 "did not train": its val NT-Xent is within this share of chance, ln(2N - 1). For scale:
-# an encoder that put every frame of one material (of 8, evenly) on one point and could tell
-# nothing else apart would score ln(2N / 8 - 1), about 30 % below chance at the worlds' val sizes
-# (N = 320 and 595), so the mark means less than a third of even that alignment holds on val.
-STAGE1_UNTRAINED_SHARE = 0.1
+# Stage 1 "did not train": its val pairs are not told apart from shuffled pairings. The test
+# permutes which touch frame goes with which camera frame (the encoder fixed) STAGE1_PERMUTATIONS
+# times; p is the share of pairings scoring at least as well as the true one (counting the true
+# one), and p > STAGE1_ALPHA marks the encoder. No fixed share of chance: on a world whose
+# camera and touch share one bit even a perfect encoder sits within 10 % of chance.
+STAGE1_PERMUTATIONS = 999
+STAGE1_ALPHA = 0.01
 
 
-def stage1_not_trained(val_nt_xent: object, chance: object) -> bool:
-    """Whether a Stage 1's val NT-Xent lies within :data:`STAGE1_UNTRAINED_SHARE` of chance, i.e.
-    E^c learnt (almost) no cross-modal alignment that holds on val (``False`` when unknown)."""
-    if val_nt_xent in (None, "") or chance in (None, ""):
+def stage1_not_trained(perm_p: object) -> bool:
+    """Whether a Stage 1's val alignment is indistinguishable from shuffled pairings
+    (``perm_p > STAGE1_ALPHA``; ``False`` when unknown)."""
+    if perm_p in (None, ""):
         return False
-    loss, ref = float(val_nt_xent), float(chance)  # type: ignore[arg-type]
-    return loss > (1.0 - STAGE1_UNTRAINED_SHARE) * ref
+    return float(perm_p) > STAGE1_ALPHA  # type: ignore[arg-type]
+
+
+def permutation_p(
+    zv: torch.Tensor, zt: torch.Tensor, permutations: int = STAGE1_PERMUTATIONS, seed: int = 0
+) -> float:
+    """p of the pairing of ``zv`` (N, D) with ``zt`` (N, D) against shuffled pairings.
+
+    Under NT-Xent over the N pairs at once, a pairing's loss differs from another's only through
+    the sum of its cross-modal cosine similarities (every denominator holds all other frames,
+    whatever the pairing), so the statistic is the mean paired similarity: p is the share of
+    ``permutations`` random pairings (plus the true one) whose mean is at least the true one's.
+    """
+    zv = torch.nn.functional.normalize(zv.float(), dim=1)
+    zt = torch.nn.functional.normalize(zt.float(), dim=1)
+    sim = zv @ zt.T
+    n = len(sim)
+    observed = float(sim.diagonal().mean())
+    g = torch.Generator().manual_seed(seed)
+    rows, hits, left = torch.arange(n).view(1, n), 0, permutations
+    while left > 0:
+        k = min(left, 128)
+        perm = torch.argsort(torch.rand(k, n, generator=g), 1).to(sim.device)
+        hits += int((sim[rows.to(sim.device), perm].mean(1) >= observed - 1e-7).sum())
+        left -= k
+    return (1 + hits) / (1 + permutations)
 
 
 def _retrieval_top1(a: torch.Tensor, b: torch.Tensor, labels: torch.Tensor | None = None) -> float:
@@ -115,9 +156,14 @@ def stage1_val_score(
     temperature: float,
     batch_size: int,
     task: str | None = None,
+    frame: str = "middle",
+    permutations: int = 0,
+    ceiling: dict[str, float] | None = None,
 ) -> dict[str, float]:
     """E^c's cross-modal alignment on held-out pairs, without augmentation, in ``eval()`` (as
-    CEC uses it): every val sample's middle vision frame and its touch frame at the same time.
+    CEC uses it): every val sample's vision frame and its touch frame at the same time, chosen by
+    Stage 1's own frame rule ``frame`` (``middle``, or ``random``: drawn once from a fixed seed,
+    the same pairs every epoch), so val scores what training optimises and no more.
 
     - ``val_nt_xent``: NT-Xent over the whole val set at once, with ``val_nt_xent_chance`` =
       ``ln(2N - 1)``, what an encoder with no alignment scores (the projector normalises each
@@ -130,7 +176,13 @@ def stage1_val_score(
     - with ``task`` (a task the val samples are labelled for): ``val_label_top1``, the same
       retrieval counted as found when the nearest frame has the sample's label (over the
       labelled samples), chance ``val_label_chance`` = the sum of squared class shares. The
-      labels only read the result; Stage 1 never trains on them.
+      labels only read the result; Stage 1 never trains on them;
+    - with ``permutations``: ``val_perm_p``, :func:`permutation_p` of the projections (the
+      "not trained" mark, :func:`stage1_not_trained`);
+    - with ``ceiling`` (:func:`~convitac.data.worlds.limits.stage1_ceiling` of the val pairs'
+      shared classes, on a world): ``val_nt_xent_ceiling``, ``val_top1_ceiling``,
+      ``val_label_top1_ceiling`` and the shares of the way from chance to them captured,
+      ``val_captured`` (NT-Xent), ``val_top1_captured`` and ``val_label_captured``.
 
     Pure of the training state: the encoder's mode and buffers are kept and the global RNG is
     untouched.
@@ -142,8 +194,11 @@ def stage1_val_score(
     raw.eval()
     pooled: dict[str, list[torch.Tensor]] = {"v": [], "t": []}
     labels: list[torch.Tensor] = []
+    if frame not in FRAME_RULES:
+        raise UserError(f"contrastive.frame must be one of {FRAME_RULES}, got {frame!r}")
+    g = torch.Generator().manual_seed(0)
     for batch in BatchLoader(dataset, batch_size):
-        v, t = unit_pair(pre, fabric, batch, middle=True)
+        v, t = unit_pair(pre, fabric, batch, middle=frame == "middle", generator=g)
         for key, x, modality in (("v", v, "vision"), ("t", t, "touch")):
             pooled[key].append(raw.forward_tokens(pre.norm(x, modality)).mean(1))
         if task is not None and task in batch.get("labels", {}):
@@ -171,7 +226,91 @@ def stage1_val_score(
         share = torch.bincount(y[keep]).float() / int(keep.sum())
         out["val_label_top1"] = _retrieval_top1(std["v"][keep], std["t"][keep], y[keep])
         out["val_label_chance"] = float((share**2).sum())
+    if permutations > 0 and n >= 2:
+        out["val_perm_p"] = permutation_p(z["v"], z["t"], permutations)
+    if ceiling:
+        from convitac.data.worlds.limits import captured
+
+        out["val_nt_xent_ceiling"] = ceiling["nt_xent"]
+        out["val_top1_ceiling"] = ceiling["top1"]
+        pairs = [
+            ("val_captured", "val_nt_xent", "val_nt_xent_chance", "nt_xent"),
+            ("val_top1_captured", "val_top1", "val_top1_chance", "top1"),
+        ]
+        if "label_top1" in ceiling and "val_label_top1" in out:
+            out["val_label_top1_ceiling"] = ceiling["label_top1"]
+            pairs.append(("val_label_captured", "val_label_top1", "val_label_chance", "label_top1"))
+        for name, key, chance, ref in pairs:
+            got = captured(float(out[key]), float(out[chance]), ceiling[ref])
+            if got is not None:
+                out[name] = got
     return out
+
+
+# What pretrain() returns of the val score beyond the loss, top-1s and the mark.
+STAGE1_EXTRA = (
+    "val_perm_p",
+    "val_nt_xent_ceiling",
+    "val_captured",
+    "val_top1_captured",
+    "val_label_captured",
+)
+
+
+def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
+    """What a Stage 1's val score means for CEC, in a sentence or two (printed by ``pretrain``)."""
+    p = summary.get("val_perm_p")
+    if p is None:
+        return []
+    if stage1_not_trained(p):
+        lines = [
+            f"warning: stage 1 did not train: its val pairs are not told apart from shuffled "
+            f"pairings (permutation p {p:.3f} > {STAGE1_ALPHA}), so CEC would condition on an "
+            "encoder with no cross-modal alignment that holds on held-out objects"
+        ]
+    else:
+        lines = [
+            f"stage 1 aligns held-out pairs beyond shuffled pairings (permutation p {p:.3f} <= "
+            f"{STAGE1_ALPHA}): CEC can condition on what the two modalities share"
+        ]
+    if "val_captured" in summary:
+        label = (
+            f", same-{task} top-1 {summary['val_label_captured']:.0%}"
+            if "val_label_captured" in summary
+            else ""
+        )
+        lines.append(
+            f"of this world's ceiling (an encoder of all the shared material content, `convitac "
+            f"data limits`) it captures: NT-Xent {summary['val_captured']:.0%}, instance top-1 "
+            f"{summary['val_top1_captured']:.0%}{label}"
+        )
+    elif summary.get("val_nt_xent_ceiling") is not None:
+        lines.append("this world's camera and touch share no material information: no ceiling")
+    else:
+        lines.append(
+            "no ceiling on this dataset (no generative factors): the permutation test and the "
+            "retrieval top-1s above are the measure; CEC helps a task only as far as the task's "
+            "information is in both modalities"
+        )
+    return lines
+
+
+def world_ceiling(cfg: Config, dataset: Any) -> dict[str, float] | None:
+    """:func:`~convitac.data.worlds.limits.stage1_ceiling` of ``dataset``'s pairs when they come
+    from a synthetic world (``None`` for a user's dataset: no generative factors, no ceiling)."""
+    if cfg.data.dataset != "synthetic" or dataset is None or len(dataset) < 2:
+        return None
+    from convitac.data import world_from_config
+    from convitac.data.worlds.limits import stage1_ceiling
+
+    try:
+        shared_of = world_from_config(cfg.data, cfg.synthetic).shared_classes
+        shared = shared_of(dataset.object_ids)
+    except (AttributeError, ValueError):  # not the world's own samples (no objNNN ids)
+        return None
+    labels = dataset.labels.get(cfg.data.task) if hasattr(dataset, "labels") else None
+    y = torch.as_tensor(labels) if labels is not None else None
+    return stage1_ceiling(shared, y if y is not None and bool((y >= 0).all()) else None)
 
 
 def _fit_stage1(
@@ -263,7 +402,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             return pre.norm(simclr_augment(x) if c.augment else x, modality)
 
         def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
-            v, t = unit_pair(pre, fabric, batch)
+            v, t = unit_pair(pre, fabric, batch, middle=c.frame == "middle")
             b = v.shape[0]
             if c.intra_modal:
                 zv, zv2 = encoder(torch.cat([views(v, "vision"), views(v, "vision")])).split(b)
@@ -280,19 +419,27 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             return loss_fn(encoder(views(v, "vision")), encoder(views(t, "touch"))), {}
 
         val = splits.get("val")
+        ceiling = world_ceiling(cfg, val)
 
         def score(epoch: int) -> dict[str, float]:
             if val is None or len(val) < 2:
                 return {}
             return stage1_val_score(
-                encoder, val, pre, fabric, c.temperature, c.batch_size, cfg.data.task
+                encoder,
+                val,
+                pre,
+                fabric,
+                c.temperature,
+                c.batch_size,
+                cfg.data.task,
+                frame=c.frame,
+                permutations=STAGE1_PERMUTATIONS,
+                ceiling=ceiling,
             )
 
         summary = _fit_stage1(cfg, fabric, encoder, optimizer, loader, step, run_dir, score)
         path = run_dir.path / ENCODER_FILE
-        untrained = stage1_not_trained(
-            summary.get("val_nt_xent"), summary.get("val_nt_xent_chance")
-        )
+        untrained = stage1_not_trained(summary.get("val_perm_p"))
         if fabric.is_global_zero:
             save_encoder(encoder.module if hasattr(encoder, "module") else encoder, path)
             on_val = (
@@ -311,14 +458,8 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
                 f"stage 1 done: NT-Xent {summary.get('train_loss', float('nan')):.4f}{on_val}; "
                 f"encoder written to {path}"
             )
-            if untrained:
-                fabric.print(
-                    f"warning: stage 1 did not train: its val NT-Xent is within "
-                    f"{STAGE1_UNTRAINED_SHARE:.0%} of chance, so CEC would condition on an encoder "
-                    "with almost no cross-modal alignment that holds on held-out objects (see "
-                    "metrics.csv: a val NT-Xent rising while the training loss falls is "
-                    "memorising the training pairs; more epochs make that worse)"
-                )
+            for line in stage1_verdict(summary, cfg.data.task):
+                fabric.print(line)
         fabric.barrier()
         return {
             "run_dir": run_dir.path,
@@ -328,6 +469,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             "val_nt_xent_chance": summary.get("val_nt_xent_chance"),
             "val_top1": summary.get("val_top1"),
             "val_label_top1": summary.get("val_label_top1"),
+            **{k: summary.get(k) for k in STAGE1_EXTRA},
             "not_trained": untrained,
         }
 

@@ -176,7 +176,15 @@ def _metrics(res: dict[str, Any]) -> dict[str, Any]:
 
 # Stage 1's val score kept in its row and in the rows of the cells that use its encoder
 # (:func:`convitac.engine.pretrain.stage1_val_score`; ``stage1_not_trained`` beside them).
-STAGE1_SCORE = ("val_nt_xent", "val_nt_xent_chance", "val_top1", "val_label_top1")
+STAGE1_SCORE = (
+    "val_nt_xent",
+    "val_nt_xent_chance",
+    "val_top1",
+    "val_label_top1",
+    "val_perm_p",
+    "val_captured",
+    "val_label_captured",
+)
 
 
 def compute(job: Job, out: Path) -> dict[str, Any]:

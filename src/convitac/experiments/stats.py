@@ -129,15 +129,20 @@ def holm_threshold(k: int, m: int, alpha: float = 0.05, step: int = 1) -> float:
 
 def stage1_untrained(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
     """The cells among ``rows`` whose Stage-1 encoder did not train (``stage1_not_trained``):
-    ``{"n", "of", "losses", "chance"}`` (their encoders' val NT-Xent and its chance), or ``None``."""
+    ``{"n", "of", "losses", "chance", "p"}`` (their encoders' val NT-Xent, its chance and, where
+    the row has it, the permutation p), or ``None``."""
     bad = [r for r in rows if str(r.get("stage1_not_trained", "")).lower() in ("1", "true")]
     if not bad:
         return None
+    ps = [
+        float(r["stage1_val_perm_p"]) for r in bad if r.get("stage1_val_perm_p") not in (None, "")
+    ]
     return {
         "n": len(bad),
         "of": len(rows),
         "losses": sorted({round(float(r["stage1_val_nt_xent"]), 2) for r in bad}),
         "chance": float(bad[0]["stage1_val_nt_xent_chance"]),
+        "p": sorted({round(x, 3) for x in ps}),
     }
 
 
@@ -145,12 +150,50 @@ def stage1_warning(info: Mapping[str, Any] | None) -> list[str]:
     """Markdown lines for :func:`stage1_untrained`'s count (none when every encoder trained)."""
     if not info:
         return []
-    from convitac.engine.pretrain import STAGE1_UNTRAINED_SHARE
+    from convitac.engine.pretrain import STAGE1_ALPHA
 
     losses = ", ".join(f"{x:.2f}" for x in info["losses"])
+    why = (
+        f"val pairs not told apart from shuffled pairings, permutation p "
+        f"{', '.join(f'{x:.3f}' for x in info['p'])} > {STAGE1_ALPHA}"
+        if info.get("p")
+        else "marked by the share-of-chance rule of the code that made them (before the "
+        "permutation test)"
+    )
     return [
         f"**{info['n']} of {info['of']} cells condition on a Stage-1 encoder that did not train** "
-        f"(val NT-Xent {losses}, within {STAGE1_UNTRAINED_SHARE:.0%} of chance "
-        f"{info['chance']:.2f}): their CEC conditions on almost no cross-modal alignment.",
+        f"({why}; val NT-Xent {losses}, chance {info['chance']:.2f}): their CEC conditions on no "
+        "cross-modal alignment that holds on held-out objects.",
         "",
     ]
+
+
+def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """A Markdown line on the Stage-1 encoders ``rows`` condition on: how many pass the
+    permutation test and the share of their world's ceiling they capture (none without them)."""
+    seen: dict[tuple[Any, ...], Mapping[str, Any]] = {}
+    for r in rows:
+        if r.get("stage1_val_perm_p") not in (None, ""):
+            key = (r.get("stage1_val_nt_xent"), r.get("seed"))  # one encoder, several cells
+            seen.setdefault(key, r)
+    if not seen:
+        return []
+    from convitac.engine.pretrain import stage1_not_trained
+
+    enc = list(seen.values())
+    ok = sum(not stage1_not_trained(r["stage1_val_perm_p"]) for r in enc)
+    shares = [
+        float(r["stage1_val_captured"])
+        for r in enc
+        if r.get("stage1_val_captured") not in (None, "")
+    ]
+    line = (
+        f"Stage 1 on val ({len(enc)} encoders): {ok} of {len(enc)} align held-out pairs beyond "
+        "shuffled pairings (permutation p <= 0.01)"
+    )
+    if shares:
+        line += (
+            f"; share of the world's ceiling captured (NT-Xent): mean {sum(shares) / len(shares):.0%}, "
+            f"range {min(shares):.0%} to {max(shares):.0%}"
+        )
+    return [line + ".", ""]

@@ -52,6 +52,7 @@ from convitac.experiments.stats import (
     mean_std,
     not_trained,
     paired,
+    stage1_alignment,
     stage1_untrained,
     stage1_warning,
 )
@@ -121,6 +122,9 @@ COLUMNS = [
     "stage1_s",
     "stage1_val_nt_xent",
     "stage1_val_nt_xent_chance",
+    "stage1_val_perm_p",
+    "stage1_val_captured",
+    "stage1_val_label_captured",
     "stage1_not_trained",
     "cell",
 ]
@@ -612,6 +616,7 @@ def format_summary(
             "",
         ]
     lines += stage1_warning(stage1_untrained(rows))
+    lines += stage1_alignment(rows)
     lines += [
         "| variant | K | val acc | test acc | test macro-F1 | best epoch (1-based) | epochs run | not trained | params MiB | train s/cell |",
         "|---|---|---|---|---|---|---|---|---|---|",

@@ -53,6 +53,7 @@ from convitac.config import Config, build_config, override, validate
 from convitac.errors import UserError, read_text
 from convitac.experiments.launch import Launch, execute, jobs_for
 from convitac.experiments.stats import holm, holm_threshold, mean_std, not_trained, paired
+from convitac.experiments.stats import stage1_alignment as _stage1_alignment
 from convitac.experiments.stats import stage1_untrained as _stage1_untrained
 from convitac.experiments.stats import stage1_warning as _stage1_warning
 from convitac.experiments.store import ResultStore
@@ -88,6 +89,9 @@ CSV_COLUMNS = [
     "wall_s",
     "stage1_val_nt_xent",
     "stage1_val_nt_xent_chance",
+    "stage1_val_perm_p",
+    "stage1_val_captured",
+    "stage1_val_label_captured",
     "stage1_not_trained",
     "cell",
 ]
@@ -456,6 +460,7 @@ def summarize_table(spec: dict[str, Any], rows: list[dict[str, Any]], data: str)
     ref = spec["reference"]
     out: dict[str, Any] = {"cells": {}, "chance": {}, "seeds": seeds, "alias": {}, "family": {}}
     out["stage1_untrained"] = _stage1_untrained(rows)  # cells whose CEC's encoder did not train
+    out["stage1_alignment"] = _stage1_alignment(rows)  # the encoders' permutation test, ceiling
     for col in spec["columns"][data]:
         task = col["task"]
         chance = [float(by[k]["test_chance"]) for k in by if k[1] == task and k[0] == ref]
@@ -545,6 +550,7 @@ def format_table(
             "",
         ]
     lines += _stage1_warning(summary.get("stage1_untrained"))
+    lines += summary.get("stage1_alignment") or []
     head = "| Method |"
     rule = "|---|"
     for c in cols:
