@@ -64,8 +64,28 @@ def cmd_data_limits(args: argparse.Namespace, cfg: Config) -> int:
             f"bound of the optimum); label noise {world.label_noise} caps every column at "
             f"{1 - world.label_noise:.2f}"
         )
+    alone = single_modality_solves(lim)
+    if alone:
+        print(
+            "warning: one modality alone reaches the 'both' column on "
+            + ", ".join(f"{task} ({m})" for task, m in alone)
+            + f": at synthetic.shared {getattr(world, 'shared', 'block')} these tasks do not "
+            "need the pair, so a fusion result on them says nothing about relating the two "
+            "streams (a lower level keeps the labels cross-modal)"
+        )
     print_alignment_limits(world, cfg, args.scenes, args.seed, args.val_size)
     return 0
+
+
+def single_modality_solves(lim: dict[str, dict[str, float]]) -> list[tuple[str, str]]:
+    """(task, modality) pairs whose one-modality limit is within three standard errors of the
+    'both' column: tasks that no longer need the two streams together."""
+    out = []
+    for task, row in lim.items():
+        for m in ("vision", "touch"):
+            if row[m] >= row["both"] - 3 * max(row[f"error_{m}"], 1e-3):
+                out.append((task, m))
+    return out
 
 
 def print_alignment_limits(

@@ -168,3 +168,17 @@ def test_data_limits_prints_the_shared_bits_and_the_ceiling(capsys):
     assert "both determine 2.00 bits" in out and "share 2.000 bits" in out
     c = stage1_ceiling(torch.arange(600) % 8 // 2, torch.arange(600) % 8)
     assert f"val NT-Xent {c['nt_xent']:.4f}" in out and "same-material top-1 0.500" in out
+    assert "warning: one modality alone" not in out
+
+
+def test_data_limits_says_where_one_modality_alone_solves_a_task(capsys):
+    from convitac.cli import main
+    from convitac.cli.data import single_modality_solves
+
+    row = {"vision": 0.5, "touch": 1.0, "both": 1.0, "error_vision": 0.01, "error_touch": 0.0}
+    assert single_modality_solves({"material": row}) == [("material", "touch")]
+    assert single_modality_solves({"material": {**row, "touch": 0.5}}) == []
+    rc = main(["data", "limits", "--config", "demo", "--synthetic.shared", "all",
+               "--scenes", "5000", "--val-size", "64"])  # fmt: skip
+    out = capsys.readouterr().out
+    assert rc == 0 and "warning: one modality alone reaches" in out and "material (touch)" in out
