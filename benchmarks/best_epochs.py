@@ -11,14 +11,15 @@ not_trained`), the best epoch's quartiles and the epochs run, as a Markdown tabl
 from __future__ import annotations
 
 import argparse
-import csv
 import statistics
 from pathlib import Path
+from typing import Any
 
+from convitac.experiments.results import read_rows
 from convitac.experiments.stats import not_trained
 
 
-def family(row: dict[str, str]) -> str:
+def family(row: dict[str, Any]) -> str:
     """A row's family: the study variant, or the table row's name without its control suffix."""
     if "variant" in row:
         return row["variant"]
@@ -33,13 +34,12 @@ def family(row: dict[str, str]) -> str:
     return "ConViTac family"
 
 
-def cells(folder: Path) -> dict[str, dict[str, str]]:
-    out: dict[str, dict[str, str]] = {}
+def cells(folder: Path) -> dict[str, dict[str, Any]]:
+    out: dict[str, dict[str, Any]] = {}
     for f in sorted([*folder.glob("results.csv"), *folder.glob("table_*.csv")]):
-        with f.open(newline="") as fh:
-            for r in csv.DictReader(fh):
-                if r.get("best_epoch") not in (None, "") and r.get("epochs_run") not in (None, ""):
-                    out.setdefault(r.get("cell") or f"{f}:{len(out)}", r)
+        for r in read_rows(f):
+            if r.get("best_epoch") is not None and r.get("epochs_run") is not None:
+                out.setdefault(r.get("cell") or f"{f}:{len(out)}", r)
     return out
 
 
@@ -63,7 +63,7 @@ def main() -> None:
         rows = cells(folder)
         if not rows:
             continue
-        by: dict[str, list[dict[str, str]]] = {}
+        by: dict[str, list[dict[str, Any]]] = {}
         for r in rows.values():
             by.setdefault(family(r), []).append(r)
         for fam, rs in sorted(by.items()):

@@ -20,6 +20,8 @@ import json
 import math
 from pathlib import Path
 
+from convitac.experiments.results import read_rows
+
 FIELDS = ["variant", "seed", "epoch", "attention_touch", "grad_ratio_touch_vision", "val_accuracy"]
 
 
@@ -47,12 +49,10 @@ def collect(out: Path) -> list[dict]:
 
 
 def read_csv(path: Path) -> list[dict]:
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
-        r["seed"], r["epoch"] = int(r["seed"]), int(r["epoch"])
+    rows = read_rows(path)
+    for r in rows:  # a column of whole numbers reads as ints: the curves are floats
         for k in FIELDS[3:]:
-            r[k] = float(r[k]) if r[k] not in ("", "None") else None
+            r[k] = float(r[k]) if r.get(k) is not None else None
     return rows
 
 

@@ -37,6 +37,9 @@ def cmd_demo(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.launch import refuse_distributed_cells
+
+    refuse_distributed_cells(cfg, "study")
     from convitac.experiments.study import run_study
 
     variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
@@ -86,6 +89,9 @@ def cmd_probe(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.launch import refuse_distributed_cells
+
+    refuse_distributed_cells(cfg, "tables")
     from convitac.experiments.tables import TABLE_IDS, run_tables
 
     tables: list[int | str] = []
@@ -114,6 +120,9 @@ def cmd_tables(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_tune(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.experiments.launch import refuse_distributed_cells
+
+    refuse_distributed_cells(cfg, "tune")
     from convitac.experiments.tune import run_tune
 
     overrides = {k: v for k, v in vars(args).items() if "." in k}

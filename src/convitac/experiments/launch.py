@@ -187,6 +187,33 @@ STAGE1_SCORE = (
 )
 
 
+def refuse_distributed_cells(cfg: Config, command: str) -> None:
+    """``study``, ``tables`` and ``tune`` train each cell in one process: refuse, before anything
+    runs, a config or an environment that asks for a distributed cell.
+
+    Under ``--run.devices N --run.strategy ddp`` Fabric would start N - 1 more processes that
+    rerun the whole command, each waiting on the other's cell in the store while rank 0's cell
+    waits for them in DDP's set-up: a hang. ``run.devices auto`` is taken as one device per cell
+    (:func:`compute`), so a many-GPU machine does not start DDP behind a study either."""
+    devices = str(cfg.run.devices).strip()
+    many = (devices.isdigit() and int(devices) > 1) or "," in devices or devices == "-1"
+    if many or cfg.run.num_nodes > 1:
+        what = f"--run.devices {devices}" if many else f"--run.num_nodes {cfg.run.num_nodes}"
+        raise UserError(
+            f"{what}: `convitac {command}` trains each cell in one process (a distributed cell "
+            "would rerun the whole command on every rank and hang); run cells side by side with "
+            "--jobs N (or --launcher submitit on a cluster), or train one model over several "
+            f"devices with `convitac train {what}`"
+        )
+    world = os.environ.get("WORLD_SIZE", "1")
+    if world.isdigit() and int(world) > 1:
+        raise UserError(
+            f"`convitac {command}` was started under a distributed launcher (WORLD_SIZE={world}): "
+            "each rank would run every cell; start it as one process and use --jobs N for "
+            "parallel cells"
+        )
+
+
 def compute(job: Job, out: Path) -> dict[str, Any]:
     """Run ``job`` (its Stage 1 must be in the store) and return its result row."""
     from convitac.engine.pretrain import pretrain
@@ -198,6 +225,8 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
     cfg.run.name = job.name
     cfg.run.resume = None
     cfg.run.overwrite = True  # a cell interrupted earlier is rerun from the start
+    if str(cfg.run.devices).strip() == "auto":  # one device per cell (refuse_distributed_cells)
+        cfg.run.devices = "1"
     splits = _splits(cfg)
     t0 = time.perf_counter()
     store = ResultStore(out)

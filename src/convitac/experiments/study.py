@@ -276,16 +276,11 @@ def data_points(
 
 
 def read_results(path: Path) -> list[dict[str, Any]]:
-    if not path.is_file():
-        return []
-    with path.open(newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    for r in rows:
-        r["seed"] = int(r["seed"])
-        for k in COLUMNS[2:-1]:
-            if r.get(k) not in (None, ""):
-                r[k] = float(r[k])
-    return rows
+    """A study's ``results.csv`` with each column's type kept (:func:`~convitac.experiments.results.read_rows`:
+    marks as bools, counts as ints, scores as floats, names as text); ``[]`` when it is absent."""
+    from convitac.experiments.results import read_rows
+
+    return read_rows(path) if path.is_file() else []
 
 
 def _write_results(path: Path, rows: list[dict[str, Any]]) -> None:
