@@ -198,11 +198,6 @@ def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
     touch = _named(args.touch_source, "gel", "--touch-source")
     if len(vision) != 1:
         raise UserError("--vision-source takes one camera")
-    if args.episode_seconds is None and not sys.stdin.isatty():
-        print(
-            "note: no --episode-seconds and no terminal: an episode ends when a file source ends",
-            file=sys.stderr,
-        )
     reports = record(
         args.out,
         vision,
@@ -223,6 +218,30 @@ def cmd_record(args: argparse.Namespace, cfg: Config) -> int:
     return 0
 
 
+def _seconds(hint: str = "") -> Any:
+    """An argparse type: a finite number of seconds above 0 (else a usage error naming the value
+    and, where given, ``hint``: what to do instead)."""
+
+    def seconds(text: str) -> float:
+        from convitac.deploy.live import check_seconds
+
+        try:
+            return check_seconds(float(text), "")
+        except ValueError:  # float()'s and check_seconds' (a UserError is a ValueError)
+            raise argparse.ArgumentTypeError(
+                f"expected a finite number of seconds > 0, got {text!r}{hint}"
+            ) from None
+
+    return seconds
+
+
+def _task(text: str) -> str:
+    """An argparse type: a task string that is not empty or blank."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError(f"expected the episodes' task, e.g. 'wood', got {text!r}")
+    return text
+
+
 def _live_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--no-pace",
@@ -231,7 +250,7 @@ def _live_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--stall-seconds",
-        type=float,
+        type=_seconds(),
         default=None,
         help="a source without a frame this long has stalled (default: 10 frame periods, >= 2 s)",
     )
@@ -319,11 +338,13 @@ def register(cmds: Commands) -> None:
         help="tactile sensor(s): SOURCE or A,B for two fingers "
         "(NAME=SOURCE; default names gel, or gel_left,gel_right)",
     )
-    p.add_argument("--task", required=True, help="the episodes' task string, e.g. 'wood'")
+    p.add_argument(
+        "--task", required=True, type=_task, help="the episodes' task string, e.g. 'wood'"
+    )
     p.add_argument("--episodes", type=positive_int, default=1)
     p.add_argument(
         "--episode-seconds",
-        type=float,
+        type=_seconds(" (leave the option out to end each episode on Enter or at a file's end)"),
         default=None,
         help="an episode's length in seconds of the camera stream (else: Enter, or the end of a "
         "file source)",

@@ -9,7 +9,8 @@ paced at its own frame rate unless ``pace=False``.
 
 :func:`merged` yields every source's frames in time order and names a source that cannot be
 opened, stalls (no frame for ``stall_s`` seconds) or, for a live one, ends. :func:`record` writes
-them into a LeRobot v3.0 dataset (:class:`~convitac.data.formats.lerobot_writer.LeRobotWriter`);
+them into a LeRobot v3.0 dataset (:class:`~convitac.data.formats.lerobot_writer.LeRobotWriter`),
+every episode cut to the span all its streams cover;
 :func:`predict_live` runs a model on rolling windows, the tactile frame of each camera frame paired
 by timestamp (the nearest, as ``predict --pair time`` pairs two videos).
 """
@@ -17,12 +18,14 @@ by timestamp (the nearest, as ``predict --pair time`` pairs two videos).
 from __future__ import annotations
 
 import json
+import math
 import os
 import queue
 import select
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +37,7 @@ from convitac.data.decode import optional_module
 from convitac.errors import UserError
 
 END = None  # what a source's queue holds after its last frame
+TIE = 1e-6  # seconds: two streams' frame times this close are one instant
 
 
 class SourceError(UserError):
@@ -42,6 +46,25 @@ class SourceError(UserError):
 
 def _is_file(spec: str) -> bool:
     return "://" not in spec and not spec.isdigit() and not spec.startswith("/dev/")
+
+
+def check_seconds(value: float, what: str) -> float:
+    """``value`` where it is a finite number of seconds above 0, else a :class:`UserError` that
+    names ``what`` (the option) and the value."""
+    if not (math.isfinite(value) and value > 0):
+        raise UserError(f"{what} must be a finite number of seconds > 0, got {value}")
+    return value
+
+
+def source_identity(spec: str) -> str:
+    """What a source spec opens, so that two specs of one camera or file are told apart from two
+    sources: a file's or a device's real path (camera index N is ``/dev/videoN``, the device
+    OpenCV opens for it on Linux), a URL as given."""
+    if "://" in spec:
+        return spec.rstrip("/")
+    if spec.isdigit():
+        spec = f"/dev/video{int(spec)}"
+    return os.path.realpath(spec)
 
 
 class Source:
@@ -60,6 +83,8 @@ class Source:
         self.fps = 30.0
         self.frames = 0
         self.error: str | None = None
+        self.ended = False  # its last frame was read (set by :func:`merged`)
+        self.size: tuple[int, int] | None = None  # (height, width) where the source says
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._open()
@@ -79,6 +104,8 @@ class Source:
                 ) from None
             self.fps = float(stream.average_rate or stream.guessed_rate or 30)
             self._stream = stream
+            h, w = stream.codec_context.height, stream.codec_context.width
+            self.size = (int(h), int(w)) if h and w else None
             return
         cv2 = optional_module("cv2", "live", "reading cameras")
         cap = cv2.VideoCapture(int(self.spec) if self.spec.isdigit() else self.spec)
@@ -88,6 +115,8 @@ class Source:
                 "or URL, or it is in use by another process)"
             )
         self.fps = float(cap.get(cv2.CAP_PROP_FPS) or 0) or 30.0
+        h, w = cap.get(cv2.CAP_PROP_FRAME_HEIGHT), cap.get(cv2.CAP_PROP_FRAME_WIDTH)
+        self.size = (int(h), int(w)) if h and w else None
         self._cap = cap
 
     def start(self, t0: float) -> None:
@@ -154,8 +183,13 @@ class Source:
             self._cap.release()
 
 
-def merged(sources: list[Source]) -> Iterator[tuple[str, float, np.ndarray]]:
-    """Every source's frames in time order, as ``(name, t, frame)``, until every source ended.
+def merged(
+    sources: list[Source], first_end: bool = False
+) -> Iterator[tuple[str, float, np.ndarray]]:
+    """Every source's frames in time order, as ``(name, t, frame)``, frames of one instant in the
+    order of ``sources``, until every source ended, or with ``first_end`` until the first one
+    ended (its :attr:`Source.ended` is then set; the frames yielded are those at or before its
+    last one).
 
     A live source that ends (a camera unplugged, a stream closed) raises :class:`SourceError`; a
     file that ends is the end of its stream."""
@@ -165,6 +199,8 @@ def merged(sources: list[Source]) -> Iterator[tuple[str, float, np.ndarray]]:
     heads: dict[str, Any] = {}
     ended: set[str] = set()
     by_name = {s.name: s for s in sources}
+    order = {name: i for i, name in enumerate(by_name)}
+    last = -math.inf  # the latest frame time yielded
     while True:
         for name, s in by_name.items():
             if name in heads or name in ended:
@@ -178,18 +214,41 @@ def merged(sources: list[Source]) -> Iterator[tuple[str, float, np.ndarray]]:
                         f"{name} source {s.spec} ended after {s.frames} frames (the device or "
                         "stream stopped sending)"
                     )
+                s.ended = True
+                if first_end:  # and the other streams' frames of its last instant
+                    for n in sorted(heads, key=lambda n: (heads[n][0], order[n])):
+                        t, frame = heads[n]
+                        if t <= last + TIE:
+                            yield n, t, frame
+                    return
                 ended.add(name)
             else:
                 heads[name] = item
         if not heads:
             return
-        name = min(heads, key=lambda n: heads[n][0])
+        name = min(heads, key=lambda n: (heads[n][0], order[n]))
         t, frame = heads.pop(name)
+        last = t
         yield name, t, frame
 
 
 def open_sources(specs: dict[str, str], pace: bool, stall_s: float | None = None) -> list[Source]:
-    """Open every source (name -> spec) or close those opened and raise for the first that fails."""
+    """Open every source (name -> spec) or close those opened and raise for the first that fails.
+
+    Before any is opened, ``stall_s`` must be a finite number of seconds above 0 and no camera,
+    device or file may be given twice (under two names a file would be stored twice as two
+    streams, and a device read by two readers at once)."""
+    if stall_s is not None:
+        check_seconds(stall_s, "--stall-seconds")
+    named: dict[str, str] = {}
+    for name, spec in specs.items():
+        ident = source_identity(str(spec))
+        if ident in named:
+            raise UserError(
+                f"{named[ident]} and {name} are one source ({spec}): each name needs a camera, "
+                "device or file of its own"
+            )
+        named[ident] = name
     out: list[Source] = []
     try:
         for name, spec in specs.items():
@@ -204,12 +263,14 @@ def open_sources(specs: dict[str, str], pace: bool, stall_s: float | None = None
 # ---- recording ---------------------------------------------------------------------------------
 @dataclass
 class EpisodeReport:
-    """What one recorded episode holds, per stream: frames, seconds, the mean rate and the frames
-    that look dropped (a gap over 1.5 nominal frame periods)."""
+    """What one recorded episode holds, per stream: the frames written, seconds, the mean rate and
+    the frames that look dropped (a gap over 1.5 nominal frame periods); ``note`` says how the
+    episode was cut short or trimmed, where it was."""
 
     episode: int
     task: str
     streams: dict[str, dict[str, float]] = field(default_factory=dict)
+    note: str = ""
 
     def line(self) -> str:
         parts = [
@@ -217,7 +278,8 @@ class EpisodeReport:
             f"{int(s['dropped'])} dropped"
             for k, s in self.streams.items()
         ]
-        return f"episode {self.episode} ({self.task!r}): " + "; ".join(parts)
+        note = f"; {self.note}" if self.note else ""
+        return f"episode {self.episode} ({self.task!r}): " + "; ".join(parts) + note
 
 
 def stream_report(times: np.ndarray, nominal: float) -> dict[str, float]:
@@ -245,6 +307,92 @@ def _key_pressed() -> bool:
     return False
 
 
+def _covered(t: float, latest: dict[str, float], period: dict[str, float]) -> bool:
+    """Whether every stream in ``period`` but the camera has a frame (its latest, ``latest``) that
+    reaches time ``t``: a frame covers its time up to one of its frame periods later."""
+    return all(n in latest and latest[n] + p > t - TIE for n, p in period.items())
+
+
+class _Episode:
+    """The episode being recorded, from ``start`` (a camera frame every other stream covers) on.
+
+    A frame of one stream covers its time up to one of its frame periods later. It is written once
+    every other stream covers its time (until then it is held), so when the episode ends the
+    frames that some stream never reached are still held and are cut: every stream of a recorded
+    episode covers the same span. Frames held for longer than the lagging source's stall time are
+    that source's stall (a file whose frame times leave a gap; a live source stalls in
+    :meth:`Source.get` first). ``before`` holds the other streams' latest frame times before the
+    start (the frames that cover it)."""
+
+    def __init__(
+        self,
+        writer: Any,
+        sources: list[Source],
+        keys: dict[str, str],
+        start: float,
+        before: dict[str, float],
+    ) -> None:
+        self.writer, self.keys, self.start = writer, keys, start
+        self.sources = {s.name: s for s in sources}
+        self.period = {s.name: 1.0 / s.fps for s in sources}
+        self.last = dict(before)  # each stream's latest frame time
+        self.held: dict[str, deque[tuple[float, np.ndarray]]] = {n: deque() for n in self.sources}
+        self.written = dict.fromkeys(self.sources, 0)
+
+    def _lagging(self, name: str) -> tuple[str, float]:
+        """The stream other than ``name`` that reaches least far, and how far it reaches (-inf
+        before its first frame)."""
+        reach = {
+            o: self.last[o] + self.period[o] if o in self.last else -math.inf
+            for o in self.sources
+            if o != name
+        }
+        if not reach:  # one stream: nothing to wait for
+            return name, math.inf
+        other = min(reach, key=lambda o: reach[o])
+        return other, reach[other]
+
+    def add(self, name: str, t: float, frame: np.ndarray) -> None:
+        self.held[name].append((t, frame))
+        self.last[name] = max(t, self.last.get(name, t))
+        for n, q in self.held.items():
+            other, reach = self._lagging(n)
+            while q and q[0][0] < reach:
+                self._write(n, *q.popleft())
+            since = self.last.get(other, self.start)
+            if q and q[-1][0] - since > self.sources[other].stall_s:
+                s = self.sources[other]
+                raise SourceError(
+                    f"{other} source {s.spec} stalled: no frame for {q[-1][0] - since:.1f} s of "
+                    f"the {n} stream's time (after {s.frames} frames)"
+                )
+
+    def _write(self, name: str, t: float, frame: np.ndarray) -> None:
+        self.writer.add(self.keys[name], t - self.start, frame)
+        self.written[name] += 1
+
+    def end(self) -> float:
+        """Where the common span ends: the first stream to end, plus one of its frame periods."""
+        return min(self.last[n] + self.period[n] for n in self.sources)
+
+    def short(self) -> list[str]:
+        """The streams with under two frames in the common span, which has no span of theirs
+        then (the episode is dropped)."""
+        end = self.end()
+        return [n for n, q in self.held.items() if self.written[n] + sum(t < end for t, _ in q) < 2]
+
+    def finish(self) -> dict[str, int]:
+        """Write the held frames inside the common span; returns the frames cut, per stream."""
+        end = self.end()
+        cut = {}
+        for n, q in self.held.items():
+            while q and q[0][0] < end:
+                self._write(n, *q.popleft())
+            cut[n] = len(q)
+            q.clear()
+        return cut
+
+
 def record(
     root: str | Path,
     vision: dict[str, str],
@@ -258,70 +406,167 @@ def record(
     say: Callable[[str], None] = print,
 ) -> list[EpisodeReport]:
     """Record ``episodes`` episodes labelled ``task`` into the LeRobot v3.0 dataset at ``root``
-    (appended to one that is there). ``vision`` and ``touch`` map camera names to sources
-    (``{"cam": "0"}``, ``{"gel": "/dev/video2"}``); the keys are ``observation.images.<name>``,
-    the first vision camera the primary one. An episode ends after ``episode_seconds`` of the
-    primary stream, on Enter at a terminal, or when a file source ends (which ends the recording).
-    Ctrl-C drops the episode in progress and keeps the ones before it."""
+    (appended to one that is there, at the same frame rates, sizes and codec). ``vision`` and
+    ``touch`` map camera names to sources (``{"cam": "0"}``, ``{"gel": "/dev/video2"}``), each a
+    source of its own; the keys are ``observation.images.<name>``, the first vision camera the
+    primary one. An episode starts at a camera frame once every stream has sent a frame, and ends
+    after ``episode_seconds`` of the primary stream (finite, above 0), on Enter at a terminal, or
+    when any stream ends or stalls, which ends the recording. Every episode is cut to the span all
+    its streams cover, or dropped where one has no frame in it; its report says which. Ctrl-C
+    drops the episode in progress and keeps the ones before it."""
     from convitac.data.formats.lerobot_writer import LeRobotWriter
 
+    if not task.strip():
+        raise UserError(f"--task must name the episodes' task, got {task!r}")
+    if episode_seconds is not None:
+        check_seconds(episode_seconds, "--episode-seconds")
+    if episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {episodes}")
     names = {**vision, **touch}
     if len(names) != len(vision) + len(touch):
         raise UserError(f"source names must differ, got {list(vision)} and {list(touch)}")
     sources = open_sources(names, pace, stall_s)
     keys = {n: f"observation.images.{n}" for n in names}
-    primary = next(iter(vision))
     fps = {keys[s.name]: s.fps for s in sources}
+    sizes = {keys[s.name]: s.size for s in sources if s.size}
     reports: list[EpisodeReport] = []
-    writer = LeRobotWriter(root, [keys[n] for n in names], fps, codec)
-    stream = merged(sources)
-    pending: tuple[str, float, np.ndarray] | None = None
     try:
-        for _ in range(episodes):
-            writer.begin(task)
-            start: float | None = None
-            done = False
-            while not done:
-                item = pending or next(stream, None)
-                pending = None
-                if item is None:  # every source ended
-                    break
-                name, t, frame = item
-                if start is None:
-                    if name != primary:
-                        continue  # an episode starts at a camera frame
-                    start = t
-                if t < start:
-                    continue
-                if name == primary and episode_seconds and t - start >= episode_seconds:
-                    pending, done = item, True  # this frame starts the next episode
-                    break
-                writer.add(keys[name], t - start, frame)
-                if name == primary and _key_pressed():
-                    done = True
-            if start is None:
-                writer.abort()
-                break
-            summary = writer.end()
-            report = EpisodeReport(summary["episode"], task)
-            for n in names:
-                report.streams[n] = stream_report(summary["streams"][keys[n]], fps[keys[n]])
-            reports.append(report)
-            say(report.line())
-            if not done:
-                break  # the sources ended
-    except KeyboardInterrupt:
-        writer.abort()
-        say(
-            f"interrupted: the episode in progress was dropped; {writer.num_episodes} kept in {root}"
-        )
-    except BaseException:
-        writer.abort()
-        raise
+        writer = LeRobotWriter(root, list(keys.values()), fps, codec, sizes)
+        if episode_seconds is None and not sys.stdin.isatty():
+            print(
+                "note: no --episode-seconds and no terminal: an episode ends when a source ends",
+                file=sys.stderr,
+            )
+        try:
+            _record_episodes(
+                writer, sources, keys, next(iter(vision)), task, episodes, episode_seconds,
+                reports, say,
+            )  # fmt: skip
+        except KeyboardInterrupt:
+            writer.abort()
+            say(
+                f"interrupted: the episode in progress was dropped; {writer.num_episodes} kept "
+                f"in {root}"
+            )
+        except BaseException:
+            writer.abort()
+            raise
     finally:
         for s in sources:
             s.close()
     return reports
+
+
+def _record_episodes(
+    writer: Any,
+    sources: list[Source],
+    keys: dict[str, str],
+    primary: str,
+    task: str,
+    episodes: int,
+    episode_seconds: float | None,
+    reports: list[EpisodeReport],
+    say: Callable[[str], None],
+) -> None:
+    """:func:`record`'s episodes, each report appended to ``reports`` as it is committed.
+
+    An episode starts at a camera frame that every other stream covers (a frame of its own
+    at most one frame period before). The camera comes last among frames of one instant, so the
+    tactile frames of the instant an episode starts at are already there: ``between`` keeps each
+    stream's latest frame outside an episode, and the one at the start's instant goes into it."""
+    stream = merged(sorted(sources, key=lambda s: s.name == primary), first_end=True)
+    others = {s.name: 1.0 / s.fps for s in sources if s.name != primary}
+    latest: dict[str, float] = {}  # each other stream's latest frame time
+    between: dict[str, tuple[float, np.ndarray]] = {}
+    pending: tuple[str, float, np.ndarray] | None = None
+    while len(reports) < episodes:  # a dropped episode is recorded again
+        ep: _Episode | None = None
+        why = ""  # a stream that ended or stalled: the end of the recording
+        failure: SourceError | None = None
+        try:
+            while True:
+                item = pending or next(stream, None)
+                pending = None
+                if item is None:
+                    why = "; ".join(
+                        f"the {s.name} source {s.spec} ended" for s in sources if s.ended
+                    )
+                    break
+                name, t, frame = item
+                if name != primary:
+                    latest[name] = t
+                if ep is None:
+                    if name != primary:
+                        between[name] = (t, frame)
+                        continue
+                    if not _covered(t, latest, others):
+                        continue  # a camera frame some stream has no frame for
+                    writer.begin(task)
+                    ep = _Episode(writer, sources, keys, t, latest)
+                    for n, (tn, fn) in between.items():
+                        if tn >= t - TIE:  # the start's instant
+                            ep.add(n, tn, fn)
+                    between.clear()
+                if episode_seconds is not None and t - ep.start >= episode_seconds:
+                    if name == primary:
+                        pending = item  # this frame starts the next episode
+                        break
+                    between[name] = (t, frame)
+                    continue
+                ep.add(name, t, frame)
+                if name == primary and _key_pressed():
+                    break
+        except SourceError as e:
+            failure, why = e, str(e)
+        if ep is not None:
+            report = _commit_episode(ep, writer, task, episode_seconds, why, say)
+            if report is not None:
+                reports.append(report)
+        if failure is not None:
+            kept = f" ({len(reports)} episode(s) recorded into {writer.root})" if reports else ""
+            raise SourceError(f"{failure}{kept}") from None
+        if why:
+            if not reports:
+                raise UserError(f"no episode was recorded: {why}")
+            if len(reports) < episodes:
+                say(f"the recording ended early ({why}): {len(reports)} of {episodes} episode(s)")
+            return
+
+
+def _commit_episode(
+    ep: _Episode,
+    writer: Any,
+    task: str,
+    episode_seconds: float | None,
+    why: str,
+    say: Callable[[str], None],
+) -> EpisodeReport | None:
+    """Cut the episode to its common span and commit it, or drop it where a stream has no frame in
+    that span; its report (``None`` for a dropped one), said."""
+    short = ep.short()
+    if short:
+        writer.abort()
+        cause = f" ({why})" if why else ""
+        say(
+            f"episode {writer.num_episodes} dropped: under 2 frames of {', '.join(short)} in the "
+            f"span every stream covers{cause}"
+        )
+        return None
+    cut = ep.finish()
+    summary = writer.end()
+    span = ep.end() - ep.start
+    notes = []
+    if why and (episode_seconds is None or span < episode_seconds - 1e-6):
+        of = f" of {episode_seconds:g}" if episode_seconds is not None else ""
+        notes.append(f"cut to {span:.2f} s{of} where {why}")
+    left = ", ".join(f"{k} {n} frame(s)" for n, k in cut.items() if k)
+    if left:
+        notes.append(f"{left} past the span every stream covers ({span:.2f} s) left out")
+    report = EpisodeReport(summary["episode"], task, note="; ".join(notes))
+    for n, key in ep.keys.items():
+        report.streams[n] = stream_report(summary["streams"][key], ep.sources[n].fps)
+    say(report.line())
+    return report
 
 
 # ---- predicting on live streams -------------------------------------------------------------

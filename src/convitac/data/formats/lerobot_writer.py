@@ -13,6 +13,10 @@ Each stream keeps its own rate and its own timestamps: the mp4s are written with
 times (a 90 kHz clock), so a tactile camera at 60 fps beside a 30 fps camera, or a frame a device
 dropped, keeps its true time, and readers pair by timestamp.
 
+**Appending** keeps every key as the dataset has it: a key's frame rate, codec and frame size
+must match the dataset's (``meta/info.json`` states one of each per key, for every episode), and
+another is refused with both values named before anything of the episode is kept.
+
 **Kill safety.** An episode's videos are written to hidden ``.partial`` files and renamed when it
 ends; the tables are rewritten whole to a temporary file and renamed over the old one, and
 ``meta/info.json`` is renamed last. A dataset therefore always holds the episodes that ended
@@ -23,6 +27,7 @@ interrupted episode left and appends after the last whole one.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from fractions import Fraction
@@ -39,6 +44,9 @@ DATA_PATH = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
 VIDEO_PATH = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
 EPISODES = "meta/episodes/chunk-000/file-000.parquet"
 CODECS = {"h264": ("libx264", "yuv420p"), "av1": ("libsvtav1", "yuv420p")}
+# A codec as a dataset's info.json may name it (LeRobot writes the codec's name or its encoder's).
+CODEC_NAMES = {"libx264": "h264", "avc1": "h264", "libsvtav1": "av1", "libaom-av1": "av1",
+               "libdav1d": "av1"}  # fmt: skip
 FRAME_COLUMNS = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 STAT_SAMPLES = 64  # frames of each video an episode's image statistics are computed from
 
@@ -127,11 +135,18 @@ class LeRobotWriter:
 
     ``keys`` are the camera keys in order (``observation.images.<name>``), the first the primary
     one whose frames make the rows of the frame table; ``fps`` each key's nominal rate (recorded
-    as its ``video.fps``). ``codec`` is ``h264`` (default) or ``av1``.
+    as its ``video.fps``). ``codec`` is ``h264`` (default) or ``av1``. ``sizes`` are the keys'
+    frame (height, width) where their sources say, checked against a dataset appended to before
+    any frame (the frames themselves are checked as they come).
     """
 
     def __init__(
-        self, root: str | Path, keys: list[str], fps: dict[str, float], codec: str = "h264"
+        self,
+        root: str | Path,
+        keys: list[str],
+        fps: dict[str, float],
+        codec: str = "h264",
+        sizes: dict[str, tuple[int, int]] | None = None,
     ) -> None:
         if codec not in CODECS:
             raise UserError(f"--codec must be one of {sorted(CODECS)}, got {codec!r}")
@@ -147,10 +162,11 @@ class LeRobotWriter:
         self.videos: dict[str, _Video] = {}
         self.shapes: dict[str, tuple[int, int]] = {}  # each key's frame (height, width)
         self.task = ""
-        self._open()
+        self._created_root = not self.root.exists()
+        self._open(sizes or {})
 
     # ---- the dataset as it is on disk -------------------------------------------------------
-    def _open(self) -> None:
+    def _open(self, sizes: dict[str, tuple[int, int]]) -> None:
         info_path = self.root / "meta" / "info.json"
         if self.root.exists() and not info_path.is_file() and any(self.root.iterdir()):
             if not (self.root / "videos").is_dir():  # a first episode killed: nothing committed
@@ -171,6 +187,7 @@ class LeRobotWriter:
                     f"{self.root} holds the cameras {have}, this recording {self.keys}: append "
                     "with the same sources (names), or record into a new directory"
                 )
+            self._check_streams(info, sizes)
             pq = optional_module("pyarrow.parquet", "lerobot", "reading LeRobot datasets")
             self.info = info
             self.episodes = pq.read_table(self.root / EPISODES).to_pylist()
@@ -180,6 +197,32 @@ class LeRobotWriter:
             self.rows = pq.read_table(self.root / DATA_PATH.format(chunk_index=0, file_index=0))
             self.rows = self.rows.to_pylist()
         self._remove_leftovers()
+
+    def _check_streams(self, info: dict[str, Any], sizes: dict[str, tuple[int, int]]) -> None:
+        """Each key's frame rate, codec and (where ``sizes`` has it) frame size against the
+        dataset's, refused with both named where they differ; the dataset's size is kept in
+        :attr:`shapes`, which :meth:`add` holds every frame to."""
+        wrong = []
+        for key in self.keys:
+            feature = info["features"][key]
+            video = feature.get("info") or {}
+            fps = video.get("video.fps")
+            if fps is not None and not math.isclose(float(fps), self.fps[key], rel_tol=1e-4):
+                wrong.append(f"{key} at {float(fps):g} fps, this source at {self.fps[key]:g} fps")
+            codec = video.get("video.codec")
+            if codec and CODEC_NAMES.get(str(codec), str(codec)) != self.codec:
+                wrong.append(f"{key} in {codec}, this recording in {self.codec} (--codec)")
+            shape = feature.get("shape")
+            if shape and len(shape) >= 2:
+                self.shapes[key] = (h0, w0) = (int(shape[0]), int(shape[1]))
+                h, w = sizes.get(key, (h0, w0))
+                if (h - h % 2, w - w % 2) != (h0, w0):
+                    wrong.append(f"{key} at {w0}x{h0}, this source at {w}x{h} (width x height)")
+        if wrong:
+            raise UserError(
+                f"{self.root} holds {'; '.join(wrong)}: append at the dataset's rates, sizes and "
+                "codec, or record into a new directory"
+            )
 
     def _remove_leftovers(self) -> None:
         """What an interrupted episode left: partial videos, temporary tables, and videos of an
@@ -233,6 +276,12 @@ class LeRobotWriter:
             raise DataError(
                 f"{key}: frame size changed from {v.shape} to {(h, w)} within an episode"
             )
+        if key in self.shapes and v.shape != self.shapes[key]:
+            (h0, w0) = self.shapes[key]
+            raise UserError(
+                f"{self.root} holds {key} at {w0}x{h0}, this source sends {w}x{h} (width x "
+                "height): append at the dataset's size, or record into a new directory"
+            )
         pts = int(round(t * CLOCK))
         if v.times and pts <= int(round(v.times[-1] * CLOCK)):
             return  # the same instant again (a device repeating a frame): kept once
@@ -247,14 +296,21 @@ class LeRobotWriter:
             v.samples.append(frame[: v.shape[0], : v.shape[1]])
 
     def abort(self) -> None:
-        """Drop the episode in progress (nothing of it stays)."""
+        """Drop the episode in progress (nothing of it stays, nor the folders it made)."""
         for v in self.videos.values():
             try:
                 v.container.close()
             except Exception:  # an encoder left mid-frame: its file is removed next
                 pass
             v.path.with_name(f".{v.path.name}.partial").unlink(missing_ok=True)
+            for folder in v.path.parents:
+                if folder == self.root or not folder.is_relative_to(self.root):
+                    break
+                if folder.is_dir() and not any(folder.iterdir()):
+                    folder.rmdir()
         self.videos = {}
+        if self._created_root and self.root.is_dir() and not any(self.root.iterdir()):
+            self.root.rmdir()
 
     def end(self) -> dict[str, Any]:
         """Finish the episode and commit it; returns its summary (frames and times per key)."""
@@ -262,7 +318,7 @@ class LeRobotWriter:
         empty = [k for k, v in self.videos.items() if not v.times]
         if empty:
             self.abort()
-            raise DataError(f"the episode has no frames of {', '.join(empty)}: nothing was kept")
+            raise DataError(f"the episode has no frames of {', '.join(empty)}: it was dropped")
         for key, v in self.videos.items():
             for packet in v.stream.encode():
                 v.container.mux(packet)
