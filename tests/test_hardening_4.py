@@ -83,3 +83,84 @@ def test_explain_on_a_study_with_marked_stage1_cells(tmp_path, capsys):
                  "--out", str(tmp_path / "ex")])  # fmt: skip
     assert code == 0, capsys.readouterr().err
     assert (tmp_path / "ex" / "scores_over_seeds.csv").is_file()
+
+
+# ---- every config check before any data --------------------------------------------------------
+T = ["--synthetic.num_samples", "64", "--synthetic.num_objects", "24", "--data.image_size", "32",
+     "--data.vision_frames", "2", "--data.touch_frames", "2", "--model.name", "test_convitac",
+     "--model.conditioning", "none", "--train.epochs", "1", "--run.progress", "false"]  # fmt: skip
+CEC = ["--model.conditioning", "both", "--contrastive.encoder", "test_vit"]
+
+BEFORE_DATA = [
+    (["--run.seed", "-1"], "run.seed must be in [0, 4294967295], got -1"),
+    (["--data.split_seed", "-3"], "data.split_seed must be in [0, 4294967295]"),
+    (["--model.touch_offset", "-1"], "model.touch_offset must be >= 0, got -1"),
+    (["--model.cec_image_size", "30"], "--model.cec_image_size 30 is not a multiple"),
+    (["--synthetic.world", "sim", "--synthetic.version", "2"], "synthetic.version 2 applies to"),
+    (["--synthetic.feel_strength", "3"], "synthetic.feel_strength 3.0 applies to the sim world"),
+    (CEC, "conditioning 'both' needs a Stage-1 contrastive encoder"),
+    (["--model.embed_dim", "7"], "--model.embed_dim 7 must be divisible by the attention heads"),
+    (["--model.kwargs", "{bogus: 1}"], "takes no argument 'bogus'"),
+    (["--run.strategy", "ddp_spawn"], "ddp_spawn is refused"),
+    ([*CEC, "--model.conditioning_source", "learned", "--model.cec_attend", "per_modality",
+      "--model.fusion", "add"], "per_modality needs --model.fusion concat"),
+    (["--train.epochs", "0"], "train.epochs must be >= 1"),
+]  # fmt: skip
+
+
+@pytest.fixture
+def no_data(monkeypatch):
+    """Any world generated or dataset read fails the test: a refusal must come before them."""
+
+    def boom(*a, **k):
+        raise AssertionError("data was generated or read before the config was checked")
+
+    # class attributes only: a module imported during the test that binds a patched function by
+    # name would keep it after the test
+    from convitac.data.formats.folder import FolderDataset
+    from convitac.data.worlds.procedural import SyntheticWorld
+
+    monkeypatch.setattr(SyntheticWorld, "generate", boom)
+    monkeypatch.setattr(FolderDataset, "__init__", boom)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"), BEFORE_DATA, ids=[" ".join(c[0]) for c in BEFORE_DATA]
+)
+def test_train_refuses_before_any_data(tmp_path, capsys, no_data, extra, message):
+    assert main(["train", *T, "--run.out_dir", str(tmp_path), "--run.name", "x", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "\n" not in err and message in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_pretrain_refuses_a_bad_encoder_before_any_data(tmp_path, capsys, no_data):
+    args = ["pretrain", *T, "--contrastive.encoder", "test_vit", "--model.token_grid", "9",
+            "--run.out_dir", str(tmp_path), "--run.name", "p"]  # fmt: skip
+    assert main(args) == 2
+    assert "token_grid 9 exceeds" in capsys.readouterr().err
+    assert main([*args[:-4], "--run.seed", "-2", *args[-4:]]) == 2
+    assert "run.seed must be in [0, 4294967295], got -2" in capsys.readouterr().err
+
+
+def test_a_studys_bad_cell_is_refused_before_its_stage1_trains(
+    tmp_path, capsys, no_data, monkeypatch
+):
+    def trained(*a, **k):
+        raise AssertionError("Stage 1 trained before the cells were checked")
+
+    monkeypatch.setattr("convitac.engine.pretrain.pretrain", trained)
+    code = main(["study", "--variants", "cec", "wide:model.embed_dim=7", "--seeds", "0", *TINY,
+                 "--out", str(tmp_path / "s")])  # fmt: skip
+    assert code == 2
+    err = capsys.readouterr().err
+    assert "wide" in err and "--model.embed_dim 7 must be divisible" in err
+
+
+@pytest.mark.parametrize("command", [["study", "--variants", "no_cec"], ["tables", "--table", "5"],
+                                     ["tune", "--space", "convitac_no_cec"]])  # fmt: skip
+def test_negative_seeds_are_refused_by_the_parser(tmp_path, capsys, command):
+    with pytest.raises(SystemExit) as e:
+        main([*command, "--seeds", "-1", "--out", str(tmp_path / "o")])
+    assert e.value.code == 2
+    assert "expected a seed (an integer from 0 to 4294967295), got -1" in capsys.readouterr().err

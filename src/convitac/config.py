@@ -435,6 +435,10 @@ RANGES: dict[str, tuple[float, float, bool, bool]] = {
     "probe.lr": (0, math.inf, False, True),
     "probe.batch_size": (1, math.inf, True, True),
     "run.num_nodes": (1, math.inf, True, True),
+    "run.seed": (0, 2**32 - 1, True, True),  # numpy's and Fabric's seeds are unsigned 32-bit
+    "data.split_seed": (0, 2**32 - 1, True, True),
+    "synthetic.seed": (0, 2**32 - 1, True, True),
+    "model.touch_offset": (0, math.inf, True, True),
     "run.threads": (1, math.inf, True, True),
     "run.log_every": (1, math.inf, True, True),
     "run.ckpt_every": (0, math.inf, True, True),
@@ -465,11 +469,15 @@ CHOICES: dict[str, tuple[str, ...]] = {
 }  # fmt: skip
 
 
+def _num(x: float) -> str:
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
 def _describe(low: float, high: float, closed_low: bool, closed_high: bool) -> str:
-    lo = f"{'>=' if closed_low else '>'} {low:g}"
+    lo = f"{'>=' if closed_low else '>'} {_num(low)}"
     if math.isinf(high):
         return lo
-    return f"in {'[' if closed_low else '('}{low:g}, {high:g}{']' if closed_high else ')'}"
+    return f"in {'[' if closed_low else '('}{_num(low)}, {_num(high)}{']' if closed_high else ')'}"
 
 
 def validate(cfg: Config) -> Config:

@@ -13,6 +13,7 @@ from convitac.cli.options import (
     given_options,
     launch_from_args,
     positive_int,
+    seed_int,
 )
 from convitac.config import DEMO_QUICK, Config
 from convitac.errors import UserError
@@ -205,7 +206,7 @@ def register(cmds: Commands) -> None:
         default=[],
         help="a custom variant NAME:section.key=value,... (repeatable)",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2, 3, 4], help="seeds")
+    p.add_argument("--seeds", nargs="+", type=seed_int, default=[0, 1, 2, 3, 4], help="seeds")
     p.add_argument(
         "--reference",
         default=None,
@@ -274,7 +275,7 @@ def register(cmds: Commands) -> None:
         help="synthetic | touch_and_go | objectfolder_real | feeling_of_success (real datasets "
         "read --data.cache or --data.root)",
     )
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2], help="seeds")
+    p.add_argument("--seeds", nargs="+", type=seed_int, default=[0, 1, 2], help="seeds")
     p.add_argument("--budget", default="smoke", help="smoke | demo | paper")
     p.add_argument(
         "--tasks",
@@ -313,7 +314,7 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--seeds",
         nargs="+",
-        type=int,
+        type=seed_int,
         default=[0],
         help="seeds of each trial; the objective is their mean val accuracy (test is never read)",
     )

@@ -110,6 +110,21 @@ def positive_int(text: str) -> int:
     return value
 
 
+def seed_int(text: str) -> int:
+    """An argparse type: a seed, an integer in [0, 2**32 - 1] (numpy's and Fabric's range)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"expected a seed (an integer >= 0), got {text!r}"
+        ) from None
+    if not 0 <= value <= 2**32 - 1:
+        raise argparse.ArgumentTypeError(
+            f"expected a seed (an integer from 0 to 4294967295), got {value}"
+        )
+    return value
+
+
 SLURM_OPTIONS: dict[str, tuple[Any, str]] = {
     "partition": (str, "SLURM partition"),
     "account": (str, "SLURM account"),

@@ -12,17 +12,19 @@ from convitac.errors import UserError
 
 
 def cmd_pretrain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.preflight import preflight
     from convitac.engine.pretrain import pretrain
 
-    res = pretrain(cfg)
+    res = pretrain(preflight(cfg, "pretrain"))
     print(f"contrastive encoder: {res['encoder']}")
     return 0
 
 
 def cmd_train(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.engine.preflight import preflight
     from convitac.engine.train import train
 
-    res = train(cfg, args.contrastive_encoder)
+    res = train(preflight(cfg, "train", args.contrastive_encoder), args.contrastive_encoder)
     print(f"run directory: {res['run_dir']}")
     return 0
 

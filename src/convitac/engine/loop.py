@@ -87,8 +87,9 @@ def speed_options(model: torch.nn.Module, run: RunConfig, fabric: Fabric) -> str
     return kernel
 
 
-def setup_fabric(run: RunConfig) -> Fabric:
-    """Build and launch Fabric from the run config (precision ``auto`` picks bf16 where it pays)."""
+def check_run(run: RunConfig) -> str:
+    """Refuse what Fabric would refuse or mishandle (no data needed); returns the accelerator
+    ``auto`` resolves to. :func:`setup_fabric` and the preflight both call it."""
     accelerator = run.accelerator
     if accelerator == "auto":
         accelerator = "cuda" if torch.cuda.is_available() else "cpu"
@@ -120,6 +121,12 @@ def setup_fabric(run: RunConfig) -> Fabric:
             "--run.sync_batchnorm true needs GPUs: torch's SyncBatchNorm runs on CUDA/XPU only; on "
             "CPU each rank's BatchNorm uses its own batch (the default, as in PyTorch DDP)"
         )
+    return accelerator
+
+
+def setup_fabric(run: RunConfig) -> Fabric:
+    """Build and launch Fabric from the run config (precision ``auto`` picks bf16 where it pays)."""
+    accelerator = check_run(run)
     fabric = Fabric(
         accelerator=accelerator,
         devices=_devices(run.devices),

@@ -302,6 +302,27 @@ class Launch:
     threads: int | None = None  # CPU threads per job (default: this machine's share per worker)
 
 
+def preflight_jobs(jobs: Sequence[Job]) -> None:
+    """:func:`~convitac.engine.preflight.preflight` of each job still to run, before the first
+    one starts: a cell's bad model argument is refused before any world is generated or any
+    Stage 1 trains (a study's encoder took minutes before the cell that could not use it)."""
+    from convitac.engine.preflight import preflight
+
+    seen: set[str] = set()
+    for j in jobs:
+        if j.kind == "probe":  # a linear probe on a pretrained export: its SSL job is checked
+            continue
+        command = "cell" if j.kind == "train" else "pretrain"
+        key = command + json.dumps(j.config, sort_keys=True, default=str)
+        if key not in seen:
+            seen.add(key)
+            cfg = config_from_dict(j.config)
+            try:
+                preflight(cfg, command)
+            except UserError as e:
+                raise UserError(f"{j.name or j.kind}: {e}") from None
+
+
 def execute(
     jobs: Sequence[Job],
     out: str | Path,
@@ -322,6 +343,7 @@ def execute(
     first = [j for j in unique.values() if j.kind in ("stage1", "ssl")]
     rest = [j for j in unique.values() if j.kind not in ("stage1", "ssl")]
     total = len(unique)
+    preflight_jobs([j for j in unique.values() if j.key not in store])
     # a pretraining job whose weights are gone (a store restored on another machine) reruns
     # only when a cell still to compute needs it
     wanted = {j.needs for j in rest if j.needs and j.key not in store}
