@@ -372,3 +372,100 @@ def test_a_worker_waits_for_the_pretraining_another_worker_is_computing(tmp_path
     assert tune.run_trial(setting, 0, {}, lambda epoch, value: None) == [0.25]
     assert len(calls) == 1  # it waited instead of computing the pretraining a second time
     assert probed == [("pretrained-by-the-other-worker", ["train", "val"])]  # never test
+
+
+# ---- hardening 4: a space checked against the config and the model before the first trial -------
+def _no_trial(monkeypatch):
+    def boom(*a, **k):
+        raise AssertionError("a trial ran before the space was checked")
+
+    monkeypatch.setattr("convitac.experiments.tune.run_trial", boom)
+
+
+def test_an_unknown_key_in_a_space_is_refused_before_any_trial(tmp_path, monkeypatch):
+    _no_trial(monkeypatch)
+    for key, message in [
+        ("train.bogus", "bogus"),
+        ("model.kwargs.bogus", "takes no argument 'bogus'"),
+    ]:
+        bad = dict(SPACE, params={**SPACE["params"], key: {"type": "categorical", "choices": [1]}})
+        with pytest.raises(ValueError, match=message):
+            run_tune(
+                [str(_space(tmp_path, bad, "bad"))],
+                "synthetic",
+                [0],
+                "smoke",
+                tmp_path / "o",
+                2,
+                SMALL,
+            )
+    ranged = dict(SPACE, params={"model.kwargs.patch_size": {"type": "int", "low": 8, "high": 16}})
+    with pytest.raises(ValueError, match="patch_size 16 is refused"):
+        run_tune([str(_space(tmp_path, ranged, "r"))], "synthetic", [0], "smoke", tmp_path / "o", 2,
+                 {**SMALL, "data.image_size": 32})  # fmt: skip
+
+
+def test_a_choice_the_model_refuses_at_this_image_size_is_never_drawn(tmp_path, capsys):
+    space = dict(SPACE, params={"model.kwargs.patch_size": {"type": "categorical", "choices": [8, 16]},
+                                "train.epochs": {"type": "int", "low": 1, "high": 1}})  # fmt: skip
+    out = tmp_path / "o"
+    run_tune([str(_space(tmp_path, space, "p"))], "synthetic", [0], "smoke", out, 2,
+             {**SMALL, "data.image_size": 32})  # fmt: skip
+    assert "model.kwargs.patch_size 16 refused at data.image_size 32" in capsys.readouterr().out
+    assert {t.params["model.kwargs.patch_size"] for t in _study(out, "p").get_trials()} == {8}
+
+
+def test_given_options_a_trial_would_not_use_are_refused(tmp_path, monkeypatch):
+    _no_trial(monkeypatch)
+    space = str(_space(tmp_path))
+    with pytest.raises(ValueError, match="searches train.epochs"):
+        run_tune(
+            [space], "synthetic", [0], "smoke", tmp_path / "o", 2, {**SMALL, "train.epochs": "5"}
+        )
+    with pytest.raises(ValueError, match="whose model at this budget is test_convitac"):
+        run_tune([space], "synthetic", [0], "smoke", tmp_path / "o", 2,
+                 {**SMALL, "model.name": "convitac_micro"})  # fmt: skip
+
+
+@pytest.mark.parametrize(("url", "message"), [
+    ("bogus://x/y", "not an Optuna storage this machine can open"),
+    ("postgresql://u@localhost/db", "--storage postgresql://u@localhost/db"),
+    ("journal:/proc/none/j.log", "cannot be written"),
+])  # fmt: skip
+def test_a_storage_that_cannot_be_opened_is_one_line_before_any_trial(
+    tmp_path, monkeypatch, url, message
+):
+    _no_trial(monkeypatch)
+    with pytest.raises(ValueError, match=message):
+        run_tune(
+            [str(_space(tmp_path))],
+            "synthetic",
+            [0],
+            "smoke",
+            tmp_path / "o",
+            2,
+            SMALL,
+            storage=url,
+        )
+
+
+def test_a_failed_trials_reason_is_in_trials_csv(tmp_path, monkeypatch):
+    import csv
+
+    from convitac.errors import UserError
+    from convitac.experiments import tune
+
+    real = tune.run_trial
+
+    def sometimes(setting, number, overrides, report):
+        if number == 1:
+            raise UserError("train diverged at step 3: lower the learning rate")
+        return real(setting, number, overrides, report)
+
+    monkeypatch.setattr("convitac.experiments.tune.run_trial", sometimes)
+    out = tmp_path / "o"
+    run_tune([str(_space(tmp_path))], "synthetic", [0], "smoke", out, 2, SMALL)
+    rows = list(csv.DictReader((out / "tiny" / "trials.csv").open()))
+    failed = [r for r in rows if r["state"] == "FAIL"]
+    assert failed and failed[0]["error"] == "train diverged at step 3: lower the learning rate"
+    assert all(r["error"] == "" for r in rows if r["state"] == "COMPLETE")

@@ -126,6 +126,84 @@ def load_space(name: str | Path) -> dict[str, Any]:
     return spec
 
 
+def _candidates(p: dict[str, Any]) -> list[Any]:
+    """The values of one parameter that stand for all it can draw: every choice, or both ends."""
+    if p["type"] == "categorical":
+        return list(p["choices"])
+    lo, hi = p["low"], p["high"]
+    return [int(lo), int(hi)] if p["type"] == "int" else [float(lo), float(hi)]
+
+
+def check_space(setting: Setting, say: Callable[[str], None] = print) -> dict[str, Any]:
+    """Refuse, before any trial, a space whose parameters the config or the model cannot take.
+
+    Each value a parameter can draw (every choice; a range's two ends) is applied to the untuned
+    trial configuration, with the ``when`` conditions it needs, and checked as a cell is
+    (:func:`~convitac.engine.preflight.preflight`: config keys, ranges, the model's factory
+    arguments at this image size). A categorical choice the model refuses here (a 16 px patch on
+    32 px frames) is dropped from the space with a note; a space left with no choice, an unknown
+    key or a range end refused is an error naming the key and the value. Returns the space the
+    search draws from (the same object when nothing was dropped)."""
+    from convitac.engine.preflight import preflight
+
+    space = setting.space
+    params = space["params"]
+    kept: dict[str, Any] = {}
+    for key, p in params.items():
+        needs = dict(p.get("when") or {})
+        refused: list[tuple[Any, str]] = []
+        for value in _candidates(p):
+            try:
+                preflight(setting.trial_config({**needs, key: value}, setting.seeds[0]), "cell")
+            except UserError as e:
+                refused.append((value, str(e)))
+        bad = [v for v, _ in refused]
+        if p["type"] != "categorical" and refused:
+            value, why = refused[0]
+            raise UserError(f"search space {space['name']}: {key} {value!r} is refused: {why}")
+        if p["type"] == "categorical" and len(bad) == len(p["choices"]):
+            value, why = refused[0]
+            raise UserError(
+                f"search space {space['name']}: no value of {key} can be trained here "
+                f"({value!r}: {why})"
+            )
+        if refused:
+            choices = [c for c in p["choices"] if c not in bad]
+            say(
+                f"note: search space {space['name']}: {key} "
+                + ", ".join(repr(v) for v in bad)
+                + f" refused at data.image_size {setting.base['data']['image_size']} "
+                f"({refused[0][1]}); the search draws from {choices}"
+            )
+            kept[key] = {**p, "choices": choices}
+    if not kept:
+        return space
+    return {**space, "params": {k: kept.get(k, p) for k, p in params.items()}}
+
+
+def given_and_searched(
+    setting: Setting, overrides: dict[str, Any] | None, asked_model: str | None
+) -> None:
+    """Refuse options a trial would not use: a key the space searches (its draw wins), and a
+    model other than the one the space's family trains at this budget."""
+    searched = sorted(k for k in (overrides or {}) if k in setting.space["params"])
+    if searched:
+        key = searched[0]
+        raise UserError(
+            f"--{key} {overrides[key]}: search space {setting.space['name']} searches {key}, "
+            "so every trial draws it and the value given would not be used; drop the option, or "
+            "give a space without that parameter"
+        )
+    trains = setting.trial_config({}, setting.seeds[0]).model.name
+    if asked_model is not None and asked_model != trains:
+        raise UserError(
+            f"--model.name {asked_model}: search space {setting.space['name']} tunes the "
+            f"{setting.space['family']!r} family, whose model at this budget is {trains} (as "
+            "its tables row); choose the model with --budget, or with a space whose overrides "
+            "set model.name"
+        )
+
+
 def suggest(trial: Any, params: dict[str, Any]) -> dict[str, Any]:
     """Sample one value per parameter (in order; a ``when`` parameter only where its condition
     holds): the trial's overrides."""
@@ -239,7 +317,29 @@ def run_trial(
 # ---- storage, the lock, stale trials --------------------------------------------------------------
 def make_storage(url: str) -> Any:
     """An Optuna storage from ``URL``: an RDB URL (``sqlite:///...``, ``postgresql://...``) or
-    ``journal:PATH`` (a journal file, for a filesystem several hosts share)."""
+    ``journal:PATH`` (a journal file, for a filesystem several hosts share). A URL that names no
+    known database, a driver that is not installed or a place that cannot be written is one line
+    naming the URL."""
+    try:
+        return _make_storage(url)
+    except UserError:
+        raise
+    except ModuleNotFoundError as e:
+        raise UserError(
+            f"--storage {url}: its database driver {e.name!r} is not installed (pip install it, "
+            "or use sqlite:///FILE or journal:PATH)"
+        ) from None
+    except OSError as e:
+        raise UserError(f"--storage {url}: cannot be written ({e.strerror or e})") from None
+    except Exception as e:  # SQLAlchemy's ArgumentError, NoSuchModuleError, OperationalError
+        kind = type(e).__name__
+        first = str(e).strip().splitlines()[0] if str(e).strip() else kind
+        raise UserError(
+            f"--storage {url}: not an Optuna storage this machine can open ({first})"
+        ) from None
+
+
+def _make_storage(url: str) -> Any:
     optuna = optuna_module()
     if url.startswith("journal:"):
         from optuna.storages.journal import JournalFileBackend
@@ -552,8 +652,16 @@ def run_tune(
             prune_after=prune_after,
         )
         setting.trial_config({}, seeds[0])  # the family and its base build a valid config
+        given_and_searched(setting, overrides, (overrides or {}).get("model.name"))
+        space = check_space(setting)
+        if space is not setting.space:  # a narrower space is another study
+            setting.space = space
+            setting.study_name = study_name(
+                space, base, budget, seeds, trials, pruner, sampler_seed, startup, prune_after
+            )
         settings.append(setting)
     out.mkdir(parents=True, exist_ok=True)
+    make_storage(url)  # a storage that cannot be opened is refused before the first trial
     results = {}
     for setting in settings:
         _workers(setting, launch)
@@ -678,11 +786,12 @@ def _write_trials(study: Any, path: Path) -> None:
     keys = sorted({k for t in trials for k in t.params})
     with path.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(["number", "state", "value", "epochs_reported", "wall_s", *keys])
+        w.writerow(["number", "state", "value", "epochs_reported", "wall_s", "error", *keys])
         for t in trials:
             w.writerow(
                 [t.number, t.state.name, t.value, len(t.intermediate_values),
-                 t.user_attrs.get("wall_s"), *[t.params.get(k) for k in keys]]
+                 t.user_attrs.get("wall_s"), t.user_attrs.get("error", ""),
+                 *[t.params.get(k) for k in keys]]
             )  # fmt: skip
 
 
