@@ -164,3 +164,39 @@ def test_negative_seeds_are_refused_by_the_parser(tmp_path, capsys, command):
         main([*command, "--seeds", "-1", "--out", str(tmp_path / "o")])
     assert e.value.code == 2
     assert "expected a seed (an integer from 0 to 4294967295), got -1" in capsys.readouterr().err
+
+
+# ---- explain: refusals with the value named -----------------------------------------------------
+def test_explain_compare_refuses_a_model_of_other_data(tmp_path, capsys):
+    def trained(name, *extra):
+        out = ["--run.out_dir", str(tmp_path), "--run.name", name]
+        assert main(["train", *T, *out, *extra]) == 0
+        return str(tmp_path / name)
+
+    a = trained("a")
+    other_world = trained("b", "--synthetic.noise", "0.1")
+    other_classes = trained("c", "--synthetic.num_materials", "12", "--synthetic.num_objects", "36")
+    capsys.readouterr()
+    ex = ["--n", "2", "--out", str(tmp_path / "ex")]
+    assert main(["explain", a, "--compare", other_world, *ex]) == 2
+    err = capsys.readouterr().err
+    assert "trained on other data" in err and "synthetic.noise: 0.03 against 0.1" in err
+    assert main(["explain", a, "--compare", other_classes, *ex]) == 2
+    assert "its classes" in capsys.readouterr().err
+    assert not (tmp_path / "ex").exists()
+
+
+def test_explain_without_its_extra_is_one_line(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "pytorch_grad_cam", None)  # import raises ImportError
+    assert main(["explain", str(tmp_path), "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error:") and "convitac[explain]" in err and "\n" not in err
+
+
+@pytest.mark.parametrize("value", ["-1", "0", "nan", "2"])
+def test_explain_contact_radius_is_a_share(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as e:
+        main(["explain", str(tmp_path), "--contact-radius", value, "--out", str(tmp_path / "x")])
+    assert (
+        e.value.code == 2 and f"expected a number in (0, 1], got {value}" in capsys.readouterr().err
+    )

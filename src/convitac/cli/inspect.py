@@ -7,7 +7,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands, given_options, positive_int
+from convitac.cli.options import Commands, given_options, positive_int, share_float
 from convitac.config import Config, preset_names
 from convitac.errors import UserError
 
@@ -27,6 +27,9 @@ def cmd_list(args: argparse.Namespace, cfg: Config) -> int:
 
 
 def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.explain.gradcam import require_gradcam
+
+    require_gradcam()  # before any model or data is read
     from convitac.engine.checkpoint import load_model_and_spec
     from convitac.engine.saved import data_for_model, model_path
     from convitac.explain.report import explain, format_scores, label_of
@@ -56,6 +59,8 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
     tasks = {spec["task"] for _, spec in loaded}
     if len(tasks) > 1:
         raise UserError(f"--compare needs models of one task, got {sorted(tasks)}")
+    if args.compare:
+        check_comparable(paths[0], paths[1], loaded[0][1], loaded[1][1])
     task = tasks.pop()
     splits = data_for_model(
         model_path(paths[0]),
@@ -100,6 +105,54 @@ def cmd_explain(args: argparse.Namespace, cfg: Config) -> int:
         )
     print("wrote " + ", ".join(str(f) for f in res["files"]))
     return 0
+
+
+# where data is stored or how it is made, not which data it is
+_STORAGE_KEYS = {"data": ("cache", "num_workers"), "synthetic": ("cache", "workers")}
+
+
+def data_identity(path: Path) -> dict[str, Any] | None:
+    """Which data the run of ``path`` was trained on, from its ``config.yaml`` (``None`` where
+    the export has no run beside it): the dataset, its root, and a synthetic world's settings."""
+    from convitac.engine.saved import model_path, run_config
+
+    saved = run_config(model_path(path))
+    if not saved:
+        return None
+    data = dict(saved.get("data") or {})
+    ident: dict[str, Any] = {"dataset": data.get("dataset")}
+    if data.get("root"):
+        ident["root"] = str(Path(str(data["root"])).expanduser().resolve())
+    if data.get("dataset") == "synthetic":
+        world = {k: v for k, v in (saved.get("synthetic") or {}).items()
+                 if k not in _STORAGE_KEYS["synthetic"]}  # fmt: skip
+        ident["synthetic"] = world
+    return ident
+
+
+def check_comparable(a: Path, b: Path, spec_a: dict[str, Any], spec_b: dict[str, Any]) -> None:
+    """``explain --compare`` scores both models on ``a``'s data: refuse a model of another class
+    list or another dataset (its scores there would mean nothing, and nothing would say so)."""
+    names_a, names_b = spec_a.get("class_names"), spec_b.get("class_names")
+    if names_a is not None and names_b is not None and list(names_a) != list(names_b):
+        raise UserError(
+            f"--compare {b}: its classes {list(names_b)} are not those of {a} "
+            f"({list(names_a)}); both models are scored on {a}'s data, so they must share it"
+        )
+    ident_a, ident_b = data_identity(a), data_identity(b)
+    if ident_a is not None and ident_b is not None and ident_a != ident_b:
+        differ = sorted(k for k in {*ident_a, *ident_b} if ident_a.get(k) != ident_b.get(k))
+        what = ", ".join(f"{k}: {ident_a.get(k)!r} against {ident_b.get(k)!r}" for k in differ
+                         if k != "synthetic")  # fmt: skip
+        if "synthetic" in differ:
+            sa, sb = ident_a.get("synthetic") or {}, ident_b.get("synthetic") or {}
+            keys = sorted(k for k in {*sa, *sb} if sa.get(k) != sb.get(k))
+            what = ", ".join(filter(None, [what, *(f"synthetic.{k}: {sa.get(k)!r} against "
+                                                   f"{sb.get(k)!r}" for k in keys)]))  # fmt: skip
+        raise UserError(
+            f"--compare {b} was trained on other data than {a} ({what}); both models are scored "
+            f"on {a}'s data, so compare models of one dataset"
+        )
 
 
 def cmd_bench(args: argparse.Namespace, cfg: Config) -> int:
@@ -172,7 +225,7 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument(
         "--contact-radius",
-        type=float,
+        type=share_float,
         default=0.12,
         help="vision contact region: disc around the sensor tip, radius as a share of the image side",
     )

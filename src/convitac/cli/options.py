@@ -110,6 +110,19 @@ def positive_int(text: str) -> int:
     return value
 
 
+def share_float(text: str) -> float:
+    """An argparse type: a finite share in (0, 1] (else a usage error naming the value)."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
+    if not (math.isfinite(value) and 0 < value <= 1):
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
+    return value
+
+
 def seed_int(text: str) -> int:
     """An argparse type: a seed, an integer in [0, 2**32 - 1] (numpy's and Fabric's range)."""
     try:

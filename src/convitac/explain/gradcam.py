@@ -18,13 +18,16 @@ import torch
 from torch import nn
 
 
-def _require_gradcam() -> Any:
+def require_gradcam() -> Any:
+    """``pytorch_grad_cam``, or a one-line error saying which extra to install."""
+    from convitac.errors import UserError
+
     try:
         import pytorch_grad_cam
-    except ImportError:  # pragma: no cover - depends on the environment
-        raise ImportError(
-            "convitac explain needs pytorch-grad-cam: pip install 'convitac[explain]' "
-            "(or pip install grad-cam)"
+    except ImportError:
+        raise UserError(
+            "convitac explain needs pytorch-grad-cam, which this install lacks: pip install "
+            "'convitac[explain]' (or pip install grad-cam)"
         ) from None
     return pytorch_grad_cam
 
@@ -70,7 +73,7 @@ def modality_cams(
     Each map is non-negative and scaled to [0, 1] per frame (pytorch-grad-cam's scaling).
     ``target_classes`` default to the predicted classes. Inputs are normalised model inputs.
     """
-    lib = _require_gradcam()
+    lib = require_gradcam()
     from pytorch_grad_cam.utils.model_targets import ClassifierOutputTarget
 
     packed = PackedPair(model, vision.shape[1], touch.shape[1]).eval()
