@@ -135,6 +135,8 @@ class ContrastiveConfig:
     intra_modal: bool = False  # add augmented same-modality views as extra positives
     augment: bool = True  # batched SimCLR augmentation
     frame: str = "random"  # random | middle: the frame of each sequence a pair takes (val alike)
+    transductive: bool = False  # also pretrain on the val and test pairs (labels unread), as run.json records
+    unlabelled: str | None = None  # a folder or LeRobot dataset root: extra pairs (labels unread)
     epochs: int = 10
     batch_size: int = 64
     lr: float = 1e-3

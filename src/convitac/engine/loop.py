@@ -87,6 +87,17 @@ def speed_options(model: torch.nn.Module, run: RunConfig, fabric: Fabric) -> str
     return kernel
 
 
+def transductive(cfg: Any, command: str) -> bool:
+    """Whether a run is, or conditions on, a Stage 1 pretrained on the val and test pairs too
+    (``contrastive.transductive``; a Stage-2 run takes its Stage 1's contrastive settings)."""
+    if not getattr(cfg.contrastive, "transductive", False):
+        return False
+    if command == "pretrain":
+        return True
+    m = cfg.model
+    return m.conditioning != "none" and m.conditioning_source == "stage1"
+
+
 def check_run(run: RunConfig) -> str:
     """Refuse what Fabric would refuse or mishandle (no data needed); returns the accelerator
     ``auto`` resolves to. :func:`setup_fabric` and the preflight both call it."""
@@ -329,6 +340,8 @@ class RunDir:
                 "world_size": fabric.world_size if fabric else 1,
                 "precision": str(getattr(fabric._precision, "precision", "")) if fabric else "",
             }
+            if transductive(cfg, command):  # a Stage 1 that saw the val and test pairs
+                meta["transductive"] = True
             record = self.path / "run.json"
             if cfg.run.resume and record.is_file():  # the run's own record stays; resumes append
                 before: Any = None

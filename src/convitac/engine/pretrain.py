@@ -21,6 +21,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -257,6 +258,105 @@ STAGE1_EXTRA = (
 )
 
 
+class Pairs:
+    """Several datasets' samples as one, for Stage 1 (which reads their frames, never labels):
+    the labelled training split, then the val and test splits under ``contrastive.transductive``,
+    then ``contrastive.unlabelled``'s pairs."""
+
+    def __init__(self, parts: list[tuple[str, Any]]) -> None:
+        self.names = [n for n, p in parts if len(p)]
+        self.parts = [p for _, p in parts if len(p)]
+        self.starts = np.cumsum([0] + [len(p) for p in self.parts])
+        shapes = {n: (tuple(p[0]["vision"].shape), tuple(p[0]["touch"].shape))
+                  for n, p in zip(self.names, self.parts, strict=True)}  # fmt: skip
+        if len(set(shapes.values())) > 1:
+            raise UserError(
+                "Stage 1's pairs must share one frame shape; got "
+                + ", ".join(f"{n}: vision {v} touch {t}" for n, (v, t) in shapes.items())
+                + " (set data.image_size, data.vision_frames and data.touch_frames for both)"
+            )
+
+    def __len__(self) -> int:
+        return int(self.starts[-1])
+
+    def _where(self, i: int) -> tuple[Any, int]:
+        k = int(np.searchsorted(self.starts, i, side="right")) - 1
+        return self.parts[k], int(i - self.starts[k])
+
+    def __getitem__(self, i: int) -> Any:
+        part, j = self._where(int(i))
+        return part[j]
+
+    def get_batch(self, idx: np.ndarray) -> dict[str, Any]:
+        idx = np.asarray(idx, dtype=np.int64)
+        vision: list[torch.Tensor] = [torch.empty(0)] * len(idx)
+        touch: list[torch.Tensor] = [torch.empty(0)] * len(idx)
+        for k, part in enumerate(self.parts):
+            mine = np.nonzero((idx >= self.starts[k]) & (idx < self.starts[k + 1]))[0]
+            if not len(mine):
+                continue
+            local = idx[mine] - self.starts[k]
+            if hasattr(part, "get_batch"):
+                b = part.get_batch(local)
+                v, t = b["vision"], b["touch"]
+            else:
+                items = [part[int(j)] for j in local]
+                v = torch.stack([x["vision"] for x in items])
+                t = torch.stack([x["touch"] for x in items])
+            for n, pos in enumerate(mine):
+                vision[pos], touch[pos] = v[n], t[n]
+        return {"vision": torch.stack(vision), "touch": torch.stack(touch), "labels": {},
+                "meta": {}, "index": torch.from_numpy(idx)}  # fmt: skip
+
+    @property
+    def object_ids(self) -> list[Any]:
+        return [f"{n}:{o}" for n, p in zip(self.names, self.parts, strict=True)
+                for o in getattr(p, "object_ids", range(len(p)))]  # fmt: skip
+
+
+def unlabelled_pairs(cfg: Config, root: str) -> Any:
+    """Every sample of the folder or LeRobot dataset at ``root`` (all its splits), read with this
+    run's frame settings; its labels are never read."""
+    from convitac.data import create_dataset
+
+    path = Path(root).expanduser()
+    if not path.is_dir():
+        raise UserError(f"contrastive.unlabelled {root}: no such directory")
+    other = copy.deepcopy(cfg)
+    other.data.dataset = "lerobot" if (path / "meta" / "info.json").is_file() else "folder"
+    other.data.root = str(path)
+    other.data.normalize = "imagenet"  # its statistics are not this run's: nothing is fitted on it
+    splits = create_dataset(other)
+    return Pairs([(f"unlabelled {s}", d) for s, d in splits.items()])
+
+
+def stage1_pairs(cfg: Config, splits: dict[str, Any], say: Any = print) -> Any:
+    """The pairs Stage 1 trains on: the training split, and with ``contrastive.transductive`` the
+    val and test pairs too (the paper's "SimCLR on all visual-tactile data": its val score is then
+    on pairs it trained on), and ``contrastive.unlabelled``'s."""
+    c = cfg.contrastive
+    parts: list[tuple[str, Any]] = [("train", splits["train"])]
+    if c.transductive:
+        parts += [(s, splits[s]) for s in ("val", "test") if s in splits]
+    if c.unlabelled:
+        parts.append(("unlabelled", unlabelled_pairs(cfg, c.unlabelled)))
+    if len(parts) == 1:
+        return splits["train"]
+    pairs = Pairs(parts)
+    say(
+        f"stage 1 pairs: {len(pairs)} ("
+        + ", ".join(f"{n} {len(p)}" for n, p in zip(pairs.names, pairs.parts, strict=True))
+        + ")"
+        + (
+            "; transductive: it sees the val and test pairs (not their labels), so its val "
+            "score is on pairs it trained on, and every cell that uses it says so"
+            if c.transductive
+            else ""
+        )
+    )
+    return pairs
+
+
 def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
     """What a Stage 1's val score means for CEC, in a sentence or two (printed by ``pretrain``)."""
     p = summary.get("val_perm_p")
@@ -374,8 +474,9 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         )
     fabric = setup_fabric(cfg.run)
     splits = splits if splits is not None else create_dataset(cfg)
-    train = splits["train"]
-    record_inputs(cfg, train[0], fabric.print)
+    labelled = splits["train"]
+    record_inputs(cfg, labelled[0], fabric.print)
+    train = stage1_pairs(cfg, splits, fabric.print)
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}  # E^c's 16 tokens
@@ -396,7 +497,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         )
         loader = training_loader(fabric, train, c.batch_size, cfg.run.seed, cfg.data.num_workers)
 
-        pre = from_config(cfg.data, train)  # E^c sees what Stage 2 will give it
+        pre = from_config(cfg.data, labelled)  # E^c sees what Stage 2 will give it
 
         def views(x: torch.Tensor, modality: str) -> torch.Tensor:
             return pre.norm(simclr_augment(x) if c.augment else x, modality)
@@ -464,6 +565,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
         return {
             "run_dir": run_dir.path,
             "encoder": Path(path),
+            "transductive": bool(c.transductive),
             "loss": summary.get("train_loss"),
             "val_nt_xent": summary.get("val_nt_xent"),
             "val_nt_xent_chance": summary.get("val_nt_xent_chance"),
@@ -491,8 +593,8 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
 
     fabric = setup_fabric(cfg.run)
     splits = splits if splits is not None else create_dataset(cfg)
-    train = splits["train"]
-    record_inputs(cfg, train[0], fabric.print)
+    record_inputs(cfg, splits["train"][0], fabric.print)
+    train = stage1_pairs(cfg, splits, fabric.print)  # the SSL baselines take the same pairs
     c = cfg.contrastive
     kwargs = model_kwargs(cfg, 2, train[0])
     kwargs.update(pretraining=True, num_samples=len(train))

@@ -239,6 +239,7 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
         row["path"] = str(stage1["encoder"])
         row |= {f"stage1_{k}": stage1.get(k) for k in STAGE1_SCORE}
         row["stage1_not_trained"] = bool(stage1.get("not_trained"))
+        row["stage1_transductive"] = bool(stage1.get("transductive"))
     elif job.kind == "ssl":
         row["path"] = str(pretrain(cfg, splits)["run_dir"])
     elif job.kind == "probe":
@@ -252,6 +253,7 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
             # (None where the Stage-1 row predates the score: unknown, not trained or untrained)
             row |= {f"stage1_{k}": needed.get(f"stage1_{k}") for k in STAGE1_SCORE}
             row["stage1_not_trained"] = needed.get("stage1_not_trained")
+            row["stage1_transductive"] = bool(needed.get("stage1_transductive"))
     row["wall_s"] = time.perf_counter() - t0
     row["seed"] = cfg.run.seed
     return row

@@ -196,4 +196,12 @@ def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
             f"; share of the world's ceiling captured (NT-Xent): mean {sum(shares) / len(shares):.0%}, "
             f"range {min(shares):.0%} to {max(shares):.0%}"
         )
+    taught = sum(bool(r.get("stage1_transductive")) for r in enc)
+    if taught:
+        line += (
+            f". **Transductive:** {taught} of {len(enc)} encoders were pretrained on the val and "
+            "test pairs too (`contrastive.transductive`, the paper's protocol; labels unread): "
+            "their val score is on pairs they trained on, and the cells that use them are not an "
+            "inductive result"
+        )
     return [line + ".", ""]

@@ -126,6 +126,7 @@ COLUMNS = [
     "stage1_val_captured",
     "stage1_val_label_captured",
     "stage1_not_trained",
+    "stage1_transductive",
     "cell",
 ]
 

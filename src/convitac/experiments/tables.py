@@ -93,6 +93,7 @@ CSV_COLUMNS = [
     "stage1_val_captured",
     "stage1_val_label_captured",
     "stage1_not_trained",
+    "stage1_transductive",
     "cell",
 ]
 

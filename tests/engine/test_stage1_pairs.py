@@ -1,0 +1,59 @@
+"""Stage 1 on more pairs than there are labels: the transductive protocol, recorded wherever it
+is used, and unlabelled pairs from a folder or LeRobot dataset."""
+
+import csv
+import json
+
+from convitac.cli import main
+from convitac.experiments.results import read_rows
+
+T = ["--synthetic.num_samples", "96", "--synthetic.num_objects", "24", "--data.image_size", "32",
+     "--data.vision_frames", "2", "--data.touch_frames", "2", "--model.name", "test_convitac",
+     "--contrastive.encoder", "test_vit", "--contrastive.epochs", "1", "--train.epochs", "1",
+     "--run.progress", "false"]  # fmt: skip
+
+
+def test_a_transductive_stage1_trains_on_val_and_test_pairs_and_says_so(tmp_path, capsys):
+    out = ["--run.out_dir", str(tmp_path)]
+    assert main(["pretrain", *T, *out, "--run.name", "p"]) == 0
+    assert "stage 1 pairs" not in capsys.readouterr().out
+    assert "transductive" not in json.loads((tmp_path / "p" / "run.json").read_text())
+    assert (
+        main(["pretrain", *T, *out, "--run.name", "pt", "--contrastive.transductive", "true"]) == 0
+    )
+    text = capsys.readouterr().out
+    assert "stage 1 pairs: 96 (train" in text and "val" in text and "test" in text
+    assert "transductive: it sees the val and test pairs" in text
+    assert json.loads((tmp_path / "pt" / "run.json").read_text())["transductive"] is True
+    # a Stage-2 run on that encoder records it too (its contrastive settings are the encoder's)
+    assert main(["train", *T, *out, "--run.name", "c", "--model.conditioning", "both",
+                 "--contrastive-encoder", str(tmp_path / "pt")]) == 0  # fmt: skip
+    assert json.loads((tmp_path / "c" / "run.json").read_text())["transductive"] is True
+
+
+def test_the_transductive_flag_reaches_the_study_cells_and_report(tmp_path, capsys):
+    study = tmp_path / "s"
+    assert main(["study", "--variants", "cec", "cec_td:contrastive.transductive=true",
+                 "--seeds", "0", *T, "--out", str(study)]) == 0  # fmt: skip
+    rows = {r["variant"]: r for r in read_rows(study / "results.csv")}
+    assert rows["cec_td"]["stage1_transductive"] is True
+    assert rows["cec"]["stage1_transductive"] is False
+    assert "**Transductive:** 1 of 2 encoders" in (study / "results.md").read_text()
+
+
+def test_unlabelled_pairs_from_a_folder_dataset_join_stage1(tmp_path, capsys):
+    extra = tmp_path / "extra"
+    data = ["--synthetic.num_samples", "40", *T[2 : T.index("--model.name")]]
+    assert main(["data", "synth", *data, "--synthetic.seed", "5", "--out", str(extra)]) == 0
+    manifest = list(csv.DictReader((extra / "manifest.csv").open()))
+    capsys.readouterr()
+    assert main(["pretrain", *T, "--run.out_dir", str(tmp_path), "--run.name", "u",
+                 "--contrastive.unlabelled", str(extra)]) == 0  # fmt: skip
+    text = capsys.readouterr().out
+    import re
+
+    total, train, extra_n = map(
+        int, re.search(r"stage 1 pairs: (\d+) \(train (\d+), unlabelled (\d+)\)", text).groups()
+    )
+    assert extra_n == len(manifest) == 40 and total == train + 40
+    assert "transductive" not in json.loads((tmp_path / "u" / "run.json").read_text())
