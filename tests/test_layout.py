@@ -13,8 +13,15 @@ SRC = Path(__file__).resolve().parents[1] / "src" / "convitac"
 
 # Lowest first. A module's layer is that of the longest prefix listed.
 LAYERS = [
-    ["convitac.version", "convitac.errors", "convitac.registry", "convitac.config"],
     [
+        "convitac.version",
+        "convitac.errors",
+        "convitac.registry",
+        "convitac.config",
+        "convitac.progress",
+    ],
+    [
+        "convitac.data.labels",
         "convitac.data.sample",
         "convitac.data.decode",
         "convitac.data.splits",

@@ -129,17 +129,68 @@ def print_alignment_limits(
     )
 
 
+class _Splits:
+    """The splits of a dataset one after another (train, val, test first), as one dataset."""
+
+    def __init__(self, splits: dict[str, Any]) -> None:
+        order = [s for s in ("train", "val", "test") if s in splits]
+        self.parts = [splits[s] for s in order + sorted(set(splits) - set(order))]
+
+    def __len__(self) -> int:
+        return sum(len(p) for p in self.parts)
+
+    def __getitem__(self, i: int) -> Any:
+        for part in self.parts:
+            if i < len(part):
+                return part[i]
+            i -= len(part)
+        raise IndexError(i)
+
+
+def show_source(source: str | None, cfg: Config) -> str:
+    """What ``data show SOURCE`` reads: a dataset name (``synthetic``, ``folder``, ``lerobot``,
+    a real dataset; without SOURCE, ``--data.dataset``), else a directory (a LeRobot dataset
+    where it holds ``meta/info.json``, else the folder format). Sets ``cfg.data`` to match."""
+    from convitac.data import _ensure_real_datasets
+    from convitac.registry import DATASETS
+
+    _ensure_real_datasets()
+    name = source if source is not None else cfg.data.dataset
+    if name in DATASETS:
+        cfg.data.dataset = name
+        return name
+    root = Path(name)
+    if not root.is_dir():
+        raise MissingFileError(
+            f"data show {name}: no such directory, and not a dataset name "
+            f"({', '.join(DATASETS.names())})"
+        )
+    if cfg.data.root and Path(cfg.data.root).resolve() != root.resolve():
+        raise UserError(
+            f"data show {name} --data.root {cfg.data.root}: two roots named; give one of them"
+        )
+    cfg.data.root = str(root)
+    lerobot = (root / "meta" / "info.json").is_file()
+    cfg.data.dataset = "lerobot" if lerobot else "folder"
+    return "folder-dir" if not lerobot else "lerobot"
+
+
 def cmd_data_show(args: argparse.Namespace, cfg: Config) -> int:
-    from convitac.data import FolderDataset, world_from_config
+    from convitac.data import FolderDataset, create_dataset, world_from_config
+    from convitac.data.tasks import declared_names
     from convitac.viz.contact_sheet import contact_sheet
 
+    kind = show_source(args.source, cfg)
     names = None
-    if args.source == "synthetic":
+    if kind == "synthetic":  # only the samples shown are drawn
         world = world_from_config(cfg.data, cfg.synthetic)
         ds: Any = world.generate(max(args.num, 1))
         names = world.materials.names
-    else:
-        ds = FolderDataset(args.source, image_size=None)
+    elif kind == "folder-dir":  # the frames as stored, not resized
+        ds = FolderDataset(cfg.data.root or "", image_size=None)
+    else:  # any registered dataset, read as training reads it (--data.* as there)
+        ds = _Splits(create_dataset(cfg))
+        names = tuple(declared_names(cfg).get("material") or ()) or None
     path = contact_sheet(ds, args.out, num_samples=args.num, material_names=names)
     print(f"wrote {path}")
     return 0
@@ -251,7 +302,14 @@ def register(cmds: Commands) -> None:
         None,
         dsub,
     )
-    p.add_argument("source", help="a folder-format directory, or 'synthetic'")
+    p.add_argument(
+        "source",
+        nargs="?",
+        default=None,
+        help="a dataset name (synthetic, folder, lerobot, touch_and_go, ...: its --data.root and "
+        "--data.* as in training), or a directory: a LeRobot dataset (meta/info.json) or the "
+        "folder format; None: --data.dataset",
+    )
     p.add_argument("--out", default="sheet.png", help="PNG path")
     p.add_argument("--num", type=positive_int, default=8, help="number of samples (rows)")
 

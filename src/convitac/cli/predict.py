@@ -19,9 +19,17 @@ def cmd_export(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.engine.saved import model_path
 
     src = model_path(Path(args.checkpoint))
-    model, spec = load_model_and_spec(src)
     out = Path(args.out) if args.out else (src if src.is_dir() else src.parent / "export")
-    if not (out.resolve() == src.resolve()):
+    onto_itself = out.resolve() == src.resolve()
+    if onto_itself and args.format == "safetensors":  # it would say "exported" and write nothing
+        given = f" --out {args.out}" if args.out else ""
+        raise UserError(
+            f"export {args.checkpoint}{given}: {out} is the export being read, so there is "
+            "nothing to write; give --out another directory (a copy), or --format onnx to add "
+            "model.onnx beside it"
+        )
+    model, spec = load_model_and_spec(src)
+    if not onto_itself:
         export_model(model, spec, out)
         if src.is_dir() and (src / "README.md").is_file():
             shutil.copyfile(src / "README.md", out / "README.md")  # the model card travels too
@@ -51,6 +59,7 @@ def _predictor(args: argparse.Namespace) -> Any:
 
 
 def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
+    from convitac.deploy.inputs import predict_videos, read_manifest, score
     from convitac.deploy.runtime import timed, write_predictions
 
     predictor = _predictor(args)
@@ -81,8 +90,6 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             rows, v, t = read_manifest(Path(args.manifest), predictor, args.map_classes)
             return rows, predictor.predict_batch(v, t, args.top_k)
 
-        from convitac.deploy.predict import read_manifest
-
         (rows, preds), seconds = timed(manifest)
         for p, r in zip(preds, rows, strict=True):
             p.source = {"row": r["row"]}
@@ -90,8 +97,6 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     else:
         if not (args.vision_video and args.touch_video):
             raise UserError("--vision-video and --touch-video go together")
-        from convitac.deploy.predict import predict_videos
-
         labels = Path(args.labels) if args.labels else None
         (preds, gold), seconds = timed(
             predict_videos,
@@ -110,31 +115,23 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             )
     if args.out:  # written before anything is printed: a closed pipe cannot lose it
         written = write_predictions(preds, Path(args.out))
-    print(f"{'input':<28} {'class':<16} {'prob':>6}  top-{args.top_k}")
-    for p in preds[: args.show]:
-        where = ", ".join(f"{k}={v}" for k, v in p.source.items())[:28]
+    shown = preds[: args.show]
+    inputs = [", ".join(f"{k}={v}" for k, v in p.source.items()) for p in shown]
+    width = max([len("input"), *map(len, inputs)])  # whole: a cut name may name another input
+    print(f"{'input':<{width}} {'class':<16} {'prob':>6}  top-{args.top_k}")
+    for p, where in zip(shown, inputs, strict=True):
         top = ", ".join(f"{n} {q:.2f}" for n, q in p.top)
-        print(f"{where:<28} {p.name:<16} {p.probability:>6.3f}  {top}")
+        print(f"{where:<{width}} {p.name:<16} {p.probability:>6.3f}  {top}")
     if len(preds) > args.show:
         print(f"... {len(preds) - args.show} more")
     print(
         f"{len(preds)} prediction(s) in {seconds:.2f} s ({len(preds) / max(seconds, 1e-9):.1f}/s, decoding included)"
     )
-    known = [(p.label, g) for p, g in zip(preds, gold, strict=False) if g is not None]
-    if known:
-        import torch
-
-        from convitac.engine.evaluate import (
-            accuracy_and_macro_f1,
-            confusion_matrix,
-            format_confusion,
-        )
-
-        pred_labels, true_labels = torch.tensor(known).T
-        cm = confusion_matrix(pred_labels, true_labels, len(predictor.class_names))
-        acc, _ = accuracy_and_macro_f1(cm)
-        print(f"accuracy {acc:.3f} on {len(known)} labelled input(s); confusion (rows = true):")
-        print(format_confusion(cm.tolist(), predictor.class_names))
+    scored = score(preds, gold, predictor.class_names)
+    if scored is not None:
+        acc, n, table = scored
+        print(f"accuracy {acc:.3f} on {n} labelled input(s); confusion (rows = true):")
+        print(table)
     if args.out:
         print(f"wrote {written}")
     return 0

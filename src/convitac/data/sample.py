@@ -21,14 +21,18 @@ import numpy as np
 import torch
 
 from convitac.config import TASKS
+from convitac.data.labels import BINARY_NAMES, UNKNOWN
 
-UNKNOWN = -1
-# The binary tasks' classes, in label order.
-BINARY_NAMES = {
-    "hardness": ["soft", "hard"],
-    "roughness": ["smooth", "rough"],
-    "grasp": ["failure", "success"],
-}
+__all__ = [
+    "BINARY_NAMES",
+    "META_KEYS",
+    "UNKNOWN",
+    "ArrayDataset",
+    "Sample",
+    "classes_of_values",
+    "collate",
+    "make_sample",
+]
 META_KEYS = ("dataset", "object_id", "sequence_id", "frame")
 
 

@@ -16,6 +16,7 @@ import torch
 
 from convitac.data.loader import BatchLoader
 from convitac.data.preprocess import model_inputs
+from convitac.engine.confusion import format_confusion  # noqa: F401  (re-exported)
 
 
 def confusion_matrix(pred: torch.Tensor, target: torch.Tensor, num_classes: int) -> torch.Tensor:
@@ -96,17 +97,6 @@ def evaluate(
         "n": int(n),
         "samples_per_s": n / max(model_time, 1e-9),
     }
-
-
-def format_confusion(confusion: list[list[int]], names: list[str] | None = None) -> str:
-    k = len(confusion)
-    names = names or [str(i) for i in range(k)]
-    width = max(5, *(len(x) for x in names))
-    head = " " * width + " | " + " ".join(f"{x:>{width}}" for x in names)
-    rows = [head, "-" * len(head)]
-    for name, row in zip(names, confusion, strict=True):
-        rows.append(f"{name:>{width}} | " + " ".join(f"{int(c):>{width}}" for c in row))
-    return "\n".join(rows)
 
 
 @torch.no_grad()

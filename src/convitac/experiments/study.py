@@ -41,8 +41,6 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from tqdm import tqdm
-
 from convitac.config import Config, override, validate
 from convitac.errors import UserError
 from convitac.experiments.launch import Launch, execute, jobs_for
@@ -63,6 +61,7 @@ from convitac.experiments.tuned import (
     tuned_spaces,
     untuned_warning,
 )
+from convitac.progress import progress as progress_bar
 
 # name -> dotted overrides. The first four are the evidence issue's controls; the rest re-decide
 # the design notes of the README on val.
@@ -363,7 +362,7 @@ def run_study(
     if tuned is not None and (warning := untuned_warning(tuned, used, "variants")):
         print(warning, file=sys.stderr)
     total = len({j.key for j in jobs})
-    bar = tqdm(total=total, desc="study", unit="job", disable=not progress)
+    bar = progress_bar(total=total, desc="study", unit="job", disable=not progress)
 
     def tick(done: int, _: int) -> None:
         bar.n = done

@@ -47,7 +47,6 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from tqdm import tqdm
 
 from convitac.config import Config, build_config, override, validate
 from convitac.errors import UserError, read_text
@@ -57,6 +56,7 @@ from convitac.experiments.stats import stage1_alignment as _stage1_alignment
 from convitac.experiments.stats import stage1_untrained as _stage1_untrained
 from convitac.experiments.stats import stage1_warning as _stage1_warning
 from convitac.experiments.store import ResultStore
+from convitac.progress import progress as progress_bar
 
 TABLE_IDS = (1, 2, 3, 4, 5)
 DATASETS = ("synthetic", "touch_and_go", "objectfolder_real", "feeling_of_success")
@@ -288,7 +288,9 @@ def run_tables(
         if warning := untuned_warning(tuned, used):
             print(warning, file=sys.stderr)
     t_start = time.perf_counter()
-    bar = tqdm(total=len({j.key for j in jobs}), desc="tables", unit="job", disable=not progress)
+    bar = progress_bar(
+        total=len({j.key for j in jobs}), desc="tables", unit="job", disable=not progress
+    )
 
     def tick(done: int, _: int) -> None:
         bar.n = done

@@ -4,8 +4,9 @@ Trained with NT-Xent (:mod:`convitac.losses.ntxent`) so that a camera frame and 
 recorded with it map to nearby projections. In Stage 2 it is frozen and its patch tokens become
 the queries of the Contrastive Embedding Conditioning (:mod:`convitac.models.cec`).
 
-Architectures (all from timm): ``dino_vit`` (the ViT-S/16 layout DINO released), ``vit`` and
-``resnet`` (a CNN whose last feature map is pooled to the token grid). Initial weights come only
+Architectures (timm's layouts): ``dino_vit`` (the ViT-S/16 layout DINO released), ``vit`` (both
+built by :mod:`convitac.models.vit`, without importing timm) and ``resnet`` (a timm CNN whose last
+feature map is pooled to the token grid). Initial weights come only
 from an explicit local file; otherwise the backbone is randomly initialised.
 """
 
@@ -17,7 +18,6 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
 from typing import Any
 
-import timm
 import torch
 from einops import rearrange
 from torch import nn
@@ -119,8 +119,8 @@ class ContrastiveEncoder(nn.Module):
 
     def _features_at(self, x: torch.Tensor) -> tuple[torch.Tensor, int]:
         """The ViT's ``forward_features`` on frames of another size: same weights, the position
-        table resampled (bicubic, timm's ``resample_abs_pos_embed``) to the frames' grid."""
-        from timm.layers import resample_abs_pos_embed
+        table resampled (bicubic, as timm's ``resample_abs_pos_embed``) to the frames' grid."""
+        from convitac.models.vit import resample_pos_embed
 
         vit = self.backbone
         patch = int(vit.patch_embed.patch_size[0])
@@ -131,9 +131,7 @@ class ContrastiveEncoder(nn.Module):
             )
         grid = x.shape[-1] // patch
         t = vit.patch_embed.norm(vit.patch_embed.proj(x).flatten(2).transpose(1, 2))
-        pos = resample_abs_pos_embed(
-            vit.pos_embed, new_size=(grid, grid), num_prefix_tokens=self.prefix
-        )
+        pos = resample_pos_embed(vit.pos_embed, grid, self.prefix)
         if self.prefix:
             t = torch.cat([vit.cls_token.expand(t.shape[0], -1, -1), t], 1)
         t = vit.norm_pre(vit.pos_drop(t + pos))
@@ -145,8 +143,16 @@ class ContrastiveEncoder(nn.Module):
 
 
 def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]) -> nn.Module:
-    """A randomly initialised timm backbone, then the local file loaded strictly, if given."""
-    model = timm.create_model(timm_name, pretrained=False, **kwargs)
+    """A randomly initialised backbone of timm's layout ``timm_name`` (a ViT without timm), then
+    the local file loaded strictly, if given."""
+    if timm_name.startswith("vit_"):
+        from convitac.models.vit import create_vit
+
+        model = create_vit(timm_name, **kwargs)
+    else:
+        import timm
+
+        model = timm.create_model(timm_name, pretrained=False, **kwargs)
     if weights is not None:
         from convitac.models.weights import load_backbone_weights
 

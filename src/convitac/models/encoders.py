@@ -1,4 +1,5 @@
-"""Per-modality encoders: a timm ViT on every frame, then the paper's frame fusion (Eq. 1)."""
+"""Per-modality encoders: a ViT (timm's layout, :mod:`convitac.models.vit`) on every frame, then the
+paper's frame fusion (Eq. 1)."""
 
 from __future__ import annotations
 
@@ -10,10 +11,10 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing is ever downloaded
 import torch
 import torch.nn.functional as F
 from einops import rearrange
-from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from convitac.errors import UserError
+from convitac.models.vit import VisionTransformer
 
 
 def pool_tokens(tokens: torch.Tensor, grid: int, token_grid: int) -> torch.Tensor:

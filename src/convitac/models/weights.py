@@ -5,7 +5,7 @@ Published layouts are read as released: timm and torchvision ResNets (``conv1.we
 ``1 + 14*14`` rows, ``blocks.N.attn.qkv.*``). Wrapper prefixes (``module.``, ``backbone.``) and
 the container dicts DINO and others save (``state_dict``, ``model``, ``teacher``, ``student``) are
 unwrapped; classifier weights (``head.*``, ``fc.*``) are dropped; a ViT position embedding of
-another grid is resampled (timm's bicubic ``resample_abs_pos_embed``). Anything else missing or
+another grid is resampled (bicubic, as timm's ``resample_abs_pos_embed``). Anything else missing or
 unexpected is an error listing the keys. Nothing is downloaded.
 """
 
@@ -117,7 +117,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
         raise UserError(f"weights {path} do not fit {type(module).__name__}: " + "; ".join(parts))
     resampled = None
     if "pos_embed" in own and state["pos_embed"].shape != own["pos_embed"].shape:
-        from timm.layers import resample_abs_pos_embed
+        from convitac.models.vit import resample_pos_embed
 
         prefix = int(getattr(module, "num_prefix_tokens", 0))
         grid = list(getattr(getattr(module, "patch_embed", None), "grid_size", ()))
@@ -127,9 +127,7 @@ def load_backbone_weights(module: nn.Module, path: str | Path) -> dict[str, Any]
             raise UserError(
                 f"weights {path}: pos_embed {old} is not {prefix} prefix token(s) plus a square grid"
             )
-        state["pos_embed"] = resample_abs_pos_embed(
-            state["pos_embed"], new_size=grid, num_prefix_tokens=prefix
-        )
+        state["pos_embed"] = resample_pos_embed(state["pos_embed"], grid[0], prefix)
         resampled = f"{old} -> {tuple(state['pos_embed'].shape)}"
     shapes = sorted(
         f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}"

@@ -23,13 +23,13 @@ from typing import Any
 
 import numpy as np
 from PIL import Image
-from tqdm import tqdm
 
 from convitac.data.decode import optional_module, read_image
 from convitac.data.formats.index import Entry, Frame, group_units, labels_array
 from convitac.data.preprocess import STATS_FILE, write_cache_stats
 from convitac.data.sample import ArrayDataset
 from convitac.errors import DataError, read_text
+from convitac.progress import progress as progress_bar
 
 FORMAT = 1
 
@@ -185,7 +185,7 @@ def prepare_cache(
         _write_json(out / "index.json", index)
     units = group_units(entries)
     todo = [u for u in units if u not in done]
-    bar = tqdm(todo, desc=f"prepare {dataset}", unit="unit", disable=not progress)
+    bar = progress_bar(todo, desc=f"prepare {dataset}", unit="unit", disable=not progress)
     for unit in bar:
         decode_unit(entries, units[unit], image_size, vision, touch)
         vision.flush()

@@ -28,16 +28,18 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 from PIL import Image
 
 from convitac.config import TASKS
 from convitac.data.decode import optional_module, read_image
-from convitac.data.sample import BINARY_NAMES, UNKNOWN, ArrayDataset, Sample, make_sample
+from convitac.data.labels import BINARY_NAMES, UNKNOWN
 from convitac.errors import DataError, read_text
+
+if TYPE_CHECKING:  # reading a manifest needs no torch (predict --runtime onnxruntime --manifest)
+    from convitac.data.sample import ArrayDataset, Sample
 
 MANIFEST = "manifest.csv"
 CLASSES = "classes.json"
@@ -438,6 +440,8 @@ class FolderDataset:
         return len(self.rows)
 
     def __getitem__(self, i: int) -> Sample:
+        from convitac.data.sample import make_sample
+
         row = self.rows[i]
         out = {}
         for mod in ("vision", "touch"):
@@ -447,7 +451,7 @@ class FolderDataset:
                 raise DataError(
                     f"{row['where']}{mod} frames differ in size {sorted(shapes)}; set data.image_size"
                 )
-            out[mod] = torch.from_numpy(np.stack(frames))
+            out[mod] = np.stack(frames)
         meta = {
             "dataset": "folder",
             "object_id": row["group"],
@@ -469,6 +473,8 @@ class FolderDataset:
 
     def to_arrays(self, indices: Sequence[int] | np.ndarray | None = None) -> ArrayDataset:
         """Decode rows into an in-memory :class:`ArrayDataset` (for small sets and tests)."""
+        from convitac.data.sample import ArrayDataset
+
         idx = range(len(self)) if indices is None else indices
         samples = []
         for i in idx:

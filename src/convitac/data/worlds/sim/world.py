@@ -295,14 +295,14 @@ class SimWorld(SyntheticWorld):
             self._render_missing(indices)
 
     def _render_missing(self, indices: list[int]) -> None:
-        from tqdm import tqdm
+        from convitac.progress import progress
 
         todo = [i for i in indices if not self._chunk_file(i).is_file()]
         if not todo:
             return
         (self.cache / "world.json").write_text(json.dumps(self.settings(), indent=1))
         t0 = time.perf_counter()
-        bar = tqdm(
+        bar = progress(
             total=len(todo) * self.chunk, desc="sim world", unit="sample", disable=not self.progress
         )
         if self.workers == 1:
