@@ -469,3 +469,36 @@ def test_a_failed_trials_reason_is_in_trials_csv(tmp_path, monkeypatch):
     failed = [r for r in rows if r["state"] == "FAIL"]
     assert failed and failed[0]["error"] == "train diverged at step 3: lower the learning rate"
     assert all(r["error"] == "" for r in rows if r["state"] == "COMPLETE")
+
+
+@pytest.mark.parametrize(
+    "space", ["convitac", "convitac_no_cec", "vtfsa", "stam", "calandra", "mvitac"]
+)
+def test_trial_0_of_every_shipped_space_is_the_untuned_configuration(tmp_path, monkeypatch, space):
+    """Every searched key has the untuned cell's own value in trial 0 (the model family's
+    defaults where the config leaves a key null): STAM's drop_rate was drawn (0.125) instead of
+    its default 0.0, since only the ConViTac family's defaults were looked up."""
+    import inspect
+
+    from convitac.experiments import tune
+    from convitac.registry import MODELS
+
+    seen = []
+    monkeypatch.setattr(tune, "_workers", lambda setting, launch: seen.append(setting))
+    monkeypatch.setattr(tune, "write_outputs", lambda *a: {})
+    monkeypatch.setattr(tune, "check_space", lambda setting, say=print: setting.space)
+    run_tune([space], "synthetic", [0], "demo", tmp_path / "o", 2, SMALL)
+    (setting,) = seen
+    first = tune.untuned_params(setting)
+    cfg = setting.trial_config({}, 0)
+    registered = MODELS.get(cfg.model.name)
+    for key, p in setting.space["params"].items():
+        if any(first.get(k) != v for k, v in (p.get("when") or {}).items()):
+            assert key not in first  # not drawn under the untuned condition
+            continue
+        assert key in first, f"{space}: trial 0 draws {key} instead of taking its untuned value"
+    if "model.drop_rate" in first and cfg.model.drop_rate is None:
+        target = getattr(registered, "factory", None)
+        if target is not None:
+            default = inspect.signature(target).parameters["drop_rate"].default
+            assert first["model.drop_rate"] == registered.defaults.get("drop_rate", default)

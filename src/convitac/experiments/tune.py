@@ -447,19 +447,25 @@ def untuned_params(setting: Setting) -> dict[str, Any]:
 
     from convitac.config import iter_fields
 
+    from convitac.models import create_model  # noqa: F401  (registers every family)
+    from convitac.registry import MODELS
+
     cfg = setting.trial_config({}, setting.seeds[0])
     values = {key: value for key, _, value, _ in iter_fields(cfg)}
-    factory: dict[str, Any] = {}
-    if setting.space["family"] == "convitac":
+    registered = MODELS.get(cfg.model.name)
+    target = getattr(registered, "factory", None)  # a baseline's class
+    if target is None and setting.space["family"] == "convitac":
         from convitac.models.convitac import create_convitac
-        from convitac.registry import MODELS
 
+        target = create_convitac
+    factory: dict[str, Any] = {}
+    if target is not None:
         factory = {
             n: p.default
-            for n, p in inspect.signature(create_convitac).parameters.items()
+            for n, p in inspect.signature(target).parameters.items()
             if p.default is not inspect.Parameter.empty
         }  # then what the registered size fixes (test_convitac: 8 px patches, not 16)
-        factory.update(getattr(MODELS.get(cfg.model.name), "defaults", {}))
+    factory.update(getattr(registered, "defaults", {}))
     out: dict[str, Any] = {}
     for key, p in setting.space["params"].items():
         if key.startswith("model.kwargs."):

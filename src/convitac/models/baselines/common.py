@@ -293,6 +293,9 @@ def register_sizes(
             return factory(**{**published, **SIZES[size], **extra[size], **kwargs})
 
         build.__doc__ = factory.__doc__
+        # what an untuned model of this size is built with (tune's trial 0 reads them)
+        build.factory = factory  # type: ignore[attr-defined]
+        build.defaults = {**published, **SIZES[size], **extra[size]}  # type: ignore[attr-defined]
         return build
 
     for size, registered_name in registered.items():
