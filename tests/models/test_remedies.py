@@ -129,7 +129,11 @@ def test_training_with_aux_heads_exports_none_and_eval_reads_best_ckpt(tmp_path)
     assert main(["eval", str(res["run_dir"] / "best.ckpt")]) == 0
 
 
-def test_ogm_scales_only_the_dominant_encoders_gradient_by_the_rules_coefficient():
+def test_ogm_ge_is_eq_10_and_the_released_code():
+    """Peng et al.'s Eq. 10 and GeWu-Lab/OGM-GE_CVPR2022 main.py: the dominant modality's
+    coefficient is 1 - tanh(alpha * rho) (not alpha * (rho - 1)), the other's 1; the noise goes on
+    both encoders, its spread the gradient's std before scaling; only weight matrices and kernels
+    are modulated (biases, norms, the position table untouched)."""
     model = _model(conditioning="none")
     pair = (model.vision_encoder, model.touch_encoder)
     for p in model.parameters():
@@ -143,19 +147,33 @@ def test_ogm_scales_only_the_dominant_encoders_gradient_by_the_rules_coefficient
     coeffs = ogm_coefficients(aux, y, alpha=0.5)
     s_v = 4 * math.exp(4) / (math.exp(4) + 2)
     s_t = 4 / 3
-    assert coeffs["vision"] == pytest.approx(1 - math.tanh(0.5 * (s_v / s_t - 1)))
+    assert coeffs["vision"] == pytest.approx(1 - math.tanh(0.5 * s_v / s_t))
     assert coeffs["touch"] == 1.0
+    # the issue's worked case: alpha 0.5, rho 1.2 gives 0.46 (the old form gave 0.90)
+    rho = 1.2
+    assert 1 - math.tanh(0.5 * rho) == pytest.approx(0.463, abs=1e-3)
     modulate(pair, coeffs, noise=False)
+    weights = {id(p) for enc in pair for p in enc.parameters() if p.ndim in (2, 4)}
     for n, p in model.named_parameters():
-        if n.startswith("vision_encoder."):
+        if n.startswith("vision_encoder.") and id(p) in weights:
             assert torch.allclose(p.grad, before[n] * coeffs["vision"])
-        else:
-            assert torch.equal(p.grad, before[n])  # touch, fusion and head untouched
-    # with OGM-GE's noise the non-dominant encoder is still untouched
+        else:  # touch (coefficient 1), vision's biases / norms / position table, fusion, head
+            assert torch.equal(p.grad, before[n])
+    # OGM-GE's noise: on both encoders' weights, spread from the unscaled gradient
+    for n, p in model.named_parameters():
+        p.grad = before[n].clone()
+    torch.manual_seed(0)
     modulate(pair, {"vision": 0.5, "touch": 1.0}, noise=True)
     for n, p in model.named_parameters():
-        if n.startswith("touch_encoder."):
-            assert torch.equal(p.grad, before[n])
+        moved = not torch.equal(p.grad, before[n])
+        in_encoder = n.startswith(("vision_encoder.", "touch_encoder."))
+        assert moved == (in_encoder and id(p) in weights), n
+    big = max(
+        (p for p in model.vision_encoder.parameters() if p.ndim == 2), key=lambda p: p.numel()
+    )
+    name = next(n for n, q in model.named_parameters() if q is big)
+    residual = big.grad - 0.5 * before[name]
+    assert float(residual.std()) == pytest.approx(float(before[name].std()), rel=0.15)
     # the other way round: touch dominant
     flipped = ogm_coefficients({"vision": aux["touch"], "touch": aux["vision"]}, y, alpha=0.5)
     assert flipped["vision"] == 1.0 and flipped["touch"] == pytest.approx(coeffs["vision"])

@@ -271,10 +271,10 @@ def modality_drop_codes(n: int, share: float, seed: int, epoch: int) -> np.ndarr
 def ogm_coefficients(
     aux: dict[str, torch.Tensor], labels: torch.Tensor, alpha: float
 ) -> dict[str, float]:
-    """OGM-GE's coefficients (Peng et al., CVPR 2022, Eq. 9-10) from each modality's unimodal
-    logits: the score ``s_m`` is the batch's summed softmax probability of the true class; with
-    ``r = s_vision / s_touch``, the dominant modality (``r > 1``: vision) gets ``1 - tanh(alpha *
-    (r - 1))`` (touch: ``1 - tanh(alpha * (1/r - 1))``) and the other 1."""
+    """OGM-GE's coefficients (Peng et al., CVPR 2022, Eq. 10, as in its released ``main.py``) from
+    each modality's unimodal logits: the score ``s_m`` is the batch's summed softmax probability
+    of the true class, ``rho = s_vision / s_touch``; the dominant modality (``rho > 1``: vision,
+    else touch with ``1 / rho``) gets ``1 - tanh(alpha * rho)``, the other 1."""
     s = {
         m: float(aux[m].detach().float().softmax(1).gather(1, labels[:, None]).sum())
         for m in MODALITIES
@@ -282,26 +282,35 @@ def ogm_coefficients(
     r = s["vision"] / max(s["touch"], 1e-12)
     out = {"vision": 1.0, "touch": 1.0}
     if r > 1:
-        out["vision"] = 1.0 - float(np.tanh(alpha * (r - 1)))
-    elif r < 1:
-        out["touch"] = 1.0 - float(np.tanh(alpha * (1 / max(r, 1e-12) - 1)))
+        out["vision"] = 1.0 - float(np.tanh(alpha * r))
+    else:  # the released code's else branch: rho <= 1 modulates the touch side
+        out["touch"] = 1.0 - float(np.tanh(alpha / max(r, 1e-12)))
     return out
+
+
+def ogm_weights(encoder: torch.nn.Module) -> list[torch.nn.Parameter]:
+    """The parameters OGM-GE modulates in one encoder. The released code touches the 4-D weights
+    only: a ResNet's convolution kernels, none of its biases or BatchNorm parameters. A ViT's
+    counterpart is its weight matrices and kernels (ndim 2 or 4: the patch projection, attention
+    and MLP weights), without biases, norms, the position table or class tokens."""
+    return [p for p in encoder.parameters() if p.ndim in (2, 4)]
 
 
 def modulate(
     pair: tuple[torch.nn.Module, torch.nn.Module], coeffs: dict[str, float], noise: bool
 ) -> None:
-    """Scale each encoder's gradients by its coefficient; with ``noise`` (OGM-GE's generalisation
-    enhancement) add Gaussian noise with the gradient's own standard deviation to the scaled
-    encoder's gradients. An encoder whose coefficient is 1 is left untouched."""
+    """OGM-GE's step on each encoder's weights (:func:`ogm_weights`): the gradient scaled by the
+    modality's coefficient, plus, with ``noise`` (its generalisation enhancement), Gaussian noise
+    on *both* encoders whose spread is the gradient's standard deviation before the scaling (the
+    released code reads ``parms.grad.std()`` before it reassigns the gradient)."""
     for name, enc in zip(MODALITIES, pair, strict=True):
         c = coeffs[name]
-        if c == 1.0:
+        if c == 1.0 and not noise:
             continue
-        for p in enc.parameters():
+        for p in ogm_weights(enc):
             if p.grad is None:
                 continue
             g = p.grad * c
             if noise and p.grad.numel() > 1:
-                g = g + torch.randn_like(g) * (p.grad.std() + 1e-8)
+                g = g + torch.randn_like(g) * (float(p.grad.std()) + 1e-8)
             p.grad.copy_(g)
