@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands, positive_int
+from convitac.cli.options import Commands, positive_int, seed_int
 from convitac.config import Config
 from convitac.errors import MissingFileError, UserError
 
@@ -286,7 +286,7 @@ def register(cmds: Commands) -> None:
         dsub,
     )
     p.add_argument("--scenes", type=positive_int, default=1_000_000, help="Monte-Carlo scene draws")
-    p.add_argument("--seed", type=int, default=0, help="seed of the Monte-Carlo draws")
+    p.add_argument("--seed", type=seed_int, default=0, help="seed of the Monte-Carlo draws")
     p.add_argument(
         "--val-size",
         type=positive_int,
