@@ -200,3 +200,25 @@ def test_explain_contact_radius_is_a_share(tmp_path, capsys, value):
     assert (
         e.value.code == 2 and f"expected a number in (0, 1], got {value}" in capsys.readouterr().err
     )
+
+
+# ---- a collapsed model is never silent -----------------------------------------------------------
+def test_collapse_warning_names_the_class_and_the_learning_rate():
+    from convitac.engine.evaluate import collapse_warning
+
+    one_column = [[3, 0, 0], [2, 0, 0], [4, 0, 0]]
+    text = collapse_warning(one_column, ["a", "b", "c"], "test", 1e8)
+    assert "predicts 'a' for every test sample (9 of 9, 3 classes present)" in text
+    assert "learning rate (train.lr 1e+08)" in text
+    assert collapse_warning([[3, 1], [0, 2]], None, "val") is None  # two classes predicted
+    assert collapse_warning([[3, 0], [0, 0]], None, "val") is None  # one class present: fine
+
+
+def test_training_and_eval_say_when_every_prediction_is_one_class(tmp_path, capsys):
+    out = ["--run.out_dir", str(tmp_path), "--run.name", "x"]
+    code = main(["train", *T, *out, "--train.lr", "1e8", "--train.grad_clip", "1.0"])
+    text = capsys.readouterr().out
+    assert code == 0  # clipped, it does not diverge: it collapses, exit 0, and says so
+    assert "collapsed to one class" in text and "train.lr 1e+08" in text
+    assert main(["eval", str(tmp_path / "x")]) == 0
+    assert "collapsed to one class" in capsys.readouterr().out

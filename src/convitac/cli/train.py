@@ -33,7 +33,13 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     import torch
 
     from convitac.engine.checkpoint import load_model_and_spec
-    from convitac.engine.evaluate import eval_report, format_confusion, precision_dtype, score
+    from convitac.engine.evaluate import (
+        collapse_warning,
+        eval_report,
+        format_confusion,
+        precision_dtype,
+        score,
+    )
     from convitac.engine.saved import data_for_model, model_path
 
     path = model_path(Path(args.checkpoint))
@@ -109,6 +115,9 @@ def cmd_eval(args: argparse.Namespace, cfg: Config) -> int:
     print(format_confusion(m["confusion"], spec.get("class_names")))
     if rel is not None:
         print(reliance_line(rel))
+    warning = collapse_warning(m["confusion"], spec.get("class_names"), args.split)
+    if warning:
+        print(warning)
     return 0
 
 

@@ -153,6 +153,30 @@ def precision_dtype(precision: str | None) -> torch.dtype | None:
     return torch.bfloat16 if p.startswith("bf16") else torch.float16 if p.startswith("16") else None
 
 
+def collapse_warning(
+    confusion: Any, names: list[str] | None, split: str, lr: float | None = None
+) -> str | None:
+    """A warning when every prediction on ``split`` is one class while the samples hold several:
+    a collapsed model, whatever its accuracy (it scores the majority share at best). ``lr``, the
+    run's learning rate where known, goes into the likely cause."""
+    c = torch.as_tensor(confusion)
+    if c.ndim != 2 or int(c.sum()) < 2:
+        return None
+    predicted = c.sum(0)
+    present = int((c.sum(1) > 0).sum())
+    if present < 2 or int((predicted > 0).sum()) != 1:
+        return None
+    k = int(predicted.argmax())
+    name = names[k] if names and k < len(names) else str(k)
+    rate = f" (train.lr {lr:g})" if lr is not None else ""
+    return (
+        f"warning: the model predicts {name!r} for every {split} sample ({int(c.sum())} of "
+        f"{int(c.sum())}, {present} classes present): it collapsed to one class, and its accuracy "
+        f"is that class's share. The likely cause is the learning rate{rate}: lower it (or check "
+        "that the labels vary within the training split)"
+    )
+
+
 def eval_report(
     task: str,
     split: str,

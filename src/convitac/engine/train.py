@@ -36,6 +36,7 @@ from convitac.engine.checkpoint import (
 )
 from convitac.engine.evaluate import (
     cache_tokens,
+    collapse_warning,
     eval_report,
     evaluate,
     format_confusion,
@@ -648,5 +649,11 @@ def finish(
         fabric.print(format_confusion(out["test"]["confusion"], data.names))
         if out.get("reliance"):
             fabric.print(reliance_line(out["reliance"]))
+    for split in ("val", "test"):  # a collapsed model is never silent
+        if out.get(split):
+            warning = collapse_warning(out[split]["confusion"], data.names, split, cfg.train.lr)
+            if warning:
+                fabric.print(warning)
+                break
     write_model_card(run_dir / "export", spec, out.get("val"), out.get("test"))
     return out
