@@ -222,3 +222,39 @@ def test_training_and_eval_say_when_every_prediction_is_one_class(tmp_path, caps
     assert "collapsed to one class" in text and "train.lr 1e+08" in text
     assert main(["eval", str(tmp_path / "x")]) == 0
     assert "collapsed to one class" in capsys.readouterr().out
+
+
+# ---- predict: refusals before the model loads (no model exists at these paths) -----------------
+@pytest.mark.parametrize(("argv", "message"), [
+    (["--vision", "v.png", "--touch", "t.png", "--labels", "l.csv"],
+     "--labels l.csv goes with --vision-video/--touch-video"),
+    (["--manifest", "m.csv", "--labels", "l.csv"], "with --manifest (its label column)"),
+    (["--vision", "v.png", "--touch", "t.png", "--video", "o.mp4"], "it goes with --live"),
+    (["--live", "--vision-source", "cam.mp4", "--touch-source", "./cam.mp4"],
+     "--vision-source and --touch-source are one source"),
+])  # fmt: skip
+def test_predict_refuses_inputs_it_would_ignore_before_loading(tmp_path, capsys, argv, message):
+    (tmp_path / "cam.mp4").write_bytes(b"")
+    import os
+
+    here = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        code = main(["predict", str(tmp_path / "no-model"), *argv])
+    finally:
+        os.chdir(here)
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "no-model" not in err
+
+
+def test_predict_live_video_beneath_a_file_is_refused(tmp_path, capsys):
+    (tmp_path / "f").write_text("x")
+    code = main(["predict", str(tmp_path / "no-model"), "--live", "--vision-source", "0",
+                 "--touch-source", "1", "--video", str(tmp_path / "f" / "o.mp4")])  # fmt: skip
+    assert code == 2 and "--video" in capsys.readouterr().err
+
+
+def test_predict_show_is_a_count(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["predict", str(tmp_path), "--show", "-1"])
+    assert e.value.code == 2 and "expected an integer >= 0, got -1" in capsys.readouterr().err

@@ -110,6 +110,17 @@ def positive_int(text: str) -> int:
     return value
 
 
+def count_int(text: str) -> int:
+    """An argparse type: an integer >= 0 (else a usage error naming the value)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
 def share_float(text: str) -> float:
     """An argparse type: a finite share in (0, 1] (else a usage error naming the value)."""
     import math
@@ -262,6 +273,9 @@ def check_output_paths(args: argparse.Namespace, cfg: Config) -> None:
     out = getattr(args, "out", None)
     if out:
         wanted.append(("--out", out, handler not in FILE_OUTPUTS))
+    video = getattr(args, "video", None)
+    if isinstance(video, str) and video:  # predict --live --video OUT.mp4
+        wanted.append(("--video", video, False))
     if getattr(args, "run.out_dir", None) is not None or handler in RUN_WRITERS:
         wanted.append(("--run.out_dir", cfg.run.out_dir, True))
     for option, value in (("--synthetic.cache", cfg.synthetic.cache),):

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from convitac.cli.options import Commands, positive_int
+from convitac.cli.options import Commands, count_int, positive_int
 from convitac.config import Config
 from convitac.errors import UserError
 
@@ -62,8 +62,6 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
     from convitac.deploy.inputs import predict_videos, read_manifest, score
     from convitac.deploy.runtime import timed, write_predictions
 
-    predictor = _predictor(args)
-    print(f"runtime {predictor.runtime}, {predictor.precision}", file=sys.stderr)
     forms = [
         bool(args.vision or args.touch),
         bool(args.manifest),
@@ -75,6 +73,23 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             "give exactly one input: --vision/--touch frames, --manifest CSV, "
             "--vision-video/--touch-video, or --live --vision-source S --touch-source S"
         )
+    if args.labels and not forms[2]:  # before the model loads: nothing would read the file
+        where = ["--vision/--touch frames", "--manifest (its label column)", "", "--live"]
+        raise UserError(
+            f"--labels {args.labels} goes with --vision-video/--touch-video (per-frame labels "
+            f"of the videos); with {where[forms.index(True)]} it would be ignored"
+        )
+    if args.video and not forms[3]:
+        raise UserError(f"--video {args.video} writes the live view: it goes with --live")
+    if forms[3] and args.vision_source and args.touch_source:
+        from convitac.deploy.live import check_sources
+
+        check_sources(
+            {"--vision-source": args.vision_source, "--touch-source": args.touch_source},
+            args.stall_seconds,
+        )
+    predictor = _predictor(args)
+    print(f"runtime {predictor.runtime}, {predictor.precision}", file=sys.stderr)
     if forms[3]:
         return _predict_live(args, predictor)
     gold: list[int | None] = []
@@ -302,7 +317,7 @@ def register(cmds: Commands) -> None:
         help="map a labelled manifest's classes onto the model's by name when they are declared "
         "in another order (else that is an error)",
     )
-    p.add_argument("--show", type=int, default=20, help="rows printed on stdout")
+    p.add_argument("--show", type=count_int, default=20, help="rows printed on stdout")
     g = p.add_argument_group("live options (predict --live)")
     g.add_argument(
         "--live", action="store_true", help="predict on live sources, one JSON line each"

@@ -232,12 +232,9 @@ def merged(
         yield name, t, frame
 
 
-def open_sources(specs: dict[str, str], pace: bool, stall_s: float | None = None) -> list[Source]:
-    """Open every source (name -> spec) or close those opened and raise for the first that fails.
-
-    Before any is opened, ``stall_s`` must be a finite number of seconds above 0 and no camera,
-    device or file may be given twice (under two names a file would be stored twice as two
-    streams, and a device read by two readers at once)."""
+def check_sources(specs: dict[str, str], stall_s: float | None = None) -> None:
+    """What :func:`open_sources` refuses before opening anything (``predict --live`` calls it
+    before its model loads): a stall time that is not finite and above 0, one source twice."""
     if stall_s is not None:
         check_seconds(stall_s, "--stall-seconds")
     named: dict[str, str] = {}
@@ -249,6 +246,15 @@ def open_sources(specs: dict[str, str], pace: bool, stall_s: float | None = None
                 "device or file of its own"
             )
         named[ident] = name
+
+
+def open_sources(specs: dict[str, str], pace: bool, stall_s: float | None = None) -> list[Source]:
+    """Open every source (name -> spec) or close those opened and raise for the first that fails.
+
+    Before any is opened, ``stall_s`` must be a finite number of seconds above 0 and no camera,
+    device or file may be given twice (under two names a file would be stored twice as two
+    streams, and a device read by two readers at once)."""
+    check_sources(specs, stall_s)
     out: list[Source] = []
     try:
         for name, spec in specs.items():
@@ -701,6 +707,7 @@ class _Annotator:
 
     def write(self, frame: np.ndarray) -> None:
         if self.container is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)  # as --out: its folder is made
             self.container = self.av.open(str(self.path), "w")
             self.stream = self.container.add_stream("libx264", rate=30)
             self.stream.height, self.stream.width = frame.shape[:2]
