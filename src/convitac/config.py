@@ -525,6 +525,16 @@ def validate(cfg: Config) -> Config:
             "train.ogm_alpha needs train.aux_heads > 0: OGM-GE compares the modalities' own "
             "predictions, which the auxiliary unimodal heads give"
         )
+    if cfg.synthetic.world == "sim" and cfg.synthetic.version != 3:
+        problems.append(
+            f"synthetic.version {cfg.synthetic.version} applies to the procedural world only; "
+            "the sim world has one version (leave synthetic.version at 3)"
+        )
+    if cfg.synthetic.world != "sim" and cfg.synthetic.feel_strength != 1.0:
+        problems.append(
+            f"synthetic.feel_strength {cfg.synthetic.feel_strength} applies to the sim world "
+            "(--synthetic.world sim); the procedural world's feel has no such knob"
+        )
     if cfg.train.min_epochs > cfg.train.epochs:
         problems.append(
             f"train.min_epochs ({cfg.train.min_epochs}) must be <= train.epochs "

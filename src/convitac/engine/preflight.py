@@ -2,8 +2,8 @@
 
 A bad model argument used to surface only after the world had been generated (16-42 s) or, in a
 study, after its Stage 1 had trained. :func:`preflight` is one pass over what needs no data: the
-config's ranges and choices (:func:`~convitac.config.validate`), the combinations no command can
-run, the launch settings (:func:`~convitac.engine.loop.check_run`), and the model's factory
+config's ranges, choices and impossible combinations (:func:`~convitac.config.validate`), the
+launch settings (:func:`~convitac.engine.loop.check_run`), and the model's factory
 arguments, by building the model once on the CPU from the frame shapes the config promises (a
 placeholder class count; the model is thrown away). ``train`` and ``pretrain`` call it first;
 ``study``, ``tables`` and ``tune`` call it on every distinct cell before their first job.
@@ -19,23 +19,6 @@ from convitac.config import Config, validate
 from convitac.errors import UserError
 
 COMMANDS = ("train", "pretrain", "cell")
-
-
-def config_problems(cfg: Config) -> list[str]:
-    """Combinations of otherwise valid values that no run can use."""
-    problems = []
-    if cfg.data.dataset == "synthetic" and cfg.synthetic.world == "sim":
-        if cfg.synthetic.version != 3:
-            problems.append(
-                f"synthetic.version {cfg.synthetic.version} applies to the procedural world only; "
-                "the sim world has one version (leave synthetic.version at 3)"
-            )
-    if cfg.synthetic.world != "sim" and cfg.synthetic.feel_strength != 1.0:
-        problems.append(
-            f"synthetic.feel_strength {cfg.synthetic.feel_strength} applies to the sim world "
-            "(--synthetic.world sim); the procedural world's feel has no such knob"
-        )
-    return problems
 
 
 def _sample(cfg: Config) -> dict[str, torch.Tensor]:
@@ -103,8 +86,8 @@ def preflight(cfg: Config, command: str = "train", contrastive: str | Path | Non
 
     if command not in COMMANDS:
         raise ValueError(f"command must be one of {COMMANDS}, got {command!r}")
-    validate(cfg)
-    problems = config_problems(cfg)
+    validate(cfg)  # ranges, choices and the combinations no command can use
+    problems: list[str] = []
     if command in ("train", "cell") and cfg.train.epochs < 1:
         problems.append(
             f"train.epochs must be >= 1, got {cfg.train.epochs} (0 would evaluate and export an "
