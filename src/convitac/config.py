@@ -130,12 +130,15 @@ class ContrastiveConfig:
     """Stage 1: the SimCLR-trained contrastive encoder E^c."""
 
     encoder: str = "vit_tiny"  # a name from `convitac list encoders`
+    towers: str = "shared"  # shared: one E^c for both modalities (the paper) | separate: one each
     weights: str | None = None  # local timm checkpoint to start from; nothing is downloaded
     temperature: float = 0.1
     intra_modal: bool = False  # add augmented same-modality views as extra positives
     augment: bool = True  # batched SimCLR augmentation
     frame: str = "random"  # random | middle: the frame of each sequence a pair takes (val alike)
-    transductive: bool = False  # also pretrain on the val and test pairs (labels unread), as run.json records
+    transductive: bool = (
+        False  # also pretrain on the val and test pairs (labels unread), as run.json records
+    )
     unlabelled: str | None = None  # a folder or LeRobot dataset root: extra pairs (labels unread)
     epochs: int = 10
     batch_size: int = 64
@@ -451,6 +454,7 @@ CHOICES: dict[str, tuple[str, ...]] = {
     "synthetic.shared": ("none", "block", "most", "all"),
     "synthetic.contact": ("scene", "single"),
     "contrastive.frame": ("random", "middle"),
+    "contrastive.towers": ("shared", "separate"),
     "data.normalize": ("imagenet", "dataset"),
     "model.conditioning": ("none", "vision", "touch", "both"),
     "model.conditioning_source": ("stage1", "random_frozen", "learned"),
@@ -534,6 +538,11 @@ def validate(cfg: Config) -> Config:
         problems.append(
             f"synthetic.feel_strength {cfg.synthetic.feel_strength} applies to the sim world "
             "(--synthetic.world sim); the procedural world's feel has no such knob"
+        )
+    if cfg.contrastive.towers == "separate" and cfg.contrastive.dino_epochs > 0:
+        problems.append(
+            "contrastive.dino_epochs distils one backbone for both modalities; with "
+            "contrastive.towers separate there are two: set contrastive.dino_epochs 0"
         )
     if cfg.train.min_epochs > cfg.train.epochs:
         problems.append(

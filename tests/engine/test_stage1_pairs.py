@@ -57,3 +57,46 @@ def test_unlabelled_pairs_from_a_folder_dataset_join_stage1(tmp_path, capsys):
     )
     assert extra_n == len(manifest) == 40 and total == train + 40
     assert "transductive" not in json.loads((tmp_path / "u" / "run.json").read_text())
+
+
+# ---- one encoder per modality (contrastive.towers separate) -------------------------------------
+def test_a_two_tower_encoder_routes_each_modality_and_both_towers_learn(tmp_path):
+    import torch
+
+    from convitac.engine.checkpoint import load_encoder, save_encoder
+    from convitac.losses.ntxent import NTXentLoss
+    from convitac.models import create_contrastive_encoder
+
+    torch.manual_seed(0)
+    shared = create_contrastive_encoder("test_vit", img_size=32)
+    assert "towers" not in shared.config and shared.touch_backbone is None
+    assert not any(k.startswith("touch_") for k in shared.state_dict())
+    torch.manual_seed(0)
+    again = create_contrastive_encoder("test_vit", img_size=32)
+    torch.manual_seed(0)
+    two = create_contrastive_encoder("test_vit", img_size=32, towers="separate")
+    # the shared parts draw their weights first, as a one-tower encoder's
+    for k, v in again.state_dict().items():
+        assert torch.equal(two.state_dict()[k], v), k
+    x = torch.rand(4, 3, 32, 32)
+    assert torch.equal(shared.forward_tokens(x, "touch"), shared.forward_tokens(x, "vision"))
+    assert not torch.allclose(two.forward_tokens(x, "touch"), two.forward_tokens(x, "vision"))
+    loss = NTXentLoss(0.1)(two(x, "vision"), two(torch.rand(4, 3, 32, 32), "touch"))
+    loss.backward()
+    for part in ("backbone", "projector", "touch_backbone", "touch_projector"):
+        grads = [p.grad for p in getattr(two, part).parameters()]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads), part
+    path = save_encoder(two, tmp_path / "e.safetensors")
+    back = load_encoder(path)
+    assert back.towers == "separate"
+    assert torch.allclose(back.forward_tokens(x, "touch"), two.forward_tokens(x, "touch"))
+
+
+def test_pretrain_and_train_with_two_towers(tmp_path, capsys):
+    out = ["--run.out_dir", str(tmp_path)]
+    assert main(["pretrain", *T, *out, "--run.name", "p2", "--contrastive.towers", "separate"]) == 0
+    assert main(["train", *T, *out, "--run.name", "c2", "--model.conditioning", "both",
+                 "--contrastive-encoder", str(tmp_path / "p2")]) == 0  # fmt: skip
+    assert main(["pretrain", *T, *out, "--run.name", "p3", "--contrastive.towers", "separate",
+                 "--contrastive.dino_epochs", "1"]) == 2  # fmt: skip
+    assert "two: set contrastive.dino_epochs 0" in capsys.readouterr().err

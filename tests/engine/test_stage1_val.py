@@ -46,7 +46,7 @@ class _ColourEncoder(nn.Module):
         with torch.no_grad():
             self.projector.weight.copy_(torch.tensor([[1.0, 0, 0], [0, 2.0, 0], [0.5, 0, 1.0]]))
 
-    def forward_tokens(self, x):
+    def forward_tokens(self, x, modality="vision"):
         return x.mean((2, 3))[:, None, :]
 
 
@@ -185,7 +185,7 @@ def test_the_mark_both_ways():
     assert not stage1_not_trained(good["val_perm_p"])
     assert stage1_not_trained(bad["val_perm_p"])
     constant = _ColourEncoder()
-    constant.forward_tokens = lambda x: torch.ones(len(x), 1, 3)
+    constant.forward_tokens = lambda x, modality="vision": torch.ones(len(x), 1, 3)
     flat = stage1_val_score(constant, aligned, _Pre(), _Fabric(), 0.2, 16, **kw)
     assert flat["val_perm_p"] == 1.0 and stage1_not_trained(flat["val_perm_p"])
 

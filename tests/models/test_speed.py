@@ -119,7 +119,7 @@ def test_cec_image_size_runs_e_c_on_resized_frames_with_resampled_positions():
     enc = create_contrastive_encoder("test_vit", img_size=32)
     x = v[:, 0]
     # the resampling path at the native size is the encoder's own forward
-    feats, grid = enc._features_at(x)
+    feats, grid = enc._features_at(x, enc.backbone)
     torch.testing.assert_close(feats, enc.backbone.forward_features(x), rtol=1e-5, atol=1e-5)
     assert grid == 4
     small = _model(cec_image_size=16)

@@ -74,10 +74,10 @@ def cmd_predict(args: argparse.Namespace, cfg: Config) -> int:
             "--vision-video/--touch-video, or --live --vision-source S --touch-source S"
         )
     if args.labels and not forms[2]:  # before the model loads: nothing would read the file
-        where = ["--vision/--touch frames", "--manifest (its label column)", "", "--live"]
+        named = ["--vision/--touch frames", "--manifest (its label column)", "", "--live"]
         raise UserError(
             f"--labels {args.labels} goes with --vision-video/--touch-video (per-frame labels "
-            f"of the videos); with {where[forms.index(True)]} it would be ignored"
+            f"of the videos); with {named[forms.index(True)]} it would be ignored"
         )
     if args.video and not forms[3]:
         raise UserError(f"--video {args.video} writes the live view: it goes with --live")

@@ -280,7 +280,9 @@ class StreamPredictor:
             )
             self.tokens[mod].append(enc.frames(x)[:, 0])  # (1, P, D)
             if self._cec is not None and mod in self._cec.modalities:
-                self.tokens[f"cec_{mod}"].append(self._cec.encode_frames(x[:, 0]))  # (1, p, Dc)
+                self.tokens[f"cec_{mod}"].append(
+                    self._cec.encode_frames(x[:, 0], mod)
+                )  # (1, p, Dc)
 
     def push(self, vision_frame: Any, touch_frame: Any) -> Prediction | None:
         """Add one frame pair; a :class:`Prediction` when a full window ends here, else None."""

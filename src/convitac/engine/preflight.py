@@ -42,11 +42,14 @@ def check_model(cfg: Config, command: str, contrastive: str | Path | None = None
     baseline = base_name(cfg.model.name)
     size = cfg.data.image_size
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}
+    from convitac.engine.pretrain import towers_of
+
+    towers = towers_of(cfg)
     with torch.random.fork_rng(devices=[]):  # the caller's random state is left as it was
         if command == "pretrain" and baseline not in SSL_BASELINES:
             if baseline:
                 return  # pretrain() names the right command itself
-            create_contrastive_encoder(cfg.contrastive.encoder, img_size=size, **grid)
+            create_contrastive_encoder(cfg.contrastive.encoder, img_size=size, **grid, **towers)
             return
         kwargs = model_kwargs(cfg, 2, _sample(cfg))
         if baseline:
@@ -62,7 +65,9 @@ def check_model(cfg: Config, command: str, contrastive: str | Path | None = None
             encoder = load_encoder(contrastive)  # its architecture is the Stage-1 run's own
         elif cfg.model.conditioning != "none" and source != "learned":
             # a stand-in of the same architecture (a study trains the Stage 1 itself)
-            encoder = create_contrastive_encoder(cfg.contrastive.encoder, img_size=size, **grid)
+            encoder = create_contrastive_encoder(
+                cfg.contrastive.encoder, img_size=size, **grid, **towers
+            )
         create_model(cfg.model.name, **kwargs, contrastive_encoder=encoder)
         if cfg.model.conditioning == "none" and cfg.model.cec_image_size is not None:
             # no CEC here, but a value CEC would refuse is a mistake to say, not to carry on

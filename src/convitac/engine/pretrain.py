@@ -201,7 +201,7 @@ def stage1_val_score(
     for batch in BatchLoader(dataset, batch_size):
         v, t = unit_pair(pre, fabric, batch, middle=frame == "middle", generator=g)
         for key, x, modality in (("v", v, "vision"), ("t", t, "touch")):
-            pooled[key].append(raw.forward_tokens(pre.norm(x, modality)).mean(1))
+            pooled[key].append(raw.forward_tokens(pre.norm(x, modality), modality).mean(1))
         if task is not None and task in batch.get("labels", {}):
             labels.append(torch.as_tensor(batch["labels"][task]))
     raw.train(was_training)
@@ -209,8 +209,8 @@ def stage1_val_score(
     # The projector sees each modality as one batch, as in training (one pass per modality, so
     # its BatchNorm normalises each with its own statistics; in eval() mode the running averages
     # mix both and bring back the vision/touch offset). A copy, so no running statistic moves.
-    projector = copy.deepcopy(raw.projector).train()
-    z = {k: projector(x).float() for k, x in f.items()}
+    heads = {"v": raw.projector, "t": getattr(raw, "touch_projector", None) or raw.projector}
+    z = {k: copy.deepcopy(heads[k]).train()(x).float() for k, x in f.items()}
     n = f["v"].shape[0]
     std = {
         k: (x.float() - x.float().mean(0)) / x.float().std(0).clamp_min(1e-6) for k, x in f.items()
@@ -256,6 +256,12 @@ STAGE1_EXTRA = (
     "val_top1_captured",
     "val_label_captured",
 )
+
+
+def towers_of(cfg: Config) -> dict[str, str]:
+    """``{"towers": "separate"}`` for a two-tower E^c, else nothing (a shared E^c is built as
+    it always was)."""
+    return {"towers": cfg.contrastive.towers} if cfg.contrastive.towers != "shared" else {}
 
 
 class Pairs:
@@ -480,7 +486,9 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     c = cfg.contrastive
     size = int(train[0]["vision"].shape[-1])
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}  # E^c's 16 tokens
-    encoder = create_contrastive_encoder(c.encoder, img_size=size, weights=c.weights, **grid)
+    encoder = create_contrastive_encoder(
+        c.encoder, img_size=size, weights=c.weights, **grid, **towers_of(cfg)
+    )
     run_dir = RunDir(cfg, "pretrain", fabric)  # after data and encoder are validated
     with replacing(run_dir):
         if fabric.is_global_zero:  # where E^c's initial weights came from (file + hash, or random)
@@ -506,8 +514,12 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             v, t = unit_pair(pre, fabric, batch, middle=c.frame == "middle")
             b = v.shape[0]
             if c.intra_modal:
-                zv, zv2 = encoder(torch.cat([views(v, "vision"), views(v, "vision")])).split(b)
-                zt, zt2 = encoder(torch.cat([views(t, "touch"), views(t, "touch")])).split(b)
+                zv, zv2 = encoder(
+                    torch.cat([views(v, "vision"), views(v, "vision")]), "vision"
+                ).split(b)
+                zt, zt2 = encoder(torch.cat([views(t, "touch"), views(t, "touch")]), "touch").split(
+                    b
+                )
                 cross = loss_fn(zv, zt)
                 intra = 0.5 * (loss_fn(zv, zv2) + loss_fn(zt, zt2))
                 return cross + intra, {
@@ -517,7 +529,9 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
             # One pass per modality, so the projector's BatchNorm normalises each modality with its
             # own batch statistics; a joint pass leaves a constant vision/touch offset that stalled
             # learning on the synthetic world (see the README's notes on Stage 1).
-            return loss_fn(encoder(views(v, "vision")), encoder(views(t, "touch"))), {}
+            return loss_fn(
+                encoder(views(v, "vision"), "vision"), encoder(views(t, "touch"), "touch")
+            ), {}
 
         val = splits.get("val")
         ceiling = world_ceiling(cfg, val)

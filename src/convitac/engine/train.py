@@ -222,7 +222,11 @@ def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_siz
         torch.manual_seed(cfg.run.seed + 1_000_003)
         if source == "random_frozen":
             grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}
-            return create_contrastive_encoder(cfg.contrastive.encoder, img_size=img_size, **grid)
+            from convitac.engine.pretrain import towers_of
+
+            return create_contrastive_encoder(
+                cfg.contrastive.encoder, img_size=img_size, **grid, **towers_of(cfg)
+            )
         if contrastive is None:
             raise UserError(
                 f"conditioning {cfg.model.conditioning!r} needs a Stage-1 contrastive encoder: pass "

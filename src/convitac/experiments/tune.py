@@ -190,7 +190,7 @@ def given_and_searched(
     if searched:
         key = searched[0]
         raise UserError(
-            f"--{key} {overrides[key]}: search space {setting.space['name']} searches {key}, "
+            f"--{key} {(overrides or {})[key]}: search space {setting.space['name']} searches {key}, "
             "so every trial draws it and the value given would not be used; drop the option, or "
             "give a space without that parameter"
         )

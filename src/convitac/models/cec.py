@@ -204,18 +204,24 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         if self.encoder is None:
             assert self.queries is not None
             return self.queries.unsqueeze(0).expand(vision.shape[0], -1, -1)
-        seqs = {"vision": [vision], "touch": [touch], "both": [vision, touch]}[self.conditioning]
+        seqs = {
+            "vision": [("vision", vision)],
+            "touch": [("touch", touch)],
+            "both": [("vision", vision), ("touch", touch)],
+        }[self.conditioning]
         out = []
-        for x in seqs:
+        for modality, x in seqs:
             if self.frames is not None:
                 x = x[:, -self.frames :]  # the last k frames (B, k, 3, H, W)
-            tok = self.encode_frames(rearrange(x, "b n c h w -> (b n) c h w"))  # ((B N), p, Dc)
+            frames = rearrange(x, "b n c h w -> (b n) c h w")
+            tok = self.encode_frames(frames, modality)  # ((B N), p, Dc)
             out.append(rearrange(tok, "(b n) p c -> b (n p) c", b=x.shape[0]))
         return torch.cat(out, 1)
 
     @torch.no_grad()
-    def encode_frames(self, frames: torch.Tensor) -> torch.Tensor:
-        """(M, 3, H, W) single frames -> (M, p, Dc) frozen tokens (resized first if asked).
+    def encode_frames(self, frames: torch.Tensor, modality: str = "vision") -> torch.Tensor:
+        """(M, 3, H, W) single frames of ``modality`` -> (M, p, Dc) frozen tokens (resized first
+        if asked; the modality picks the tower of a two-tower E^c).
 
         Each frame's tokens depend on that frame only, so a stream can compute them once per
         frame and keep them (``p`` is ``P``, or 1 for ``pooled``).
@@ -225,7 +231,7 @@ class ContrastiveEmbeddingConditioning(nn.Module):
             frames = F.interpolate(
                 frames, size=self.image_size, mode="bilinear", antialias=True, align_corners=False
             )
-        tok = self.encoder.forward_tokens(frames)  # (M, P, Dc)
+        tok = self.encoder.forward_tokens(frames, modality)  # (M, P, Dc)
         return tok.mean(1, keepdim=True) if self.cec_tokens == "pooled" else tok
 
     def num_vision_tokens(self, num_tokens: int, vision_frames: int, touch_frames: int) -> int:

@@ -27,6 +27,7 @@ from convitac.models.encoders import pool_tokens
 from convitac.registry import ENCODERS
 
 ARCHS = ("dino_vit", "vit", "resnet")
+TOWERS = ("shared", "separate")  # one E^c for both modalities (the paper), or one per modality
 
 
 class ContrastiveEncoder(nn.Module):
@@ -50,19 +51,24 @@ class ContrastiveEncoder(nn.Module):
         token_grid: int = 4,
         proj_dim: int = 128,
         weights: str | None = None,
+        towers: str = "shared",
         **timm_kwargs: Any,
     ) -> None:
         super().__init__()
         if arch not in ARCHS:
             raise UserError(f"contrastive arch must be one of {ARCHS}, got {arch!r}")
+        if towers not in TOWERS:
+            raise UserError(f"contrastive towers must be one of {TOWERS}, got {towers!r}")
         self.arch = arch
         self.token_grid = token_grid
+        self.towers = towers
         self.config: dict[str, Any] = dict(
             arch=arch,
             timm_name=timm_name,
             img_size=img_size,
             token_grid=token_grid,
             proj_dim=proj_dim,
+            **({"towers": towers} if towers != "shared" else {}),  # a shared E^c's record as before
             **timm_kwargs,
         )
         kwargs: dict[str, Any] = dict(num_classes=0, **timm_kwargs)
@@ -87,42 +93,51 @@ class ContrastiveEncoder(nn.Module):
         hidden = max(proj_dim, self.embed_dim)
         # SimCLR's projection head: Linear-BN-ReLU-Linear. The BatchNorm centres the batch, which
         # matters for ViTs, whose pooled features start out nearly identical across images.
-        self.projector: nn.Module = nn.Sequential(
-            nn.Linear(self.embed_dim, hidden),
-            nn.BatchNorm1d(hidden),
-            nn.ReLU(inplace=True),
-            nn.Linear(hidden, proj_dim),
-        )
+        self.projector: nn.Module = _projector(self.embed_dim, hidden, proj_dim)
+        # One encoder per modality (``towers="separate"``, an option; the paper's E^c is one
+        # encoder for both): the touch tower is built after the shared parts, so a shared E^c's
+        # initial weights are what they were.
+        self.touch_backbone: nn.Module | None = None
+        self.touch_projector: nn.Module | None = None
+        if towers == "separate":
+            self.touch_backbone = _create_backbone(timm_name, weights, kwargs)
+            self.touch_projector = _projector(self.embed_dim, hidden, proj_dim)
 
     @property
     def num_tokens(self) -> int:
         return self.token_grid**2
 
-    def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
-        """(M, 3, H, W) -> (M, P, Dc) tokens on the ``token_grid``.
+    def _backbone(self, modality: str) -> Any:
+        if modality not in ("vision", "touch"):
+            raise ValueError(f"modality must be vision or touch, got {modality!r}")
+        return self.touch_backbone if modality == "touch" and self.touch_backbone else self.backbone
+
+    def forward_tokens(self, x: torch.Tensor, modality: str = "vision") -> torch.Tensor:
+        """(M, 3, H, W) frames of ``modality`` -> (M, P, Dc) tokens on the ``token_grid`` (the
+        modality picks the tower of a two-tower E^c; a shared one ignores it).
 
         Frames of another size than ``img_size`` (CEC's ``image_size`` option) run with the
         position embedding resampled to their grid.
         """
+        backbone = self._backbone(modality)
         if self.arch == "resnet":  # (M, C, h, w) feature map
-            feats = self.backbone.forward_features(x)
+            feats = backbone.forward_features(x)
             if feats.shape[-1] < self.token_grid:
                 feats = nn.functional.interpolate(feats, size=self.token_grid, mode="bilinear")
             feats = nn.functional.adaptive_avg_pool2d(feats, self.token_grid)
             return rearrange(feats, "m c h w -> m (h w) c")
         if x.shape[-1] == self.config["img_size"]:
-            feats, grid = self.backbone.forward_features(x), self.grid
+            feats, grid = backbone.forward_features(x), self.grid
         else:
-            feats, grid = self._features_at(x)
+            feats, grid = self._features_at(x, backbone)
         tokens = feats[:, self.prefix :]  # (M, g*g, Dc)
         return pool_tokens(tokens, grid, self.token_grid)
 
-    def _features_at(self, x: torch.Tensor) -> tuple[torch.Tensor, int]:
+    def _features_at(self, x: torch.Tensor, vit: Any) -> tuple[torch.Tensor, int]:
         """The ViT's ``forward_features`` on frames of another size: same weights, the position
         table resampled (bicubic, as timm's ``resample_abs_pos_embed``) to the frames' grid."""
         from convitac.models.vit import resample_pos_embed
 
-        vit = self.backbone
         patch = int(vit.patch_embed.patch_size[0])
         if x.shape[-1] % patch or x.shape[-2] != x.shape[-1]:
             raise UserError(
@@ -137,9 +152,20 @@ class ContrastiveEncoder(nn.Module):
         t = vit.norm_pre(vit.pos_drop(t + pos))
         return vit.norm(vit.blocks(t)), grid
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(M, 3, H, W) -> (M, proj_dim) projections for NT-Xent."""
-        return self.projector(self.forward_tokens(x).mean(1))
+    def forward(self, x: torch.Tensor, modality: str = "vision") -> torch.Tensor:
+        """(M, 3, H, W) frames of ``modality`` -> (M, proj_dim) projections for NT-Xent."""
+        projector = self.touch_projector if modality == "touch" and self.touch_projector else None
+        return (projector or self.projector)(self.forward_tokens(x, modality).mean(1))
+
+
+def _projector(width: int, hidden: int, out: int) -> nn.Module:
+    """SimCLR's projection head: Linear-BN-ReLU-Linear."""
+    return nn.Sequential(
+        nn.Linear(width, hidden),
+        nn.BatchNorm1d(hidden),
+        nn.ReLU(inplace=True),
+        nn.Linear(hidden, out),
+    )
 
 
 def _create_backbone(timm_name: str, weights: str | None, kwargs: dict[str, Any]) -> nn.Module:
