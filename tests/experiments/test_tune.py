@@ -344,6 +344,7 @@ def test_a_worker_waits_for_the_pretraining_another_worker_is_computing(tmp_path
     (setting,) = seen
     pre = ResultStore(out / "pretrain")
     calls, probed = [], []
+    weights = pre.root / "runs" / "pretrained-by-the-other-worker"  # recorded relative to pre
 
     def other_worker_holds_it(job, root, threads=None):
         calls.append(job.key)
@@ -354,7 +355,7 @@ def test_a_worker_waits_for_the_pretraining_another_worker_is_computing(tmp_path
 
         def finish():
             time.sleep(0.3)
-            pre.put(job.key, {"path": "pretrained-by-the-other-worker"})
+            pre.put(job.key, {"path": str(weights)})
             claim.unlink()
 
         threading.Thread(target=finish).start()
@@ -371,7 +372,7 @@ def test_a_worker_waits_for_the_pretraining_another_worker_is_computing(tmp_path
     )
     assert tune.run_trial(setting, 0, {}, lambda epoch, value: None) == [0.25]
     assert len(calls) == 1  # it waited instead of computing the pretraining a second time
-    assert probed == [("pretrained-by-the-other-worker", ["train", "val"])]  # never test
+    assert probed == [(str(weights), ["train", "val"])]  # never test
 
 
 # ---- hardening 4: a space checked against the config and the model before the first trial -------

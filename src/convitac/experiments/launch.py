@@ -262,7 +262,9 @@ def compute(job: Job, out: Path) -> dict[str, Any]:
 def finished(store: ResultStore, job: Job) -> bool:
     """``job``'s row is in the store and, for a pretraining job, the weights it points to are on
     this machine: a store restored elsewhere (``docs/results/*/cells/``) keeps its Stage-1 rows
-    but not their files, and a cell that needs one then reruns it instead of failing."""
+    but not their files, and a cell that needs one then reruns it instead of failing. The row's
+    ``path`` is relative to the store's folder (an older row's absolute), and
+    :meth:`ResultStore.get` joins it to that folder, not to the working directory."""
     row = store.get(job.key)
     if row is None:
         return False

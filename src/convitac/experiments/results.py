@@ -7,7 +7,9 @@ it held: ``bool`` when its every value is ``True`` or ``False``, ``int`` when ev
 integer, ``float`` when every value is a number (``nan`` and ``inf`` included), and ``str``
 otherwise; a missing value (``""`` or ``None``) is ``None`` in any column. The type is decided
 per column over the whole file, so a column of hashes that happen to be all digits in one row
-stays text, and the caller names the columns that are text whatever they hold (``strings``).
+stays text, and the caller names the columns that are text whatever they hold (``strings``). In
+those named columns only ``""`` is missing: ``None`` there is a name (Table IV's row without
+conditioning), not a value left out.
 """
 
 from __future__ import annotations
@@ -75,4 +77,7 @@ def read_rows(path: str | Path, strings: Iterable[str] = ()) -> list[dict[str, A
         raise DataError(f"{path}: not UTF-8 text ({e.reason} at byte {e.start})") from None
     text = TEXT_COLUMNS | set(strings)
     kinds = {k: str if k in text else column_type(r.get(k) or "" for r in rows) for k in fields}
-    return [{k: _convert(r.get(k) or "", kinds[k]) for k in fields} for r in rows]
+    return [
+        {k: (r.get(k) or None) if k in text else _convert(r.get(k) or "", kinds[k]) for k in fields}
+        for r in rows
+    ]

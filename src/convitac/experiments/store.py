@@ -14,6 +14,12 @@ documentation warns against its locking there; a rename within one directory and
 create are atomic on local and network filesystems alike. A cell's key is the hash of everything
 its result depends on, so two configurations never share a cell.
 
+A pretraining cell's ``path`` (its encoder's weights, under ``runs/``) is written relative to the
+store's folder and read back joined to it (:meth:`ResultStore.put`, :meth:`ResultStore.get`): the
+cells name no machine's folder, and a store copied elsewhere finds its weights where they went.
+A row written before names its weights as the command was given them (absolute, or relative to
+its working directory), and is read that way.
+
 A claim older than ``stale_after`` seconds, or one whose owner process is gone (same host), is
 taken over: a worker killed mid-cell leaves its cell to the next. A damaged cell file (a partial
 copy, a disk error) is reported by :meth:`ResultStore.damaged` and treated as missing, so the
@@ -62,7 +68,19 @@ class ResultStore:
             self._damaged[key] = f"{path}: not a result of cell {key}"
             return None
         self._damaged.pop(key, None)  # repaired since (recomputed by another worker)
+        weights = row.get("path")
+        if isinstance(weights, str) and weights and not Path(weights).is_absolute():
+            row["path"] = self._resolve(weights)
         return row
+
+    def _resolve(self, path: str) -> str:
+        """A row's relative ``path``: joined to the store's folder, as :meth:`put` writes it; a
+        row written before that named it relative to its working directory, which is taken
+        where only that one exists (the store's own machine, run from the same directory)."""
+        mine = self.root / path
+        if not mine.exists() and Path(path).exists():
+            return path
+        return str(mine)
 
     def __contains__(self, key: str) -> bool:
         return self.get(key) is not None
@@ -82,8 +100,11 @@ class ResultStore:
 
     # ---- writing ----------------------------------------------------------------------------
     def put(self, key: str, row: dict[str, Any]) -> Path:
-        """Write cell ``key`` atomically (temporary file in the same folder, then rename)."""
+        """Write cell ``key`` atomically (temporary file in the same folder, then rename); its
+        ``path`` is written relative to the store's folder (:meth:`relative`)."""
         row = {**row, "cell": key}
+        if isinstance(row.get("path"), str | Path) and str(row["path"]):
+            row["path"] = self.relative(row["path"])
         path = self.cells / f"{key}.json"
         tmp = self._private(self.cells, key, "tmp")
         with tmp.open("w") as fh:
@@ -93,6 +114,24 @@ class ResultStore:
         os.replace(tmp, path)
         self._damaged.pop(key, None)
         return path
+
+    def relative(self, path: str | Path) -> str:
+        """``path`` (absolute, or relative to the working directory) relative to the store's
+        folder, as :meth:`get` reads it back: ``..`` steps where it lies outside, absolute only on
+        another drive (Windows), which no relative path reaches."""
+        p = Path(path)
+        if not p.is_absolute():
+            p = Path.cwd() / p  # as the writer named it: relative to its working directory
+        root = Path.cwd() / self.root
+        for a, b in ((p, root), (p.resolve(), root.resolve())):
+            try:
+                return a.relative_to(b).as_posix()
+            except ValueError:
+                continue
+        try:
+            return Path(os.path.relpath(p, root)).as_posix()
+        except ValueError:
+            return str(p)
 
     # ---- claims -----------------------------------------------------------------------------
     def _claim_file(self, key: str) -> Path:

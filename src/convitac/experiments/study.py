@@ -475,13 +475,15 @@ def _write_meta(
     tuned: dict[str, Any] | None = None,
 ) -> None:
     """``study.json``: what was run, by which command and code, when (and, with ``--tuned DIR``,
-    the space each variant took)."""
+    the space each variant took); its paths relative to the project, as a user there would type
+    them (:mod:`~convitac.experiments.paths`)."""
     import torch
 
+    from convitac.experiments.paths import relative_command, relative_text, relative_values
     from convitac.version import __version__
 
     meta = {
-        "command": command,
+        "command": relative_command(command),
         "started": started[0],
         "finished": datetime.now().isoformat(timespec="seconds"),
         "version": __version__,
@@ -491,11 +493,11 @@ def _write_meta(
         "seeds": list(seeds),
         "label_fractions": list(fractions),
         "data_sizes": list(sizes),
-        "tuned": tuned,
+        "tuned": relative_values(tuned),
         "reference": reference,
         "hypotheses": [f"{a} - {b}" for a, b in family],
-        "config": cfg.to_dict(),
-        "damaged_cells": damaged,
+        "config": relative_values(cfg.to_dict()),
+        "damaged_cells": {k: relative_text(v) for k, v in damaged.items()},
     }
     (out / "study.json").write_text(json.dumps(meta, indent=2, default=str))
 

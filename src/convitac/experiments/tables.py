@@ -738,9 +738,11 @@ def _readme(
     import torch
 
     from convitac.engine.loop import git_sha
+    from convitac.experiments.paths import relative_command, relative_values
     from convitac.version import __version__
 
     finished = store.rows()
+    over = relative_values(over)  # the README's paths as typed in the project
     cell_s = sum(float(r["wall_s"]) for r in finished.values())
     lines = [
         f"# Tables {', '.join(str(s['id']) for s in specs)} on `{data}` (budget `{budget_name}`)",
@@ -748,7 +750,7 @@ def _readme(
         "Command:",
         "",
         "```",
-        command
+        relative_command(command)
         or f"convitac tables --table {' '.join(str(s['id']) for s in specs)} --data {data} "
         f"--seeds {' '.join(map(str, seeds))} --budget {budget_name}",
         "```",

@@ -721,7 +721,11 @@ def _workers(setting: Setting, launch: Launch) -> None:
 def write_outputs(
     setting: Setting, base_name: str, over: dict[str, Any], budget_name: str, command: str | None
 ) -> dict[str, Any]:
-    """``best.yaml``, ``best.json``, ``trials.csv``, ``history.png``, ``importances.png``."""
+    """``best.yaml``, ``best.json``, ``trials.csv``, ``history.png``, ``importances.png``; their
+    paths (the command's, the storage's, the configuration's files) relative to the project
+    (:mod:`~convitac.experiments.paths`)."""
+    from convitac.experiments.paths import relative_command, relative_storage, relative_values
+
     optuna = optuna_module()
     study = open_study(setting)
     space = setting.space
@@ -734,7 +738,7 @@ def write_outputs(
     best = max(complete, key=lambda t: (t.value, -t.number))
     overrides = dict(best.params)
     cfg = setting.trial_config(overrides, setting.seeds[0])
-    saved = cfg.to_dict()
+    saved = relative_values(cfg.to_dict())
     for key in PLACEMENT:
         saved["run"].pop(key, None)
     header = (
@@ -770,15 +774,15 @@ def write_outputs(
         "budget": budget_name,
         "preset": base_name,
         "task": setting.base["data"]["task"],
-        "preset_overrides": over,
+        "preset_overrides": relative_values(over),
         "pruner": setting.pruner,
         "prune_after": setting.prune_after,
         "sampler": f"TPE (seed {setting.sampler_seed} + worker index, + a joining worker's "
         "trial count)",
         "startup_trials": setting.startup,
         "study_name": setting.study_name,
-        "storage": setting.storage,
-        "command": command,
+        "storage": relative_storage(setting.storage),
+        "command": relative_command(command),
         "trial_s": sum(float(t.user_attrs.get("wall_s", 0.0)) for t in done),
     }
     (folder / "best.json").write_text(json.dumps(info, indent=2, default=str))

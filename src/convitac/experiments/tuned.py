@@ -151,7 +151,10 @@ def tuned_note(
     """The Markdown that says which tuned space each row (or study variant) took, and which none;
     ``tasks`` (the columns' or the study's) are compared with the task each space was searched
     on, so a column that takes another task's configuration says so."""
-    lines = ["", f"Tuned configurations from `{tuned}` (`convitac tune`, val only):", ""]
+    from convitac.experiments.paths import relative_to_project
+
+    where = relative_to_project(tuned)  # as typed in the project, whatever was given
+    lines = ["", f"Tuned configurations from `{where}` (`convitac tune`, val only):", ""]
     for s in spaces:
         on = f" on `{s['task']}`" if s.get("task") else ""
         lines.append(

@@ -41,7 +41,7 @@ synthetic:
   jitter: 0.25
   nuisance: 1.0
   urdf_share: 0.25
-  cache: /work/out/simcache
+  cache: runs/simcache
   workers: 2
   noise: 0.03
   label_noise: 0.1
