@@ -42,9 +42,9 @@ def check_model(cfg: Config, command: str, contrastive: str | Path | None = None
     baseline = base_name(cfg.model.name)
     size = cfg.data.image_size
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}
-    from convitac.engine.pretrain import towers_of
+    from convitac.models.contrastive import tower_kwargs
 
-    towers = towers_of(cfg)
+    towers = tower_kwargs(cfg.contrastive.towers)
     with torch.random.fork_rng(devices=[]):  # the caller's random state is left as it was
         if command == "pretrain" and baseline not in SSL_BASELINES:
             if baseline:

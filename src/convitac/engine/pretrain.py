@@ -43,6 +43,7 @@ from convitac.errors import UserError
 from convitac.losses.contrastive import DINOLoss
 from convitac.losses.ntxent import NTXentLoss
 from convitac.models import create_contrastive_encoder
+from convitac.models.contrastive import tower_kwargs
 
 ENCODER_FILE = "contrastive_encoder.safetensors"
 
@@ -256,12 +257,6 @@ STAGE1_EXTRA = (
     "val_top1_captured",
     "val_label_captured",
 )
-
-
-def towers_of(cfg: Config) -> dict[str, str]:
-    """``{"towers": "separate"}`` for a two-tower E^c, else nothing (a shared E^c is built as
-    it always was)."""
-    return {"towers": cfg.contrastive.towers} if cfg.contrastive.towers != "shared" else {}
 
 
 class Pairs:
@@ -487,7 +482,7 @@ def pretrain(cfg: Config, splits: dict[str, Any] | None = None) -> dict[str, Any
     size = int(train[0]["vision"].shape[-1])
     grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}  # E^c's 16 tokens
     encoder = create_contrastive_encoder(
-        c.encoder, img_size=size, weights=c.weights, **grid, **towers_of(cfg)
+        c.encoder, img_size=size, weights=c.weights, **grid, **tower_kwargs(c.towers)
     )
     run_dir = RunDir(cfg, "pretrain", fabric)  # after data and encoder are validated
     with replacing(run_dir):

@@ -222,10 +222,13 @@ def contrastive_encoder_for(cfg: Config, contrastive: str | Path | None, img_siz
         torch.manual_seed(cfg.run.seed + 1_000_003)
         if source == "random_frozen":
             grid = {"token_grid": cfg.model.token_grid} if cfg.model.token_grid else {}
-            from convitac.engine.pretrain import towers_of
+            from convitac.models.contrastive import tower_kwargs
 
             return create_contrastive_encoder(
-                cfg.contrastive.encoder, img_size=img_size, **grid, **towers_of(cfg)
+                cfg.contrastive.encoder,
+                img_size=img_size,
+                **grid,
+                **tower_kwargs(cfg.contrastive.towers),
             )
         if contrastive is None:
             raise UserError(

@@ -446,7 +446,6 @@ def untuned_params(setting: Setting) -> dict[str, Any]:
     import inspect
 
     from convitac.config import iter_fields
-
     from convitac.models import create_model  # noqa: F401  (registers every family)
     from convitac.registry import MODELS
 

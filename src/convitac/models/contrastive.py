@@ -158,6 +158,12 @@ class ContrastiveEncoder(nn.Module):
         return (projector or self.projector)(self.forward_tokens(x, modality).mean(1))
 
 
+def tower_kwargs(towers: str) -> dict[str, str]:
+    """``{"towers": "separate"}`` for a two-tower E^c, else nothing: a shared E^c is built (and
+    recorded) as it always was."""
+    return {"towers": towers} if towers != "shared" else {}
+
+
 def _projector(width: int, hidden: int, out: int) -> nn.Module:
     """SimCLR's projection head: Linear-BN-ReLU-Linear."""
     return nn.Sequential(
