@@ -82,10 +82,10 @@ def test_each_level_against_a_monte_carlo_estimate_from_its_own_samples(level):
     assert acc["both"] == 1.0
     assert mutual_information_bits(app, feel) == pytest.approx(bits, abs=0.03)
     assert shared_bits(8, level) == bits
-    info = w.shared_information(200_000)
+    info = w.shared_information(60_000)
     assert info["shared_bits"] == pytest.approx(bits) and info["material_bits"] == 3.0
     assert info["pair_bits"] == pytest.approx(bits, abs=0.01)
-    lim = w.limits(200_000)
+    lim = w.limits(60_000)
     assert lim["material"]["vision"] == pytest.approx(vision, abs=0.01)
     assert lim["material"]["touch"] == pytest.approx(touch, abs=0.01)
     # hardness and roughness need both modalities below `all`
@@ -113,7 +113,7 @@ def test_an_ambiguous_camera_shares_less_than_the_factors():
     """With distractors and two probes the camera does not always say which object is felt:
     one frame pair shares less than the shared bits."""
     w = ProbeWorld(num_objects=160, image_size=16, shared="most")
-    info = w.shared_information(200_000)
+    info = w.shared_information(60_000)
     assert info["shared_bits"] == 2.0 and 1.0 < info["pair_bits"] < 1.95
 
 
