@@ -163,7 +163,7 @@ def test_negative_seeds_are_refused_by_the_parser(tmp_path, capsys, command):
     with pytest.raises(SystemExit) as e:
         main([*command, "--seeds", "-1", "--out", str(tmp_path / "o")])
     assert e.value.code == 2
-    assert "expected a seed (an integer from 0 to 4294967295), got -1" in capsys.readouterr().err
+    assert "expected a seed: an integer from 0 to 4294967295, got -1" in capsys.readouterr().err
 
 
 # ---- explain: refusals with the value named -----------------------------------------------------

@@ -336,7 +336,7 @@ def register(cmds: Commands) -> None:
         help="epochs every trial trains before the pruner may stop it (default 10: the first "
         "epochs of a ViT are noise around chance)",
     )
-    p.add_argument("--sampler-seed", type=int, default=0, help="the TPE sampler's seed")
+    p.add_argument("--sampler-seed", type=seed_int, default=0, help="the TPE sampler's seed")
     p.add_argument(
         "--startup-trials",
         type=positive_int,

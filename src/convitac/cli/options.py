@@ -99,26 +99,26 @@ def config_from_args(args: argparse.Namespace, extra: Sequence[str]) -> Config:
     return validate(cfg)
 
 
-def positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1 (else a usage error naming the value)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
+def int_in(low: int, high: int | None = None, what: str = "an integer") -> Any:
+    """An argparse type: an integer in ``[low, high]`` (else a usage error naming the value)."""
+    want = f"{what} >= {low}" if high is None else f"{what} from {low} to {high}"
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {want}, got {text!r}") from None
+        if value < low or (high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {want}, got {value}")
+        return value
+
+    parse.__name__ = f"int_in_{low}_{high}"
+    return parse
 
 
-def count_int(text: str) -> int:
-    """An argparse type: an integer >= 0 (else a usage error naming the value)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
+positive_int = int_in(1)  # counts of one or more: epochs, trials, samples
+count_int = int_in(0)  # counts that may be 0: rows shown
+seed_int = int_in(0, 2**32 - 1, "a seed: an integer")  # numpy's and Fabric's range
 
 
 def share_float(text: str) -> float:
@@ -131,21 +131,6 @@ def share_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text!r}") from None
     if not (math.isfinite(value) and 0 < value <= 1):
         raise argparse.ArgumentTypeError(f"expected a number in (0, 1], got {text}")
-    return value
-
-
-def seed_int(text: str) -> int:
-    """An argparse type: a seed, an integer in [0, 2**32 - 1] (numpy's and Fabric's range)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"expected a seed (an integer >= 0), got {text!r}"
-        ) from None
-    if not 0 <= value <= 2**32 - 1:
-        raise argparse.ArgumentTypeError(
-            f"expected a seed (an integer from 0 to 4294967295), got {value}"
-        )
     return value
 
 
