@@ -129,6 +129,8 @@ CURVE_FIELDS = [
     "val_nt_xent_chance",
     "val_top1",
     "val_label_top1",
+    "val_perm_p",
+    "val_captured",
 ]
 
 
@@ -146,6 +148,8 @@ def stage1_curves(out: Path) -> list[dict]:
                     "val_nt_xent_chance": round(float(e["val_nt_xent_chance"]), 4),
                     "val_top1": round(float(e["val_top1"]), 4),
                     "val_label_top1": _round(e.get("val_label_top1")),
+                    "val_perm_p": _round(e.get("val_perm_p")),
+                    "val_captured": _round(e.get("val_captured")),
                 })  # fmt: skip
     return rows
 
@@ -198,15 +202,16 @@ def main() -> None:
     print(
         "| out | seed | run | batch | steps | epochs | NT-Xent, first epoch | last epoch "
         "| chance ln(2B-1) | val NT-Xent | val chance ln(2N-1) | val top-1 | val same-label top-1 "
-        "(chance) | not trained |"
+        "(chance) | permutation p | ceiling captured (NT-Xent) | not trained |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(
             f"| {r['out']} | {r['seed']} | {r['run']} | {r['batch_size']} | {r['steps']} "
             f"| {r['epochs']} | {r['first_loss']:.3f} | {r['last_loss']:.3f} | {r['chance']:.3f} "
             f"| {r['val_nt_xent']} | {r['val_chance']} | {r['val_top1']} "
-            f"| {r['val_label_top1']} ({r['val_label_chance']}) | {r['not_trained']} |"
+            f"| {r['val_label_top1']} ({r['val_label_chance']}) | {r.get('val_perm_p', '')} "
+            f"| {r.get('val_captured', '')} | {r['not_trained']} |"
         )
     if args.csv:
         with args.csv.open("w", newline="") as f:
