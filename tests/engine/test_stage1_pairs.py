@@ -100,3 +100,34 @@ def test_pretrain_and_train_with_two_towers(tmp_path, capsys):
     assert main(["pretrain", *T, *out, "--run.name", "p3", "--contrastive.towers", "separate",
                  "--contrastive.dino_epochs", "1"]) == 2  # fmt: skip
     assert "two: set contrastive.dino_epochs 0" in capsys.readouterr().err
+
+
+def test_a_two_tower_encoders_retrieval_is_scored_on_its_projections():
+    """Its towers' tokens live in two spaces; the projections are the one space training aligns.
+    Here the touch tower gives the negated tokens of the vision tower and its projector undoes
+    the sign: every pair is found in the projections, none would be among the tokens."""
+    import copy
+
+    import torch
+
+    from convitac.data.worlds.procedural import SyntheticWorld
+    from convitac.engine.pretrain import stage1_val_score
+    from convitac.models import create_contrastive_encoder
+    from tests.engine.test_stage1_val import _Fabric, _Pre
+
+    torch.manual_seed(0)
+    enc = create_contrastive_encoder("test_vit", img_size=32, towers="separate")
+    enc.touch_backbone = copy.deepcopy(enc.backbone)
+    with torch.no_grad():
+        enc.touch_backbone.norm.weight.neg_()
+        enc.touch_backbone.norm.bias.neg_()
+        enc.touch_projector = copy.deepcopy(enc.projector)
+        enc.touch_projector[0].weight.neg_()
+    world = SyntheticWorld(num_objects=24, image_size=32, vision_frames=2, touch_frames=2, seed=3)
+    ds = world.generate(48)
+    ds.touch[:] = ds.vision  # each touch frame is its camera frame
+    x = torch.rand(2, 3, 32, 32)
+    enc.eval()
+    assert torch.allclose(enc.forward_tokens(x, "touch"), -enc.forward_tokens(x, "vision"))
+    score = stage1_val_score(enc, ds, _Pre(), _Fabric(), 0.1, 16)
+    assert score["val_top1"] == 1.0

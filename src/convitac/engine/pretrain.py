@@ -174,7 +174,8 @@ def stage1_val_score(
       queries are made of), each modality standardised over the val set (its own offset and
       scale removed, as the projector's BatchNorm and the attention's projections can), cosine
       similarity: the share of samples whose paired frame of the other modality is the nearest,
-      both directions averaged; chance ``val_top1_chance`` = 1 / N;
+      both directions averaged; chance ``val_top1_chance`` = 1 / N (a two-tower E^c's towers
+      give tokens in two spaces: its retrieval is scored on the projections, the one space);
     - with ``task`` (a task the val samples are labelled for): ``val_label_top1``, the same
       retrieval counted as found when the nearest frame has the sample's label (over the
       labelled samples), chance ``val_label_chance`` = the sum of squared class shares. The
@@ -213,8 +214,13 @@ def stage1_val_score(
     heads = {"v": raw.projector, "t": getattr(raw, "touch_projector", None) or raw.projector}
     z = {k: copy.deepcopy(heads[k]).train()(x).float() for k, x in f.items()}
     n = f["v"].shape[0]
+    # Retrieval compares a camera frame with the touch frames in one space: a shared E^c's pooled
+    # tokens (what CEC reads); a two-tower E^c's towers put their tokens in two spaces, and only
+    # the projections are trained into one, so it is scored there.
+    space = z if getattr(raw, "touch_backbone", None) is not None else f
     std = {
-        k: (x.float() - x.float().mean(0)) / x.float().std(0).clamp_min(1e-6) for k, x in f.items()
+        k: (x.float() - x.float().mean(0)) / x.float().std(0).clamp_min(1e-6)
+        for k, x in space.items()
     }
     out = {
         "val_nt_xent": float(NTXentLoss(temperature)(z["v"], z["t"])),

@@ -1,0 +1,68 @@
+"""Score saved Stage-1 encoders on their own val split again, with the current val score.
+
+    python benchmarks/stage1_rescore.py runs/align-s1/all-vit2-12k-s* --csv rescored.csv
+
+Each argument is a ``convitac pretrain`` run directory: its ``config.yaml`` rebuilds the data
+(the same world, split and frame rule), its ``contrastive_encoder.safetensors`` is loaded, and
+:func:`convitac.engine.pretrain.stage1_val_score` scores it with the permutation test and, on a
+synthetic world, the world's ceiling. For runs scored before a change of the val score (e.g. a
+two-tower encoder's retrieval, now on its projections). Prints one Markdown row per run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+from convitac.config import config_from_dict
+from convitac.data import create_dataset
+from convitac.data.preprocess import from_config
+from convitac.engine.checkpoint import load_encoder
+from convitac.engine.pretrain import STAGE1_PERMUTATIONS, stage1_val_score, world_ceiling
+from convitac.engine.saved import run_config
+
+KEYS = ["val_nt_xent", "val_nt_xent_chance", "val_perm_p", "val_captured", "val_top1",
+        "val_top1_captured", "val_label_top1", "val_label_captured"]  # fmt: skip
+
+
+class _Local:
+    """The device placement ``stage1_val_score`` asks of Fabric, on this process's CPU."""
+
+    def to_device(self, x):  # type: ignore[no-untyped-def]
+        return x
+
+
+def rescore(run: Path) -> dict[str, object]:
+    cfg = config_from_dict(run_config(run))
+    splits = create_dataset(cfg)
+    encoder = load_encoder(run).eval()
+    pre = from_config(cfg.data, splits["train"])
+    c = cfg.contrastive
+    score = stage1_val_score(
+        encoder, splits["val"], pre, _Local(), c.temperature, c.batch_size, cfg.data.task,
+        frame=c.frame, permutations=STAGE1_PERMUTATIONS, ceiling=world_ceiling(cfg, splits["val"]),
+    )  # fmt: skip
+    return {"run": run.name, "seed": cfg.run.seed, **{k: score.get(k) for k in KEYS}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("runs", nargs="+", type=Path)
+    ap.add_argument("--csv", type=Path, help="also write the rows here")
+    args = ap.parse_args()
+    rows = [rescore(r) for r in args.runs]
+    print("| run | seed | " + " | ".join(KEYS) + " |")
+    print("|---|---|" + "---|" * len(KEYS))
+    for r in rows:
+        cells = [f"{r[k]:.4f}" if isinstance(r[k], float) else str(r[k]) for k in KEYS]
+        print(f"| {r['run']} | {r['seed']} | " + " | ".join(cells) + " |")
+    if args.csv:
+        with args.csv.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=["run", "seed", *KEYS])
+            w.writeheader()
+            w.writerows(rows)
+
+
+if __name__ == "__main__":
+    main()
