@@ -60,6 +60,7 @@ nav:
       - The CEC default: reports/cec-default.md
       - Fair comparison: reports/fair-comparison.md
       - Modality use: reports/modality-use.md
+      - Alignment: reports/alignment.md
   - Explain: explain.md
   - Use a trained model: deploy.md
   - On a robot: on-a-robot.md
