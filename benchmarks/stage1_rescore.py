@@ -7,6 +7,12 @@ Each argument is a ``convitac pretrain`` run directory: its ``config.yaml`` rebu
 :func:`convitac.engine.pretrain.stage1_val_score` scores it with the permutation test and, on a
 synthetic world, the world's ceiling. For runs scored before a change of the val score (e.g. a
 two-tower encoder's retrieval, now on its projections). Prints one Markdown row per run.
+
+``--image-size N`` scores the encoder on frames resized to N px first, as CEC feeds its frozen
+E^c when ``model.cec_image_size`` is N (bilinear with antialiasing, the position table resampled):
+the resolution shift of the cheap CEC, measured on Stage 1's own val score.
+
+    python benchmarks/stage1_rescore.py runs/align-s1/most-vit2-12k-s* --image-size 32
 """
 
 from __future__ import annotations
@@ -14,6 +20,8 @@ from __future__ import annotations
 import argparse
 import csv
 from pathlib import Path
+
+import torch.nn.functional as F
 
 from convitac.config import config_from_dict
 from convitac.data import create_dataset
@@ -33,33 +41,59 @@ class _Local:
         return x
 
 
-def rescore(run: Path) -> dict[str, object]:
+def resized(encoder, size: int):  # type: ignore[no-untyped-def]
+    """``encoder`` reading every frame resized to ``size`` px first (CEC's ``encode_frames``)."""
+    tokens = encoder.forward_tokens
+
+    def forward_tokens(x, modality="vision"):  # type: ignore[no-untyped-def]
+        if x.shape[-1] != size:
+            x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
+        return tokens(x, modality)
+
+    encoder.forward_tokens = forward_tokens
+    return encoder
+
+
+def rescore(run: Path, sizes: list[int | None]) -> list[dict[str, object]]:
+    """One row per size of ``sizes`` (``None``: the frames as the data give them)."""
     cfg = config_from_dict(run_config(run))
     splits = create_dataset(cfg)
-    encoder = load_encoder(run).eval()
     pre = from_config(cfg.data, splits["train"])
     c = cfg.contrastive
-    score = stage1_val_score(
-        encoder, splits["val"], pre, _Local(), c.temperature, c.batch_size, cfg.data.task,
-        frame=c.frame, permutations=STAGE1_PERMUTATIONS, ceiling=world_ceiling(cfg, splits["val"]),
-    )  # fmt: skip
-    return {"run": run.name, "seed": cfg.run.seed, **{k: score.get(k) for k in KEYS}}
+    ceiling = world_ceiling(cfg, splits["val"])
+    rows = []
+    for size in sizes:
+        encoder = load_encoder(run).eval()
+        if size is not None:
+            encoder = resized(encoder, size)
+        score = stage1_val_score(
+            encoder, splits["val"], pre, _Local(), c.temperature, c.batch_size, cfg.data.task,
+            frame=c.frame, permutations=STAGE1_PERMUTATIONS, ceiling=ceiling,
+        )  # fmt: skip
+        shown = size or cfg.data.image_size
+        rows.append({"run": run.name, "seed": cfg.run.seed, "image_size": shown,
+                     **{k: score.get(k) for k in KEYS}})  # fmt: skip
+    return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path)
     ap.add_argument("--csv", type=Path, help="also write the rows here")
+    ap.add_argument(
+        "--image-size", type=int, nargs="+", default=[None],
+        help="score on frames resized to each of these sizes (CEC's model.cec_image_size)",
+    )  # fmt: skip
     args = ap.parse_args()
-    rows = [rescore(r) for r in args.runs]
-    print("| run | seed | " + " | ".join(KEYS) + " |")
-    print("|---|---|" + "---|" * len(KEYS))
+    rows = [row for r in args.runs for row in rescore(r, args.image_size)]
+    print("| run | seed | image_size | " + " | ".join(KEYS) + " |")
+    print("|---|---|---|" + "---|" * len(KEYS))
     for r in rows:
         cells = [f"{r[k]:.4f}" if isinstance(r[k], float) else str(r[k]) for k in KEYS]
-        print(f"| {r['run']} | {r['seed']} | " + " | ".join(cells) + " |")
+        print(f"| {r['run']} | {r['seed']} | {r['image_size']} | " + " | ".join(cells) + " |")
     if args.csv:
         with args.csv.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=["run", "seed", *KEYS])
+            w = csv.DictWriter(fh, fieldnames=["run", "seed", "image_size", *KEYS])
             w.writeheader()
             w.writerows(rows)
 
