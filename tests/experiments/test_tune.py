@@ -1,5 +1,6 @@
 """convitac tune: trials on val only, resumable after kill -9, shared by workers, best.yaml true."""
 
+import csv
 import json
 import os
 import signal
@@ -77,6 +78,12 @@ def test_best_yaml_reproduces_its_trial_and_test_is_never_read(tmp_path, monkeyp
             assert "train.augment_strength" not in t.params  # a conditional parameter
     for f in ("best.yaml", "best.json", "trials.csv", "history.png", "importances.png"):
         assert (out / "tiny" / f).stat().st_size > 0, f
+    # every epoch's val accuracy of every trial, as the storage holds it
+    steps = list(csv.DictReader((out / "tiny" / "intermediate.csv").open()))
+    assert len(steps) == sum(len(t.intermediate_values) for t in study.trials)
+    for row in steps:
+        t = study.trials[int(row["number"])]
+        assert float(row["value"]) == pytest.approx(t.intermediate_values[int(row["step"])])
     from convitac.engine.train import train
 
     cfg = build_config(str(out / "tiny" / "best.yaml"), {"run.out_dir": str(tmp_path / "again")})

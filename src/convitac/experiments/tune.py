@@ -32,7 +32,9 @@ again when a worker on that host starts; nothing finished is computed twice.
 Outputs per space, in ``OUT/SPACE/``: ``best.yaml`` (the best trial's whole configuration, a
 preset ``train --config`` reads), ``best.json`` (its overrides, value, trial and budget, which
 ``study --tuned`` and ``tables --tuned`` read, :mod:`~convitac.experiments.tuned`),
-``trials.csv``, ``history.png`` and ``importances.png``.
+``trials.csv``, ``intermediate.csv`` (every trial's val accuracy at each epoch it reported, what
+the pruner saw), ``history.png`` and ``importances.png``: with ``trials.csv`` the whole record
+of the search, so a folder committed without its storage still holds every number it made.
 """
 
 from __future__ import annotations
@@ -720,9 +722,9 @@ def _workers(setting: Setting, launch: Launch) -> None:
 def write_outputs(
     setting: Setting, base_name: str, over: dict[str, Any], budget_name: str, command: str | None
 ) -> dict[str, Any]:
-    """``best.yaml``, ``best.json``, ``trials.csv``, ``history.png``, ``importances.png``; their
-    paths (the command's, the storage's, the configuration's files) relative to the project
-    (:mod:`~convitac.experiments.paths`)."""
+    """``best.yaml``, ``best.json``, ``trials.csv``, ``intermediate.csv``, ``history.png``,
+    ``importances.png``; their paths (the command's, the storage's, the configuration's files)
+    relative to the project (:mod:`~convitac.experiments.paths`)."""
     from convitac.experiments.paths import relative_command, relative_storage, relative_values
 
     optuna = optuna_module()
@@ -786,6 +788,7 @@ def write_outputs(
     }
     (folder / "best.json").write_text(json.dumps(info, indent=2, default=str))
     _write_trials(study, folder / "trials.csv")
+    _write_intermediate(study, folder / "intermediate.csv")
     _plots(study, folder)
     return info
 
@@ -802,6 +805,16 @@ def _write_trials(study: Any, path: Path) -> None:
                  t.user_attrs.get("wall_s"), t.user_attrs.get("error", ""),
                  *[t.params.get(k) for k in keys]]
             )  # fmt: skip
+
+
+def _write_intermediate(study: Any, path: Path) -> None:
+    """One row per trial and reported epoch: ``number, state, step, value``."""
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["number", "state", "step", "value"])
+        for t in study.get_trials(deepcopy=False):
+            for step, value in sorted(t.intermediate_values.items()):
+                w.writerow([t.number, t.state.name, step, value])
 
 
 def _plots(study: Any, folder: Path) -> None:
