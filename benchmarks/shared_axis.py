@@ -5,9 +5,9 @@ read together.
         runs/align-study/most runs/align-study/all --out docs/results/alignment-study
 
 Writes ``axis.csv``, ``axis.md`` and ``axis.png`` (:mod:`convitac.experiments.axis`): test
-accuracy per level, what Stage 1 captured of each level's ceiling, and the declared hypotheses
-(``cec - no_cec``, ``cec - random_frozen``, ``cec - learned`` by default) at every level and
-labelled share, Holm-adjusted as one family. The studies must differ in ``synthetic.shared`` only.
+accuracy per level, what Stage 1 captured of each level's ceiling, and the hypotheses the
+studies declared (or ``--hypotheses``) at every level and labelled share, Holm-adjusted as one
+family. The studies must differ in ``synthetic.shared`` only.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import argparse
 import sys
 
 from convitac.errors import UserError
-from convitac.experiments.axis import HYPOTHESES, combine
+from convitac.experiments.axis import combine
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,18 +24,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("studies", nargs="+", help="study directories, one per synthetic.shared level")
     ap.add_argument("--out", required=True, help="folder for axis.csv, axis.md, axis.png")
     ap.add_argument(
-        "--hypotheses", nargs="+", default=["-".join(h) for h in HYPOTHESES],
-        help="A-B each, the Holm family at every level and labelled share",
+        "--hypotheses", nargs="+",
+        help="A-B each, the Holm family at every level and labelled share (default: the ones "
+        "the studies declared, the same at every level)",
     )  # fmt: skip
     args = ap.parse_args(argv)
-    hyps = []
-    for h in args.hypotheses:
-        a, sep, b = h.partition("-")
-        if not sep or not a or not b:
-            ap.error(f"--hypotheses: {h!r} is not A-B")
-        hyps.append((a, b))
     try:
-        result = combine(args.studies, args.out, hyps)
+        result = combine(args.studies, args.out, args.hypotheses)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

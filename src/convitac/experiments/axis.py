@@ -9,9 +9,12 @@ one level has paid for being looked for at all of them. Beside the gains it repo
 captured of each level's ceiling (the encoders the ``cec`` variants condition on), since a level
 whose Stage 1 did not align cannot show what CEC does with an alignment.
 
-The studies must differ in ``synthetic.shared`` only (every other option of their resolved
-configurations equal) and share their variants' names: otherwise the levels would differ in more
-than the axis and the comparison would not be one.
+The studies must differ in ``synthetic.shared`` only: their resolved configurations equal but for
+the options that only place or pace a run (and the per-seed ones a study sets itself), the same
+variants defined the same way, the same labelled shares, tuned spaces and hypotheses, and one
+world size each. Otherwise the levels would differ in more than the axis. A comparison the
+studies cannot make (a variant or share missing at a level) is listed, not dropped, and counts in
+no family.
 
 Outputs in ``out``: ``axis.csv`` (one row per level, labelled share and hypothesis), ``axis.md``
 (the tables) and ``axis.png`` (the gains against shared bits, one panel per labelled share, each
@@ -20,7 +23,6 @@ seed drawn; the last panel Stage 1's captured share per level).
 
 from __future__ import annotations
 
-import copy
 import csv
 import json
 import math
@@ -31,14 +33,16 @@ from typing import Any
 from convitac.errors import UserError
 from convitac.experiments.stats import holm, mean_std, paired
 
-HYPOTHESES: tuple[tuple[str, str], ...] = (
-    ("cec", "no_cec"),
-    ("cec", "random_frozen"),
-    ("cec", "learned"),
-)
+# Options that place or pace a run, or that the study sets per seed: not part of what a level is.
+IGNORED = {
+    "synthetic.shared", "synthetic.cache", "synthetic.workers", "synthetic.seed",
+    "data.num_workers", "data.split_seed", "data.cache",
+    "run.out_dir", "run.name", "run.progress", "run.threads", "run.resume", "run.overwrite",
+    "run.log_every", "run.ckpt_every", "run.accelerator", "run.devices", "run.seed",
+}  # fmt: skip
 AXIS_COLUMNS = [
     "level", "shared_bits", "label_fraction", "hypothesis", "seeds", "mean", "low", "high",
-    "wins", "ties", "losses", "p", "holm_p",
+    "wins", "ties", "losses", "p", "holm_p", "missing",
 ]  # fmt: skip
 
 
@@ -49,7 +53,8 @@ def _flat(cfg: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def read_level(study: str | Path) -> dict[str, Any]:
-    """One study of the axis: ``{"dir", "level", "bits", "config", "variants", "rows"}``."""
+    """One study of the axis: ``{"dir", "level", "bits", "config", "variants", "meta", "rows"}``
+    (``variants``: name -> its overrides, as the study recorded them)."""
     from convitac.data.worlds.materials import shared_bits
     from convitac.experiments.study import read_results
 
@@ -63,12 +68,18 @@ def read_level(study: str | Path) -> dict[str, Any]:
         cfg = meta["config"]
         synthetic = cfg["synthetic"]
         dataset = cfg["data"]["dataset"]
+        variants = dict(meta["variants"])
     except (ValueError, KeyError, TypeError) as e:
         raise UserError(f"{meta_path}: not a study's record ({e})") from None
     if dataset != "synthetic":
         raise UserError(
             f"{study}: data.dataset is {dataset!r}; the shared-information axis is a synthetic "
             "world's (synthetic.shared)"
+        )
+    if len(meta.get("data_sizes") or []) > 1:
+        raise UserError(
+            f"{meta_path}: a data-scaling study (--data-sizes {meta['data_sizes']}); the axis "
+            "reads one world size per level: run each level at one size"
         )
     level = synthetic.get("shared", "block")
     rows = read_results(rows_path)
@@ -79,14 +90,15 @@ def read_level(study: str | Path) -> dict[str, Any]:
         "level": level,
         "bits": shared_bits(int(synthetic["num_materials"]), level),
         "config": cfg,
-        "variants": list(meta.get("variants", {})),
+        "variants": variants,
+        "meta": meta,
         "rows": rows,
     }
 
 
 def check_levels(levels: Sequence[Mapping[str, Any]]) -> None:
     """The studies differ in ``synthetic.shared`` only, once per level (a :class:`UserError`
-    naming the first difference otherwise)."""
+    naming both folders and the first difference otherwise)."""
     if len(levels) < 2:
         raise UserError(f"the axis needs at least two levels' studies, got {len(levels)}")
     seen: dict[str, Path] = {}
@@ -98,16 +110,54 @@ def check_levels(levels: Sequence[Mapping[str, Any]]) -> None:
             )
         seen[lv["level"]] = lv["dir"]
     first = levels[0]
-    ignore = {"synthetic.shared", "run.out_dir", "run.name", "run.progress", "synthetic.cache"}
-    base = {k: v for k, v in _flat(first["config"]).items() if k not in ignore}
+
+    def fraction_set(lv: Mapping[str, Any]) -> list[float]:
+        return sorted(round(float(f), 9) for f in lv["meta"].get("label_fractions") or [])
+
+    base = {k: v for k, v in _flat(first["config"]).items() if k not in IGNORED}
     for lv in levels[1:]:
-        other = {k: v for k, v in _flat(lv["config"]).items() if k not in ignore}
+        where = f"{lv['dir']} and {first['dir']}"
+        other = {k: v for k, v in _flat(lv["config"]).items() if k not in IGNORED}
         for key in sorted(set(base) | set(other)):
             if base.get(key) != other.get(key):
                 raise UserError(
-                    f"{lv['dir']} and {first['dir']} differ in {key} ({other.get(key)!r} vs "
-                    f"{base.get(key)!r}), not only in synthetic.shared: they are not one axis"
+                    f"{where} differ in {key} ({other.get(key)!r} vs {base.get(key)!r}), not "
+                    "only in synthetic.shared: they are not one axis"
                 )
+        for what, get in (
+            ("variants", lambda x: x["variants"]),
+            ("label fractions", fraction_set),
+            ("tuned spaces", lambda x: x["meta"].get("tuned")),
+            ("world sizes", lambda x: x["meta"].get("data_sizes") or []),
+        ):
+            if get(lv) != get(first):
+                raise UserError(
+                    f"{where} differ in their {what} ({get(lv)!r} vs {get(first)!r}): one axis "
+                    "needs the same study at every level"
+                )
+
+
+def family(
+    levels: Sequence[Mapping[str, Any]], given: Sequence[str] | None = None
+) -> list[tuple[str, str]]:
+    """The hypotheses decided at every level and labelled share: ``given`` (``A-B`` each,
+    parsed as ``study --hypotheses`` parses them, a repeat refused), else the ones the studies
+    declared, which must then be the same at every level."""
+    from convitac.experiments.study import hypotheses_for, parse_hypothesis
+
+    names = list(levels[0]["variants"])
+    if given:
+        return hypotheses_for(names, names[0], given)
+    declared = [lv["meta"].get("hypotheses") or [] for lv in levels]
+    for lv, hs in zip(levels[1:], declared[1:], strict=True):
+        if hs != declared[0]:
+            raise UserError(
+                f"{lv['dir']} and {levels[0]['dir']} declared other hypotheses ({hs} vs "
+                f"{declared[0]}): give --hypotheses"
+            )
+    if not declared[0]:
+        raise UserError(f"{levels[0]['dir']}/study.json declares no hypotheses: give --hypotheses")
+    return [parse_hypothesis(h.replace(" ", ""), names) for h in declared[0]]
 
 
 def _by_seed(rows: Sequence[Mapping[str, Any]], variant: str, fraction: float) -> dict[int, float]:
@@ -118,77 +168,90 @@ def _by_seed(rows: Sequence[Mapping[str, Any]], variant: str, fraction: float) -
     }
 
 
-def stage1_by_level(level: Mapping[str, Any]) -> dict[str, list[tuple[int, float]]]:
-    """Per kind of encoder (``inductive`` / ``transductive``), each seed's captured share of the
-    level's ceiling: ``nt_xent`` and ``label`` (same-material top-1) shares, one encoder per seed
-    and kind (the cells of several labelled shares and variants share it)."""
-    out: dict[str, list[tuple[int, float]]] = {}
-    seen: set[tuple[str, int]] = set()
-    for r in level["rows"]:
+def _transductive(row: Mapping[str, Any]) -> bool:
+    return str(row.get("stage1_transductive", "")).lower() in ("1", "true")
+
+
+def stage1_by_level(level: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
+    """Per variant that conditions on a Stage-1 encoder: its encoders (one per seed; the cells of
+    several labelled shares share it) as ``{"transductive", "seeds", "nt_xent", "label", "p"}``,
+    the captured shares of the level's ceiling and the permutation p, in seed order."""
+    out: dict[str, dict[str, Any]] = {}
+    for r in sorted(level["rows"], key=lambda r: int(r["seed"])):
         if r.get("stage1_val_captured") in (None, ""):
             continue
-        kind = "transductive" if r.get("stage1_transductive") in (True, 1, "1", "True") else ""
-        kind = kind or "inductive"
+        e = out.setdefault(
+            r["variant"],
+            {"transductive": _transductive(r), "seeds": [], "nt_xent": [], "label": [], "p": []},
+        )
         seed = int(r["seed"])
-        if (kind, seed) in seen:
+        if seed in e["seeds"]:
             continue
-        seen.add((kind, seed))
-        out.setdefault(f"{kind} nt_xent", []).append((seed, float(r["stage1_val_captured"])))
+        e["seeds"].append(seed)
+        e["nt_xent"].append(float(r["stage1_val_captured"]))
         if r.get("stage1_val_label_captured") not in (None, ""):
-            out.setdefault(f"{kind} label", []).append(
-                (seed, float(r["stage1_val_label_captured"]))
-            )
+            e["label"].append(float(r["stage1_val_label_captured"]))
+        if r.get("stage1_val_perm_p") not in (None, ""):
+            e["p"].append(float(r["stage1_val_perm_p"]))
     return out
 
 
 def decide(
-    levels: Sequence[Mapping[str, Any]],
-    hypotheses: Sequence[tuple[str, str]] = HYPOTHESES,
+    levels: Sequence[Mapping[str, Any]], hypotheses: Sequence[tuple[str, str]]
 ) -> list[dict[str, Any]]:
-    """Every (level, labelled share, hypothesis) compared over the seeds both variants ran, with
-    Holm's adjustment over all of them together (rows without two seeds carry no p)."""
+    """Every (level, labelled share, hypothesis), compared over the seeds both variants ran, with
+    Holm's adjustment over all of them together. One the studies cannot make (a variant missing
+    at that point) is kept with ``missing`` set and no p; a one-seed comparison has no p either."""
     out = []
+    fractions = sorted(
+        {round(float(r["label_fraction"]), 9) for lv in levels for r in lv["rows"]}, reverse=True
+    )
     for lv in sorted(levels, key=lambda x: x["bits"]):
-        fractions = sorted({float(r["label_fraction"]) for r in lv["rows"]}, reverse=True)
         for f in fractions:
             for a, b in hypotheses:
                 va, vb = _by_seed(lv["rows"], a, f), _by_seed(lv["rows"], b, f)
                 seeds = sorted(set(va) & set(vb))
+                row: dict[str, Any] = {
+                    "level": lv["level"], "shared_bits": lv["bits"], "label_fraction": f,
+                    "hypothesis": f"{a}-{b}", "seeds": len(seeds),
+                }  # fmt: skip
                 if not seeds:
+                    gone = [v for v, got in ((a, va), (b, vb)) if not got]
+                    row |= {"missing": ", ".join(gone) or "no common seed", "p": math.nan}
+                    row |= dict.fromkeys(("mean", "low", "high"), math.nan)
+                    row |= {"wins": 0, "ties": 0, "losses": 0, "diffs": {}}
+                    out.append(row)
                     continue
                 c = paired([va[s] for s in seeds], [vb[s] for s in seeds])
-                out.append({
-                    "level": lv["level"], "shared_bits": lv["bits"], "label_fraction": f,
-                    "hypothesis": f"{a}-{b}", "seeds": len(seeds), "mean": c.mean,
-                    "low": c.low, "high": c.high, "wins": c.wins, "ties": c.ties,
-                    "losses": c.losses, "p": c.p,
+                row |= {
+                    "mean": c.mean, "low": c.low, "high": c.high, "wins": c.wins,
+                    "ties": c.ties, "losses": c.losses, "p": c.p, "missing": "",
                     "diffs": {s: va[s] - vb[s] for s in seeds},
-                })  # fmt: skip
+                }  # fmt: skip
+                out.append(row)
     adjusted = holm([r["p"] for r in out])
     for r, h in zip(out, adjusted, strict=True):
         r["holm_p"] = h
     return out
 
 
-def _fmt(x: float, spec: str = "+.3f") -> str:
-    return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, spec)
-
-
 def format_axis(levels: Sequence[Mapping[str, Any]], decided: Sequence[Mapping[str, Any]]) -> str:
     """The axis as Markdown: test accuracy per level and variant, Stage 1 per level, then the
     hypotheses with Holm over the whole family."""
+    from convitac.engine.pretrain import STAGE1_ALPHA
+    from convitac.experiments.stats import not_trained
+    from convitac.experiments.study import _num, _p
+
     levels = sorted(levels, key=lambda x: x["bits"])
-    variants = list(dict.fromkeys(r["variant"] for lv in levels for r in lv["rows"]))
-    fractions = sorted(
-        {float(r["label_fraction"]) for lv in levels for r in lv["rows"]}, reverse=True
-    )
+    variants = list(levels[0]["variants"])
+    fractions = sorted({r["label_fraction"] for r in decided}, reverse=True)
     lines = ["# CEC along the shared-information axis", ""]
     dirs = ", ".join(f"`{lv['level']}`: {lv['dir']}" for lv in levels)
     lines += [f"Studies: {dirs}.", ""]
     for f in fractions:
         lines += [
             f"## Test accuracy, {100 * f:g}% of the training objects labelled (mean ± std over "
-            "seeds, seeds in brackets)",
+            "seeds, the seeds in brackets; † n: cells not trained)",
             "",
             "| level | shared bits | " + " | ".join(variants) + " |",
             "|---|---|" + "---|" * len(variants),
@@ -196,51 +259,62 @@ def format_axis(levels: Sequence[Mapping[str, Any]], decided: Sequence[Mapping[s
         for lv in levels:
             cells = []
             for v in variants:
-                vals = list(_by_seed(lv["rows"], v, f).values())
-                if not vals:
+                these = [
+                    r for r in lv["rows"]
+                    if r["variant"] == v and math.isclose(float(r["label_fraction"]), f)
+                ]  # fmt: skip
+                if not these:
                     cells.append("-")
                     continue
-                m, s = mean_std(vals)
-                cells.append(f"{m:.3f} ± {s:.3f} ({len(vals)})")
+                m, s = mean_std([float(r["test_accuracy"]) for r in these])
+                bad = sum(not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in these)
+                seeds = ",".join(
+                    str(int(r["seed"])) for r in sorted(these, key=lambda r: int(r["seed"]))
+                )
+                cells.append(f"{m:.3f} ± {s:.3f} ({seeds})" + (f" † {bad}" if bad else ""))
             lines.append(f"| {lv['level']} | {lv['bits']:.2f} | " + " | ".join(cells) + " |")
         lines.append("")
     lines += [
-        "## Stage 1 on val: share of the level's ceiling captured (mean, range over seeds)",
+        "## Stage 1 on val, per variant that conditions on it: share of the level's ceiling "
+        "captured (mean, range over seeds)",
         "",
-        "| level | shared bits | encoder | NT-Xent share | same-material top-1 share | seeds |",
-        "|---|---|---|---|---|---|",
+        f"| level | shared bits | variant | encoders | aligned (permutation p <= {STAGE1_ALPHA}) "
+        "| NT-Xent share | same-material top-1 share |",
+        "|---|---|---|---|---|---|---|",
     ]
+
+    def rng(xs: list[float]) -> str:
+        return f"{sum(xs) / len(xs):.2f} ({min(xs):.2f} to {max(xs):.2f})" if xs else "-"
+
     for lv in levels:
-        s1 = stage1_by_level(lv)
-        for kind in ("inductive", "transductive"):
-            nt = [x for _, x in s1.get(f"{kind} nt_xent", [])]
-            lab = [x for _, x in s1.get(f"{kind} label", [])]
-            if not nt:
-                continue
-
-            def rng(xs: list[float]) -> str:
-                if not xs:
-                    return "-"
-                return f"{sum(xs) / len(xs):.2f} ({min(xs):.2f} to {max(xs):.2f})"
-
+        for v, e in stage1_by_level(lv).items():
+            name = f"{v} (transductive)" if e["transductive"] else v
+            ok = sum(p <= STAGE1_ALPHA for p in e["p"])
             lines.append(
-                f"| {lv['level']} | {lv['bits']:.2f} | {kind} | {rng(nt)} | {rng(lab)} | {len(nt)} |"
+                f"| {lv['level']} | {lv['bits']:.2f} | {name} | {len(e['seeds'])} | "
+                f"{ok} of {len(e['p'])} | {rng(e['nt_xent'])} | {rng(e['label'])} |"
             )
     m = sum(not math.isnan(r["p"]) for r in decided)
     lines += [
         "",
-        f"## The declared hypotheses: test accuracy difference, 95% t interval, W/T/L, p and Holm p "
-        f"over all {m} together",
+        "## The declared hypotheses: test accuracy difference, 95% t interval, W/T/L, p and Holm "
+        f"p over all {m} tested together",
         "",
         "| level | shared bits | labels | hypothesis | seeds | mean | 95% t interval | W/T/L | p | Holm p |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in decided:
+        if r["missing"]:
+            lines.append(
+                f"| {r['level']} | {r['shared_bits']:.2f} | {100 * r['label_fraction']:g}% | "
+                f"{r['hypothesis']} | 0 | not run: {r['missing']} | - | - | - | - |"
+            )
+            continue
+        ci = "-" if math.isnan(r["low"]) else f"[{r['low']:+.3f}, {r['high']:+.3f}]"
         lines.append(
             f"| {r['level']} | {r['shared_bits']:.2f} | {100 * r['label_fraction']:g}% | "
-            f"{r['hypothesis']} | {r['seeds']} | {_fmt(r['mean'])} | "
-            f"[{_fmt(r['low'])}, {_fmt(r['high'])}] | {r['wins']}/{r['ties']}/{r['losses']} | "
-            f"{_fmt(r['p'], '.3f')} | {_fmt(r['holm_p'], '.3f')} |"
+            f"{r['hypothesis']} | {r['seeds']} | {_num(r['mean'], '+.3f')} | {ci} | "
+            f"{r['wins']}/{r['ties']}/{r['losses']} | {_p(r['p'])} | {_p(r['holm_p'])} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -265,9 +339,10 @@ def plot_axis(
     for ax, f in zip(axes[0], fractions, strict=False):
         for j, h in enumerate(hyps):
             these = sorted(
-                (r for r in decided if r["hypothesis"] == h and r["label_fraction"] == f),
+                (r for r in decided
+                 if r["hypothesis"] == h and r["label_fraction"] == f and not r["missing"]),
                 key=lambda r: r["shared_bits"],
-            )
+            )  # fmt: skip
             shift = (j - (len(hyps) - 1) / 2) * 0.08
             xs = [r["shared_bits"] + shift for r in these]
             (line,) = ax.plot(xs, [r["mean"] for r in these], "-", lw=1.5, label=h)
@@ -282,18 +357,22 @@ def plot_axis(
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     ax = axes[0][-1]
-    for key, style in (("inductive nt_xent", "o-"), ("inductive label", "s--"),
-                       ("transductive nt_xent", "^:")):  # fmt: skip
-        pts = [(lv["bits"], x) for lv in levels for _, x in stage1_by_level(lv).get(key, [])]
-        if not pts:
-            continue
-        means = {}
-        for b in bits:
-            xs = [x for bb, x in pts if bb == b]
-            if xs:
-                means[b] = sum(xs) / len(xs)
-        (line,) = ax.plot(list(means), list(means.values()), style, label=key.replace("_", "-"))
-        ax.plot(*zip(*pts, strict=True), ".", color=line.get_color(), alpha=0.5)
+    # variant -> its encoders' (shared bits, captured share) per score
+    encoders: dict[str, dict[str, list[tuple[float, float]]]] = {}
+    for lv in levels:
+        for v, e in stage1_by_level(lv).items():
+            name = f"{v} (transductive)" if e["transductive"] else v
+            got = encoders.setdefault(name, {"NT-Xent": [], "same-material top-1": []})
+            got["NT-Xent"] += [(lv["bits"], x) for x in e["nt_xent"]]
+            got["same-material top-1"] += [(lv["bits"], x) for x in e["label"]]
+    for name, scores in encoders.items():
+        for (label, pts), style in zip(scores.items(), ("o-", "s--"), strict=True):
+            if not pts:
+                continue
+            xs = sorted({b for b, _ in pts})
+            means = [sum(y for b, y in pts if b == x) / sum(b == x for b, _ in pts) for x in xs]
+            (line,) = ax.plot(xs, means, style, label=f"{name}: {label}")
+            ax.plot(*zip(*pts, strict=True), ".", color=line.get_color(), alpha=0.5)
     ax.axhline(0, color="k", lw=0.7)
     ax.axhline(0.5, color="grey", ls="--", lw=0.7)
     ax.set_xticks(bits, ticks)
@@ -311,17 +390,19 @@ def plot_axis(
 def combine(
     studies: Sequence[str | Path],
     out: str | Path,
-    hypotheses: Sequence[tuple[str, str]] = HYPOTHESES,
+    hypotheses: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Read the levels' studies, check they form one axis, decide and write ``axis.csv``,
-    ``axis.md`` and ``axis.png`` in ``out``; returns ``{"levels", "decided", "files"}``."""
+    """Read the levels' studies, check they form one axis, decide the hypotheses (``A-B`` each;
+    by default the ones the studies declared) and write ``axis.csv``, ``axis.md`` and
+    ``axis.png`` in ``out``; returns ``{"levels", "hypotheses", "decided", "files"}``."""
     levels = [read_level(s) for s in studies]
     check_levels(levels)
-    decided = decide(levels, hypotheses)
-    if not decided:
+    hyps = family(levels, hypotheses)
+    decided = decide(levels, hyps)
+    if all(r["missing"] for r in decided):
         raise UserError(
-            f"none of the hypotheses {['-'.join(h) for h in hypotheses]} has both variants in "
-            "these studies"
+            f"none of the hypotheses {['-'.join(h) for h in hyps]} has cells of both variants in "
+            f"these studies ({', '.join(str(lv['dir']) for lv in levels)})"
         )
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -332,7 +413,8 @@ def combine(
     (out / "axis.md").write_text(format_axis(levels, decided))
     png = plot_axis(levels, decided, out / "axis.png")
     return {
-        "levels": copy.copy(levels),
+        "levels": levels,
+        "hypotheses": hyps,
         "decided": decided,
         "files": {"csv": out / "axis.csv", "md": out / "axis.md", "png": png},
     }
