@@ -30,8 +30,9 @@ from convitac.engine.checkpoint import load_encoder
 from convitac.engine.pretrain import STAGE1_PERMUTATIONS, stage1_val_score, world_ceiling
 from convitac.engine.saved import run_config
 
-KEYS = ["val_nt_xent", "val_nt_xent_chance", "val_perm_p", "val_captured", "val_top1",
-        "val_top1_captured", "val_label_top1", "val_label_captured"]  # fmt: skip
+KEYS = ["val_nt_xent", "val_nt_xent_chance", "val_nt_xent_ceiling", "val_perm_p", "val_captured",
+        "val_top1", "val_top1_captured", "val_label_top1", "val_label_chance",
+        "val_label_top1_ceiling", "val_label_captured"]  # fmt: skip
 
 
 class _Local:

@@ -12,7 +12,8 @@ synthetic:
 model:
   name: convitac_micro
   # the cheap CEC: E^c on the last frame at half size, decided on val over 5 seeds of world v3
-  # (val, cheap - full: +0.000; docs/reports/cec-default.md)
+  # (val, cheap - full: +0.000; docs/reports/cec-default.md), on a world whose Stage 1 aligned
+  # little; at 32 px an E^c aligned at 64 px loses its alignment (same report)
   cec_frames: 1
   cec_image_size: 32
 contrastive:

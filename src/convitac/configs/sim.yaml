@@ -13,7 +13,7 @@ synthetic:
   workers: 2
 model:
   name: convitac_micro
-  cec_frames: 1  # the cheap CEC, decided on val over the sim study's 5 seeds (docs/reports/cec-default.md)
+  cec_frames: 1  # the cheap CEC, decided on val over the sim study's 5 seeds, on a world whose Stage 1 aligns nothing; at 32 px an aligned E^c loses its alignment (docs/reports/cec-default.md)
   cec_image_size: 32
   kwargs:
     patch_size: 8  # 8x8 tokens per 64 px frame; patch 16 (4x4) reached val 0.44 (docs/reports/sim.md)
