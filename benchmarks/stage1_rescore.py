@@ -21,14 +21,13 @@ import argparse
 import csv
 from pathlib import Path
 
-import torch.nn.functional as F
-
 from convitac.config import config_from_dict
 from convitac.data import create_dataset
 from convitac.data.preprocess import from_config
 from convitac.engine.checkpoint import load_encoder
 from convitac.engine.pretrain import STAGE1_PERMUTATIONS, stage1_val_score, world_ceiling
 from convitac.engine.saved import run_config
+from convitac.models.cec import resize_frames
 
 KEYS = ["val_nt_xent", "val_nt_xent_chance", "val_nt_xent_ceiling", "val_perm_p", "val_captured",
         "val_top1", "val_top1_captured", "val_label_top1", "val_label_chance",
@@ -47,9 +46,7 @@ def resized(encoder, size: int):  # type: ignore[no-untyped-def]
     tokens = encoder.forward_tokens
 
     def forward_tokens(x, modality="vision"):  # type: ignore[no-untyped-def]
-        if x.shape[-1] != size:
-            x = F.interpolate(x, size=size, mode="bilinear", antialias=True, align_corners=False)
-        return tokens(x, modality)
+        return tokens(resize_frames(x, size), modality)
 
     encoder.forward_tokens = forward_tokens
     return encoder

@@ -160,12 +160,19 @@ def family(
     return [parse_hypothesis(h.replace(" ", ""), names) for h in declared[0]]
 
 
-def _by_seed(rows: Sequence[Mapping[str, Any]], variant: str, fraction: float) -> dict[int, float]:
-    return {
-        int(r["seed"]): float(r["test_accuracy"])
-        for r in rows
+def _cells(
+    rows: Sequence[Mapping[str, Any]], variant: str, fraction: float
+) -> list[Mapping[str, Any]]:
+    """The cells of ``variant`` at the labelled share ``fraction``, in seed order."""
+    these = [
+        r for r in rows
         if r["variant"] == variant and math.isclose(float(r["label_fraction"]), fraction)
-    }
+    ]  # fmt: skip
+    return sorted(these, key=lambda r: int(r["seed"]))
+
+
+def _by_seed(rows: Sequence[Mapping[str, Any]], variant: str, fraction: float) -> dict[int, float]:
+    return {int(r["seed"]): float(r["test_accuracy"]) for r in _cells(rows, variant, fraction)}
 
 
 def _transductive(row: Mapping[str, Any]) -> bool:
@@ -259,18 +266,13 @@ def format_axis(levels: Sequence[Mapping[str, Any]], decided: Sequence[Mapping[s
         for lv in levels:
             cells = []
             for v in variants:
-                these = [
-                    r for r in lv["rows"]
-                    if r["variant"] == v and math.isclose(float(r["label_fraction"]), f)
-                ]  # fmt: skip
+                these = _cells(lv["rows"], v, f)
                 if not these:
                     cells.append("-")
                     continue
                 m, s = mean_std([float(r["test_accuracy"]) for r in these])
                 bad = sum(not_trained(r.get("best_epoch"), r.get("epochs_run")) for r in these)
-                seeds = ",".join(
-                    str(int(r["seed"])) for r in sorted(these, key=lambda r: int(r["seed"]))
-                )
+                seeds = ",".join(str(int(r["seed"])) for r in these)
                 cells.append(f"{m:.3f} ± {s:.3f} ({seeds})" + (f" † {bad}" if bad else ""))
             lines.append(f"| {lv['level']} | {lv['bits']:.2f} | " + " | ".join(cells) + " |")
         lines.append("")

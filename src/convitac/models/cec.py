@@ -86,6 +86,14 @@ class CrossModalAttention(nn.Module):
         return (out, attn) if return_attention else out  # type: ignore[return-value]
 
 
+def resize_frames(frames: torch.Tensor, size: int) -> torch.Tensor:
+    """(M, 3, H, W) frames at ``size`` x ``size`` (bilinear, antialiased), as CEC's frozen E^c
+    reads them with ``model.cec_image_size``; unchanged when already that size."""
+    if frames.shape[-1] == size:
+        return frames
+    return F.interpolate(frames, size=size, mode="bilinear", antialias=True, align_corners=False)
+
+
 class ContrastiveEmbeddingConditioning(nn.Module):
     """Frozen ``E^c`` tokens attend over the fused features; returns pooled ``(B, D)`` features.
 
@@ -227,10 +235,8 @@ class ContrastiveEmbeddingConditioning(nn.Module):
         frame and keep them (``p`` is ``P``, or 1 for ``pooled``).
         """
         assert self.encoder is not None
-        if self.image_size is not None and frames.shape[-1] != self.image_size:
-            frames = F.interpolate(
-                frames, size=self.image_size, mode="bilinear", antialias=True, align_corners=False
-            )
+        if self.image_size is not None:
+            frames = resize_frames(frames, self.image_size)
         tok = self.encoder.forward_tokens(frames, modality)  # (M, P, Dc)
         return tok.mean(1, keepdim=True) if self.cec_tokens == "pooled" else tok
 
