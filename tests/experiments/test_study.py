@@ -363,7 +363,10 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
     assert "Untuned variants (no tuned space of their family): calandra" in md
     task = build_config(None, TINY).data.task
     assert "- `vtfsa` (vtfsa): 16 finished trials on `grasp`, best val 0.500" in md
-    assert f"The `{task}` task takes the configurations searched on `grasp`'s val" in md
+    assert (
+        f"In the `{task}` task, vtfsa takes the configuration searched on `grasp`'s val: no "
+        f"search of its family on `{task}` was given." in md
+    )
     took = json.loads((tmp_path / "s" / "study.json").read_text())["tuned"]["variants"]
     assert took["vtfsa"] == "vtfsa" and took["calandra"] is None and took["fast"] == "convitac"
     lr = {name: c["train"]["lr"] for name, c in seen.items()}

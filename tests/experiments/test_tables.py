@@ -191,7 +191,10 @@ def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns
     readme = (out / "README.md").read_text()
     assert "Rows and the space they took: Concat: `convitac_no_cec`" in readme
     assert "Untuned rows (no tuned space of their family): STAM" in readme
-    assert "The `grasp` column takes the configurations searched on `material`'s val" in readme
+    assert (
+        "In the `grasp` column, Concat takes the configuration searched on `material`'s val: no "
+        "search of its family on `grasp` was given." in readme
+    )  # the material column took its own task's search: not named
 
 
 def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):

@@ -255,6 +255,69 @@ def test_the_tuned_note_names_the_searched_task_and_the_columns_that_take_it(tmp
     assert "column" not in tuned_note(tmp_path, [read_best(tmp_path / "stam")], {}, tasks=["grasp"])
 
 
+def test_a_cell_takes_the_search_of_its_own_task_and_the_note_names_those_that_borrow(tmp_path):
+    """Two folders, a material and a grasp search: grasp cells take the grasp search of their
+    family, a family searched on material only borrows it, and the note says which did."""
+    from convitac.experiments.tuned import Taken, take_space, tuned_note
+
+    def best(folder, name, family, task, lr, trials=16):
+        (tmp_path / folder / name).mkdir(parents=True)
+        (tmp_path / folder / name / "best.json").write_text(json.dumps({
+            "space": name, "family": family, "overrides": {"train.lr": lr}, "task": task,
+            "finished_trials": trials, "value": 0.5, "trial": 1,
+        }))  # fmt: skip
+
+    best("tune-material", "stam", "stam", "material", 0.001)
+    best("tune-material", "vtfsa", "vtfsa", "material", 0.002)
+    best("tune-grasp", "stam", "stam", "grasp", 0.003)
+    folders = [tmp_path / "tune-material", tmp_path / "tune-grasp"]
+    spaces = tuned_spaces(folders)
+    assert [s["label"] for s in spaces] == [
+        "tune-material/stam",
+        "tune-material/vtfsa",
+        "tune-grasp/stam",
+    ]
+    taken = Taken()
+    lrs = {}
+    for task in ("material", "grasp"):
+        for family in ("stam", "vtfsa"):
+            cfg = build_config(None, {"data.task": task})
+            take_space(cfg, family, spaces, {}, taken, family.upper())
+            lrs[(family, task)] = cfg.train.lr
+    assert lrs == {
+        ("stam", "material"): 0.001, ("stam", "grasp"): 0.003,
+        ("vtfsa", "material"): 0.002, ("vtfsa", "grasp"): 0.002,
+    }  # fmt: skip
+    assert taken.borrowed() == {"grasp": {"material": ["VTFSA"]}}
+    assert taken.used() == {
+        "STAM": "tune-material/stam; tune-grasp/stam",
+        "VTFSA": "tune-material/vtfsa",
+    }
+    note = tuned_note(folders, spaces, taken.used(), borrowed=taken.borrowed())
+    assert (
+        "In the `grasp` column, VTFSA takes the configuration searched on `material`'s val: no "
+        "search of its family on `grasp` was given." in note
+    )
+    assert "STAM: `tune-material/stam`, `tune-grasp/stam`" in note
+    assert "- `tune-grasp/stam` (stam): 16 finished trials on `grasp`" in note
+    best("tune-grasp", "vtfsa", "vtfsa", "grasp", 0.004, trials=12)  # budgets compared over all
+    with pytest.raises(ValueError, match="unequal tuning budgets"):
+        tuned_spaces(folders)
+    best("a/tune-grasp", "stam", "stam", "grasp", 0.1)
+    with pytest.raises(ValueError, match="share a name"):
+        tuned_spaces([tmp_path / "tune-grasp", tmp_path / "a" / "tune-grasp"])
+
+
+def test_tables_and_study_take_several_tuned_folders_on_the_command_line():
+    from convitac.cli import build_parser
+
+    parser = build_parser()
+    args = parser.parse_args(["tables", "--out", "o", "--tuned", "tm", "tg"])
+    assert args.tuned == ["tm", "tg"]
+    args = parser.parse_args(["study", "--out", "o", "--tuned", "tm"])
+    assert args.tuned == ["tm"]
+
+
 def test_startup_trials_default_to_half_the_budget_and_reach_the_sampler(tmp_path, monkeypatch):
     from convitac.errors import UserError
     from convitac.experiments import tune

@@ -45,16 +45,17 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
 
     variants = [v for item in args.variants for v in item.split(",") if v] + list(args.variant)
     per_variant = None
-    folder = Path(args.tuned) if args.tuned else None
-    if folder is not None and folder.is_dir() and not (folder / "best.json").exists():
-        per_variant = args.tuned  # a `tune --out` folder: each variant takes its family's space
-    elif args.tuned:
+    given = list(args.tuned or [])
+    one = Path(given[0]) if len(given) == 1 else None
+    if len(given) > 1 or (one is not None and one.is_dir() and not (one / "best.json").exists()):
+        per_variant = given  # `tune --out` folders: each variant takes its family's space
+    elif one is not None:
         from convitac.experiments.tuned import apply, read_best
 
-        info = read_best(args.tuned)
+        info = read_best(one)
         apply(cfg, info["overrides"])
         print(
-            f"--tuned {args.tuned}: {info['space']}'s best of {info['finished_trials']} trials "
+            f"--tuned {one}: {info['space']}'s best of {info['finished_trials']} trials "
             f"(val {info['value']:.3f}): "
             + ", ".join(f"{k} {v}" for k, v in sorted(info["overrides"].items()))
         )
@@ -240,11 +241,12 @@ def register(cmds: Commands) -> None:
     )
     p.add_argument(
         "--tuned",
+        nargs="+",
         default=None,
-        help="a `convitac tune --out` folder (each variant takes the space of its family that "
-        "fits it, as a row of `tables --tuned` does), or one space's folder (OUT/SPACE) or "
-        "best.json: its tuned overrides "
-        "on top of the config, for every variant",
+        help="`convitac tune --out` folders, one per searched task if you like (each variant "
+        "takes the space of its family that fits it, searched on the study's task where one "
+        "was, as a row of `tables --tuned` does), or one space's folder (OUT/SPACE) or "
+        "best.json: its tuned overrides on top of the config, for every variant",
     )
     add_launch_args(p)
     p = command(
@@ -287,9 +289,12 @@ def register(cmds: Commands) -> None:
     p.add_argument("--out", required=True, help="output directory (a rerun skips finished cells)")
     p.add_argument(
         "--tuned",
+        nargs="+",
         default=None,
-        help="a `convitac tune --out` folder: each row takes the tuned overrides of the space "
-        "of its family that fits it (equal trials required); README.md lists which",
+        help="`convitac tune --out` folders (one per searched task, e.g. a material and a grasp "
+        "search): each cell takes the tuned overrides of the space of its row's family that "
+        "fits it, searched on its column's task where one was (equal trials required); "
+        "README.md lists which, and the cells that took another task's search",
     )
     add_launch_args(p)
     p = command(

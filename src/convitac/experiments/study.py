@@ -55,6 +55,7 @@ from convitac.experiments.stats import (
     stage1_warning,
 )
 from convitac.experiments.tuned import (
+    Taken,
     family_of,
     take_space,
     tuned_note,
@@ -304,7 +305,7 @@ def run_study(
     command: str | None = None,
     hypotheses: Sequence[str] | None = None,
     data_sizes: Sequence[int] | None = None,
-    tuned: str | Path | None = None,
+    tuned: str | Path | Sequence[str | Path] | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the study; returns ``{"rows", "summary", "files"}``.
 
@@ -328,7 +329,7 @@ def run_study(
     family = hypotheses_for(names, reference, hypotheses)
     points = data_points(cfg, label_fractions, data_sizes)
     spaces: list[dict[str, Any]] = []
-    used: dict[str, str | None] = {}  # variant -> the tuned space it took
+    taken = Taken()  # (variant, task) -> the tuned space it took
     if tuned is not None:
         spaces = tuned_spaces(tuned)
     for name, over in parsed.items():
@@ -353,12 +354,13 @@ def run_study(
                     override(c, key, value)
                 point.apply(c)
                 if spaces:  # the variant's own overrides define it: applied again on top,
-                    used[name] = take_space(c, family_of(c.model.name), spaces, parsed[name])
+                    take_space(c, family_of(c.model.name), spaces, parsed[name], taken, name)
                     point.apply(c)  # and so do the study's data axes
                 c.run.progress = False if not progress else c.run.progress
                 js = jobs_for(validate(c), f"seed{seed}/{name}{point.suffix}")
                 jobs += js
                 cells.append((seed, point, name, js[-1].key))
+    used = taken.used()  # variant -> the tuned space it took
     if tuned is not None and (warning := untuned_warning(tuned, used, "variants")):
         print(warning, file=sys.stderr)
     total = len({j.key for j in jobs})
@@ -391,13 +393,13 @@ def run_study(
     if len(points) > 1:  # one table along the data axes first, the sections per point after
         text = format_axes(summaries, points, at) + text
     if tuned is not None:
-        text += tuned_note(tuned, spaces, used, "Variants", tasks=[cfg.data.task])
+        text += tuned_note(tuned, spaces, used, "Variants", borrowed=taken.borrowed())
     (out / "results.md").write_text(text)
     fractions = sorted({p.fraction for p in points}, reverse=True)
     sizes = sorted({p.samples for p in points if p.samples is not None}, reverse=True)
     _write_meta(
         out, cfg, parsed, seeds, fractions, reference, command, store.damaged(), started, family,
-        sizes, {"from": str(tuned), "variants": used} if tuned is not None else None,
+        sizes, {"from": _tuned_from(tuned), "variants": used} if tuned is not None else None,
     )  # fmt: skip
     full = at[points[0]]
     files = {"csv": out / "results.csv", "md": out / "results.md", "json": out / "study.json"}
@@ -458,6 +460,11 @@ def format_axes(
             cells.append(cell + (f" † {e['not_trained']}" if e["not_trained"] else ""))
         lines.append(f"| {v} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n\n"
+
+
+def _tuned_from(tuned: str | Path | Sequence[str | Path]) -> str | list[str]:
+    """``study.json``'s record of ``--tuned``: the folder, or the folders when several."""
+    return str(tuned) if isinstance(tuned, (str, Path)) else [str(t) for t in tuned]
 
 
 def _write_meta(

@@ -223,7 +223,7 @@ def run_tables(
     launch: Launch | None = None,
     tasks: Sequence[str] | None = None,
     preset: str | None = None,
-    tuned: str | Path | None = None,
+    tuned: str | Path | Sequence[str | Path] | None = None,
 ) -> dict[str, Any]:
     """Run (or finish) the tables; returns ``{"files", "summaries", "wall_s"}``.
 
@@ -233,8 +233,9 @@ def run_tables(
     on the synthetic world, else the dataset's preset), e.g. ``sim`` for the sim world. The
     budget's schedule applies on top of it; the budget's ``synthetic`` sizes (the demo world's)
     only when no preset is given, since a preset brings its own world. ``tuned`` (a ``convitac
-    tune --out`` folder) gives each row the tuned overrides of the space that fits it
-    (:func:`~convitac.experiments.tune.match_space`); the README lists which and the untuned rows.
+    tune --out`` folder, or one per searched task) gives each row the tuned overrides of the space
+    that fits it on its column's task (:func:`~convitac.experiments.tuned.match_space`); the README
+    lists which, the cells that took another task's search, and the untuned rows.
     """
     if data not in DATASETS:
         raise UserError(f"--data must be one of {DATASETS}, got {data!r}")
@@ -266,7 +267,9 @@ def run_tables(
         from convitac.experiments.tuned import tuned_spaces
 
         spaces = tuned_spaces(tuned)
-    used: dict[str, str | None] = {}  # row name -> the tuned space it took
+    from convitac.experiments.tuned import Taken
+
+    taken = Taken()  # (row, column task) -> the tuned space it took
 
     # Every cell, in order: (table spec, row, column, seed, cell key); and the jobs behind them.
     cells = []
@@ -277,7 +280,7 @@ def run_tables(
                 for col in s["columns"][data]:
                     c = cell_config(base, row, col, budget, seed)
                     if spaces:
-                        c = with_tuned(c, row, spaces, used)
+                        c = with_tuned(c, row, spaces, taken)
                     c = validate(c)
                     js = jobs_for(c, f"seed{seed}/{_slug(row['name'])}-{col['task']}")
                     jobs += js
@@ -285,7 +288,7 @@ def run_tables(
     if tuned is not None and spaces:
         from convitac.experiments.tuned import untuned_warning
 
-        if warning := untuned_warning(tuned, used):
+        if warning := untuned_warning(tuned, taken.used()):
             print(warning, file=sys.stderr)
     t_start = time.perf_counter()
     bar = progress_bar(
@@ -338,21 +341,21 @@ def run_tables(
     if tuned is not None:
         from convitac.experiments.tuned import tuned_note
 
-        columns = [col["task"] for s in runnable for col in s["columns"][data]]
-        text += tuned_note(tuned, spaces, used, tasks=columns)
+        text += tuned_note(tuned, spaces, taken.used(), borrowed=taken.borrowed())
     readme.write_text(text)
     files["readme"] = readme
     return {"files": files, "summaries": summaries, "wall_s": wall}
 
 
 def with_tuned(
-    cfg: Config, row: dict[str, Any], spaces: list[dict[str, Any]], used: dict[str, str | None]
+    cfg: Config, row: dict[str, Any], spaces: list[dict[str, Any]], taken: Any
 ) -> Config:
-    """``cfg`` with the tuned overrides of the space that fits ``row`` (the row's own overrides
-    applied again after them: they define the row)."""
+    """``cfg`` with the tuned overrides of the space that fits ``row`` on its column's task (the
+    row's own overrides applied again after them: they define the row); ``taken`` (a
+    :class:`~convitac.experiments.tuned.Taken`) records it."""
     from convitac.experiments.tuned import take_space
 
-    used[row["name"]] = take_space(cfg, row["model"], spaces, row.get("overrides") or {})
+    take_space(cfg, row["model"], spaces, row.get("overrides") or {}, taken, row["name"])
     return cfg
 
 

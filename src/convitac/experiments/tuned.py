@@ -55,23 +55,39 @@ def _searched_task(best_yaml: Path) -> str | None:
     return str(task) if task is not None else None
 
 
-def tuned_spaces(folder: str | Path) -> list[dict[str, Any]]:
-    """Every space tuned into ``folder`` (``OUT/*/best.json``), all with the same number of
-    finished trials (an equal budget), or an error that names the budgets."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise UserError(f"--tuned {folder}: not a directory (a `convitac tune --out` folder)")
-    found = [read_best(f) for f in sorted(folder.glob("*/best.json"))]
-    if not found:
+def tuned_spaces(folders: str | Path | Sequence[str | Path]) -> list[dict[str, Any]]:
+    """Every space tuned into ``folders`` (``OUT/*/best.json`` of each; one folder per searched
+    task, say), all with the same number of finished trials (an equal budget), or an error that
+    names the budgets. Each record gains ``label``: its space's name, prefixed by its folder when
+    several folders are given (two tasks' searches of one family share the space's name)."""
+    many = [folders] if isinstance(folders, (str, Path)) else list(folders)
+    if not many:
+        raise UserError("--tuned: no folder given (a `convitac tune --out` folder)")
+    found: list[dict[str, Any]] = []
+    for folder in map(Path, many):
+        if not folder.is_dir():
+            raise UserError(f"--tuned {folder}: not a directory (a `convitac tune --out` folder)")
+        these = [read_best(f) for f in sorted(folder.glob("*/best.json"))]
+        if not these:
+            raise UserError(
+                f"--tuned {folder}: neither one space's folder (OUT/SPACE/best.json) nor a "
+                "`convitac tune --out` folder (OUT/*/best.json); has its search finished a trial?"
+            )
+        for info in these:
+            info["label"] = f"{folder.name}/{info['space']}" if len(many) > 1 else info["space"]
+        found += these
+    labels = [i["label"] for i in found]
+    if len(set(labels)) < len(labels):
         raise UserError(
-            f"--tuned {folder}: neither one space's folder (OUT/SPACE/best.json) nor a "
-            "`convitac tune --out` folder (OUT/*/best.json); has its search finished a trial?"
+            f"--tuned {' '.join(map(str, many))}: two folders share a name "
+            f"({sorted({x for x in labels if labels.count(x) > 1})}): give each task's search "
+            "its own folder name"
         )
-    budgets = {i["space"]: i["finished_trials"] for i in found}
+    budgets = {i["label"]: i["finished_trials"] for i in found}
     if len(set(budgets.values())) > 1:
         raise UserError(
-            f"--tuned {folder}: the spaces had unequal tuning budgets ({budgets} finished "
-            "trials): rerun `convitac tune` with one --trials for all of them"
+            f"--tuned {' '.join(map(str, many))}: the spaces had unequal tuning budgets "
+            f"({budgets} finished trials): rerun `convitac tune` with one --trials for all of them"
         )
     return found
 
@@ -80,9 +96,10 @@ def match_space(
     spaces: Sequence[dict[str, Any]], family: str, cfg: Config
 ) -> dict[str, Any] | None:
     """The tuned space a row of ``family`` whose cell config is ``cfg`` takes: the same family,
-    every override of the space equal in ``cfg``, the most such overrides winning (so a row
-    without conditioning takes the ``model.conditioning: none`` space, its CEC rows and their
-    controls the other); ``None`` when no space fits."""
+    every override of the space equal in ``cfg``, a space searched on the cell's own task
+    (``cfg.data.task``) before one searched on another, then the most such overrides winning (so
+    a row without conditioning takes the ``model.conditioning: none`` space, its CEC rows and
+    their controls the other); ``None`` when no space fits."""
     from convitac.config import iter_fields
 
     values = {key: value for key, _, value, _ in iter_fields(cfg)}
@@ -91,32 +108,75 @@ def match_space(
         if s["family"] == family
         and all(values.get(k, object()) == v for k, v in (s.get("space_overrides") or {}).items())
     ]  # fmt: skip
+    own = [s for s in fits if s.get("task") == cfg.data.task]
+    fits = own or fits  # another task's search only where this task has none of the family
     if not fits:
         return None
     fits.sort(key=lambda s: -len(s.get("space_overrides") or {}))
     if len(fits) > 1 and len(fits[0].get("space_overrides") or {}) == len(
         fits[1].get("space_overrides") or {}
     ):
+        a, b = fits[0].get("label", fits[0]["space"]), fits[1].get("label", fits[1]["space"])
         raise UserError(
-            f"--tuned: spaces {fits[0]['space']} and {fits[1]['space']} both fit a {family} row "
-            "equally: keep one of them in the folder"
+            f"--tuned: spaces {a} and {b} both fit a {family} row on {cfg.data.task} equally: "
+            "keep one of them"
         )
     return fits[0]
 
 
 def take_space(
-    cfg: Config, family: str, spaces: Sequence[dict[str, Any]], own: dict[str, Any]
+    cfg: Config,
+    family: str,
+    spaces: Sequence[dict[str, Any]],
+    own: dict[str, Any],
+    taken: Taken | None = None,
+    row: str | None = None,
 ) -> str | None:
     """``cfg`` (a table row's or study variant's cell) given the tuned overrides of the space of
     ``family`` that fits it (:func:`match_space`), then its ``own`` overrides again, since they
-    define the row; returns the space's name, ``None`` (``cfg`` untouched) when none fits."""
+    define the row; returns the space's label, ``None`` (``cfg`` untouched) when none fits.
+    ``taken`` (with the ``row``'s name) records which space each (row, task) took."""
+    task = cfg.data.task
     info = match_space(spaces, family, cfg)
+    if taken is not None and row is not None:
+        taken.add(row, task, info)
     if info is None:
         return None
     apply(cfg, info["overrides"])
     for key, value in own.items():
         override(cfg, key, value)
-    return str(info["space"])
+    return str(info.get("label", info["space"]))
+
+
+class Taken:
+    """Which tuned space each row (or study variant) took on each task: the README's account,
+    including the cells that took a configuration searched on another task."""
+
+    def __init__(self) -> None:
+        self.cells: dict[tuple[str, str], dict[str, Any] | None] = {}
+
+    def add(self, row: str, task: str, info: dict[str, Any] | None) -> None:
+        self.cells[(row, task)] = info
+
+    def used(self) -> dict[str, str | None]:
+        """Row -> the label(s) of the spaces it took (``; ``-joined), ``None`` for none."""
+        out: dict[str, list[str]] = {}
+        for (row, _), info in self.cells.items():
+            labels = out.setdefault(row, [])
+            if info is not None and (label := str(info.get("label", info["space"]))) not in labels:
+                labels.append(label)
+        return {row: "; ".join(labels) or None for row, labels in out.items()}
+
+    def borrowed(self) -> dict[str, dict[str, list[str]]]:
+        """Cell task -> searched task -> the rows that took a space searched on that other task."""
+        out: dict[str, dict[str, list[str]]] = {}
+        for (row, task), info in self.cells.items():
+            searched = info.get("task") if info is not None else None
+            if searched and searched != task:
+                rows = out.setdefault(task, {}).setdefault(str(searched), [])
+                if row not in rows:
+                    rows.append(row)
+        return out
 
 
 def family_of(model_name: str) -> str:
@@ -127,58 +187,80 @@ def family_of(model_name: str) -> str:
     return "convitac" if name.startswith("convitac") else name.removesuffix("_micro")
 
 
-def untuned_warning(tuned: str | Path, used: dict[str, str | None], what: str = "rows") -> str:
+def untuned_warning(
+    tuned: str | Path | Sequence[str | Path], used: dict[str, str | None], what: str = "rows"
+) -> str:
     """The line printed before anything runs when ``--tuned DIR`` has no space for some rows (or
     study variants): they would otherwise run the preset's recipe with only the README to say
     so, after hours. Empty when every one found its space."""
     untuned = [r for r, sp in used.items() if not sp]
     if not untuned:
         return ""
+    where = tuned if isinstance(tuned, (str, Path)) else " ".join(map(str, tuned))
     return (
-        f"note: {tuned} has no tuned space of the family of the {what} {'; '.join(untuned)}: "
+        f"note: {where} has no tuned space of the family of the {what} {'; '.join(untuned)}: "
         "they run untuned (search them with `convitac tune --space ...`, or expect the README "
         "to list them as untuned)"
     )
 
 
 def tuned_note(
-    tuned: str | Path,
+    tuned: str | Path | Sequence[str | Path],
     spaces: Sequence[dict[str, Any]],
     used: dict[str, str | None],
     what: str = "Rows",
     tasks: Sequence[str] = (),
+    borrowed: dict[str, dict[str, list[str]]] | None = None,
 ) -> str:
-    """The Markdown that says which tuned space each row (or study variant) took, and which none;
-    ``tasks`` (the columns' or the study's) are compared with the task each space was searched
-    on, so a column that takes another task's configuration says so."""
+    """The Markdown that says which tuned space each row (or study variant) took, and which none.
+    ``borrowed`` (:meth:`Taken.borrowed`) names the cells that took a configuration searched on
+    another task; without it, ``tasks`` (the columns' or the study's) are compared with the tasks
+    the spaces were searched on, so a column that takes another task's configuration says so."""
     from convitac.experiments.paths import relative_to_project
 
-    where = relative_to_project(tuned)  # as typed in the project, whatever was given
-    lines = ["", f"Tuned configurations from `{where}` (`convitac tune`, val only):", ""]
+    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    where = ", ".join(f"`{relative_to_project(t)}`" for t in many)  # as typed in the project
+    lines = ["", f"Tuned configurations from {where} (`convitac tune`, val only):", ""]
     for s in spaces:
         on = f" on `{s['task']}`" if s.get("task") else ""
         lines.append(
-            f"- `{s['space']}` ({s['family']}): {s['finished_trials']} finished trials{on}, best "
-            f"val {s['value']:.3f} (trial {s['trial']}): "
+            f"- `{s.get('label', s['space'])}` ({s['family']}): {s['finished_trials']} finished "
+            f"trials{on}, best val {s['value']:.3f} (trial {s['trial']}): "
             + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
         )
-    searched = sorted({str(s["task"]) for s in spaces if s.get("task")})
-    other = [t for t in dict.fromkeys(tasks) if searched and t not in searched]
-    if other:
+    noun = "column" if what == "Rows" else "task"
+    if borrowed is None:
+        searched = sorted({str(s["task"]) for s in spaces if s.get("task")})
+        other = [t for t in dict.fromkeys(tasks) if searched and t not in searched]
+        if other:
+            lines.append("")
+            names = ", ".join(f"`{t}`" for t in other)
+            verb = f"{noun} takes" if len(other) == 1 else f"{noun}s take"
+            lines.append(
+                f"The {names} {verb} the configurations searched on "
+                + ", ".join(f"`{t}`" for t in searched)
+                + "'s val, not searched again per task."
+            )
+    elif borrowed:
         lines.append("")
-        names = ", ".join(f"`{t}`" for t in other)
-        noun = "column" if what == "Rows" else "task"
-        verb = f"{noun} takes" if len(other) == 1 else f"{noun}s take"
-        lines.append(
-            f"The {names} {verb} the configurations searched on "
-            + ", ".join(f"`{t}`" for t in searched)
-            + "'s val, not searched again per task."
-        )
+        for task, by in borrowed.items():
+            for on, rows in by.items():
+                lines.append(
+                    f"In the `{task}` {noun}, {'; '.join(rows)} "
+                    f"{'takes' if len(rows) == 1 else 'take'} the configuration searched on "
+                    f"`{on}`'s val: no search of {'its' if len(rows) == 1 else 'their'} "
+                    f"family on `{task}` was given."
+                )
     took = {r: sp for r, sp in used.items() if sp}
     lines.append("")
     lines.append(
         f"{what} and the space they took: "
-        + ("; ".join(f"{r}: `{sp}`" for r, sp in took.items()) or "none")
+        + (
+            "; ".join(
+                f"{r}: " + ", ".join(f"`{x}`" for x in sp.split("; ")) for r, sp in took.items()
+            )
+            or "none"
+        )
     )
     untuned = [r for r, sp in used.items() if not sp]
     if untuned:
