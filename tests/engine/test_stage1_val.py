@@ -202,6 +202,23 @@ def test_the_val_score_reads_the_ceiling_as_a_captured_share():
     assert score["val_label_top1_ceiling"] == 1.0
 
 
+def test_a_share_above_the_ceiling_is_explained_not_left_to_look_like_a_bug():
+    """On a world whose shared material content is small (`block`: one bit), a trained encoder
+    beats the ceiling's NT-Xent through what both frames show of the one press; the verdict
+    says so and points at the same-material share."""
+    from convitac.engine.pretrain import stage1_verdict
+
+    over = {"val_perm_p": 0.001, "val_captured": 1.83, "val_top1_captured": 5.5,
+            "val_label_captured": 0.72}  # fmt: skip  # seed 0 at `block`, 4x the objects
+    lines = stage1_verdict(over, "material")
+    assert "NT-Xent 183%, instance top-1 550%, same-material top-1 72%" in lines[1]
+    assert lines[2].startswith("above 100%") and "same-material top-1" in lines[2]
+    under = dict(over, val_captured=0.84, val_top1_captured=0.9)
+    assert not any("above 100%" in x for x in stage1_verdict(under, "material"))
+    no_label = {k: v for k, v in over.items() if k != "val_label_captured"}
+    assert "same-material" not in stage1_verdict(no_label, None)[2]
+
+
 def test_the_val_frames_follow_stage_1s_frame_rule():
     """``random``: frames drawn once from a fixed seed (the same pairs every call), vision and
     touch at the same time; ``middle``: the middle frame."""

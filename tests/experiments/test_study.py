@@ -494,3 +494,19 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     assert mod.stage1_curves(tmp_path / "study") == []  # no val score logged there
     mod.plot_curves(curves, tmp_path / "curves.png")
     assert (tmp_path / "curves.png").stat().st_size > 0
+
+
+def test_stage1_line_gives_the_same_label_share_and_explains_a_share_above_the_ceiling():
+    from convitac.experiments.stats import stage1_alignment
+
+    rows = [
+        {"seed": s, "stage1_val_nt_xent": 7.2 - s / 10, "stage1_val_perm_p": 0.001,
+         "stage1_val_captured": c, "stage1_val_label_captured": lab}
+        for s, c, lab in ((0, 1.83, 0.72), (1, 0.9, 0.5))
+    ]  # fmt: skip
+    (line, _) = stage1_alignment(rows + rows)  # each encoder counted once
+    assert "Stage 1 on val (2 encoders): 2 of 2 align" in line
+    assert "range 90% to 183%" in line and "same-label top-1's: mean 61%, range 50% to 72%" in line
+    assert "above 100% pairs frames on what both show of the one press" in line
+    (below, _) = stage1_alignment([dict(r, stage1_val_captured=0.5) for r in rows])
+    assert "above 100%" not in below

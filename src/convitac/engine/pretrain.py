@@ -391,6 +391,15 @@ def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
             f"data limits`) it captures: NT-Xent {summary['val_captured']:.0%}, instance top-1 "
             f"{summary['val_top1_captured']:.0%}{label}"
         )
+        if summary["val_captured"] > 1 or summary["val_top1_captured"] > 1:
+            lines.append(
+                "above 100%: it also pairs frames on what both show of the one press (its depth, "
+                "place, timing), which the ceiling does not count; the same-material top-1 is "
+                "the share that is about the material"
+                if "val_label_captured" in summary
+                else "above 100%: it also pairs frames on what both show of the one press (its "
+                "depth, place, timing), which the ceiling does not count"
+            )
     elif summary.get("val_nt_xent_ceiling") is not None:
         lines.append("this world's camera and touch share no material information: no ceiling")
     else:

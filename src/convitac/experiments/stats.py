@@ -191,10 +191,26 @@ def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
         f"Stage 1 on val ({len(enc)} encoders): {ok} of {len(enc)} align held-out pairs beyond "
         "shuffled pairings (permutation p <= 0.01)"
     )
+    labels = [
+        float(r["stage1_val_label_captured"])
+        for r in enc
+        if r.get("stage1_val_label_captured") not in (None, "")
+    ]
     if shares:
         line += (
             f"; share of the world's ceiling captured (NT-Xent): mean {sum(shares) / len(shares):.0%}, "
             f"range {min(shares):.0%} to {max(shares):.0%}"
+        )
+    if labels:
+        line += (
+            f"; of the same-label top-1's: mean {sum(labels) / len(labels):.0%}, range "
+            f"{min(labels):.0%} to {max(labels):.0%}"
+        )
+    if any(x > 1 for x in shares):
+        line += (
+            " (an NT-Xent share above 100% pairs frames on what both show of the one press too, "
+            "which the ceiling of shared label content does not count"
+            + ("; the same-label share is the part about the label)" if labels else ")")
         )
     taught = sum(bool(r.get("stage1_transductive")) for r in enc)
     if taught:
