@@ -355,7 +355,7 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
     variants = ["no_cec", "cec", "learned", "vtfsa:model.name=test_vtfsa",
                 "fast:model.conditioning=both,train.lr=0.01", "calandra:model.name=test_calandra"]  # fmt: skip
     run_study(build_config(None, TINY), variants, [0], tmp_path / "s", progress=False,
-              data_sizes=[96, 192], tuned=tuned)  # fmt: skip
+              data_sizes=[96, 192], tuned=[tuned])  # fmt: skip  # as the CLI gives it
     err = capsys.readouterr().err  # said before anything runs, not only in the report after
     assert f"note: {tuned} has no tuned space of the family of the variants calandra:" in err
     md = (tmp_path / "s" / "results.md").read_text()
@@ -365,9 +365,11 @@ def test_tuned_folder_gives_each_variant_its_familys_space(tmp_path, monkeypatch
     assert "- `vtfsa` (vtfsa): 16 finished trials on `grasp`, best val 0.500" in md
     assert (
         f"In the `{task}` task, vtfsa takes the configuration searched on `grasp`'s val: no "
-        f"search of its family on `{task}` was given." in md
+        f"search on `{task}` that fits it was given." in md
     )
-    took = json.loads((tmp_path / "s" / "study.json").read_text())["tuned"]["variants"]
+    meta = json.loads((tmp_path / "s" / "study.json").read_text())["tuned"]
+    assert isinstance(meta["from"], str)  # one folder is written as before: axis reads compare
+    took = meta["variants"]
     assert took["vtfsa"] == "vtfsa" and took["calandra"] is None and took["fast"] == "convitac"
     lr = {name: c["train"]["lr"] for name, c in seen.items()}
     assert lr["no_cec@n192"] == lr["no_cec@n96"] == 0.0005  # the space without conditioning

@@ -193,8 +193,9 @@ def test_tuned_rows_take_their_space_and_the_readme_names_the_unsearched_columns
     assert "Untuned rows (no tuned space of their family): STAM" in readme
     assert (
         "In the `grasp` column, Concat takes the configuration searched on `material`'s val: no "
-        "search of its family on `grasp` was given." in readme
-    )  # the material column took its own task's search: not named
+        "search on `grasp` that fits it was given." in readme
+    )
+    assert "In the `material` column" not in readme  # it took its own task's search
 
 
 def test_a_given_preset_is_the_cells_base_and_brings_its_own_world(tmp_path):

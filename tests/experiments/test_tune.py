@@ -241,18 +241,18 @@ def test_the_tuned_note_names_the_searched_task_and_the_columns_that_take_it(tmp
     spaces = tuned_spaces(tmp_path)
     assert [s["task"] for s in spaces] == ["material", "material"]
     used = {"STAM": "stam", "VTFSA": "vtfsa", "Calandra et al.": None}
-    note = tuned_note(tmp_path, spaces, used, tasks=["material", "grasp", "roughness", "grasp"])
+    borrowed = {"grasp": {"material": ["STAM", "VTFSA"]}, "roughness": {"material": ["STAM"]}}
+    note = tuned_note(tmp_path, spaces, used, borrowed=borrowed)
     assert "- `stam` (stam): 16 finished trials on `material`, best val 0.500 (trial 1)" in note
     assert (
-        "The `grasp`, `roughness` columns take the configurations searched on `material`'s val"
-        in note
+        "In the `grasp` column, STAM; VTFSA take the configuration searched on `material`'s val: "
+        "no search on `grasp` that fits them was given." in note
     )
+    assert "In the `roughness` column, STAM takes" in note
     assert "Untuned rows (no tuned space of their family): Calandra et al." in note
-    same = tuned_note(tmp_path, spaces, used, tasks=["material"])
-    assert "columns take" not in same and "column takes" not in same
+    assert "In the" not in tuned_note(tmp_path, spaces, used, borrowed={})
     (tmp_path / "stam" / "best.yaml").unlink()  # neither says: no task named, nothing claimed
     assert "task" in read_best(tmp_path / "stam") and read_best(tmp_path / "stam")["task"] is None
-    assert "column" not in tuned_note(tmp_path, [read_best(tmp_path / "stam")], {}, tasks=["grasp"])
 
 
 def test_a_cell_takes_the_search_of_its_own_task_and_the_note_names_those_that_borrow(tmp_path):
@@ -296,7 +296,7 @@ def test_a_cell_takes_the_search_of_its_own_task_and_the_note_names_those_that_b
     note = tuned_note(folders, spaces, taken.used(), borrowed=taken.borrowed())
     assert (
         "In the `grasp` column, VTFSA takes the configuration searched on `material`'s val: no "
-        "search of its family on `grasp` was given." in note
+        "search on `grasp` that fits it was given." in note
     )
     assert "STAM: `tune-material/stam`, `tune-grasp/stam`" in note
     assert "- `tune-grasp/stam` (stam): 16 finished trials on `grasp`" in note
@@ -306,16 +306,59 @@ def test_a_cell_takes_the_search_of_its_own_task_and_the_note_names_those_that_b
     best("a/tune-grasp", "stam", "stam", "grasp", 0.1)
     with pytest.raises(ValueError, match="share a name"):
         tuned_spaces([tmp_path / "tune-grasp", tmp_path / "a" / "tune-grasp"])
+    with pytest.raises(ValueError, match="given twice"):
+        tuned_spaces([tmp_path / "tune-grasp", f"{tmp_path / 'tune-grasp'}/"])
 
 
-def test_tables_and_study_take_several_tuned_folders_on_the_command_line():
-    from convitac.cli import build_parser
+def test_a_task_without_a_search_takes_the_first_folders_and_one_task_ties_are_refused(tmp_path):
+    """Table I's roughness column with a material and a grasp search of one family: the first
+    folder given wins (and the README says so); an own-task space beats a more specific one of
+    another task; two equally fitting searches on the cell's task are an error."""
+    from convitac.experiments.tuned import Taken, take_space
+
+    def best(folder, name, task, lr, over=None):
+        (tmp_path / folder / name).mkdir(parents=True)
+        (tmp_path / folder / name / "best.json").write_text(json.dumps({
+            "space": name, "family": "convitac", "overrides": {"train.lr": lr}, "task": task,
+            "space_overrides": over or {}, "finished_trials": 16, "value": 0.5, "trial": 1,
+        }))  # fmt: skip
+
+    best("tm", "convitac", "material", 0.001)
+    best("tg", "convitac", "grasp", 0.002)
+    rough = build_config(None, {"data.task": "roughness"})
+    for order, lr in (
+        ((tmp_path / "tm", tmp_path / "tg"), 0.001),
+        ((tmp_path / "tg", tmp_path / "tm"), 0.002),
+    ):
+        taken = Taken()
+        cfg = build_config(None, {"data.task": "roughness"})
+        take_space(cfg, "convitac", tuned_spaces(order), {}, taken, "ConViTac")
+        assert cfg.train.lr == lr
+        assert list(taken.borrowed()["roughness"]) == ["material" if lr == 0.001 else "grasp"]
+    best("tm", "specific", "material", 0.003, {"model.conditioning": rough.model.conditioning})
+    grasp = build_config(None, {"data.task": "grasp"})
+    assert (
+        match_space(tuned_spaces([tmp_path / "tm", tmp_path / "tg"]), "convitac", grasp)["label"]
+        == "tg/convitac"
+    )  # its own task's search, though the material one is more specific
+    best("tg", "again", "grasp", 0.004)
+    with pytest.raises(ValueError, match="both searched on grasp"):
+        match_space(tuned_spaces([tmp_path / "tm", tmp_path / "tg"]), "convitac", grasp)
+
+
+def test_tables_and_study_take_several_tuned_folders_on_the_command_line(tmp_path, capsys):
+    from convitac.cli import build_parser, main
 
     parser = build_parser()
     args = parser.parse_args(["tables", "--out", "o", "--tuned", "tm", "tg"])
     assert args.tuned == ["tm", "tg"]
-    args = parser.parse_args(["study", "--out", "o", "--tuned", "tm"])
-    assert args.tuned == ["tm"]
+    args = parser.parse_args(["study", "--out", "o", "--tuned", "tm", "--tuned", "tg"])
+    assert args.tuned == ["tm", "tg"]  # repeated, every folder kept
+    (tmp_path / "tm" / "convitac").mkdir(parents=True)
+    (tmp_path / "tm" / "convitac" / "best.json").write_text("{}")
+    cmd = ["study", "--out", str(tmp_path / "o"), "--seeds", "0", "--tuned"]
+    assert main([*cmd, str(tmp_path / "tm" / "convitac"), str(tmp_path / "tg")]) == 2
+    assert "one space's folder or best.json applies alone" in capsys.readouterr().err
 
 
 def test_startup_trials_default_to_half_the_budget_and_reach_the_sampler(tmp_path, monkeypatch):

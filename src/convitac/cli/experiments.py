@@ -47,6 +47,13 @@ def cmd_study(args: argparse.Namespace, cfg: Config) -> int:
     per_variant = None
     given = list(args.tuned or [])
     one = Path(given[0]) if len(given) == 1 else None
+    if len(given) > 1:
+        alone = [g for g in given if Path(g).is_file() or (Path(g) / "best.json").exists()]
+        if alone:
+            raise UserError(
+                f"--tuned {alone[0]}: one space's folder or best.json applies alone, to every "
+                "variant; to give several, name `convitac tune --out` folders"
+            )
     if len(given) > 1 or (one is not None and one.is_dir() and not (one / "best.json").exists()):
         per_variant = given  # `tune --out` folders: each variant takes its family's space
     elif one is not None:
@@ -242,6 +249,7 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--tuned",
         nargs="+",
+        action="extend",
         default=None,
         help="`convitac tune --out` folders, one per searched task if you like (each variant "
         "takes the space of its family that fits it, searched on the study's task where one "
@@ -290,6 +298,7 @@ def register(cmds: Commands) -> None:
     p.add_argument(
         "--tuned",
         nargs="+",
+        action="extend",
         default=None,
         help="`convitac tune --out` folders (one per searched task, e.g. a material and a grasp "
         "search): each cell takes the tuned overrides of the space of its row's family that "

@@ -382,7 +382,7 @@ def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
         ]
     if "val_captured" in summary:
         label = (
-            f", same-{task} top-1 {summary['val_label_captured']:.0%}"
+            f", same-{task or 'label'} top-1 {summary['val_label_captured']:.0%}"
             if "val_label_captured" in summary
             else ""
         )
@@ -391,11 +391,11 @@ def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
             f"data limits`) it captures: NT-Xent {summary['val_captured']:.0%}, instance top-1 "
             f"{summary['val_top1_captured']:.0%}{label}"
         )
-        if summary["val_captured"] > 1 or summary["val_top1_captured"] > 1:
+        if max(summary["val_captured"], summary["val_top1_captured"]) >= 1.005:  # > 100% printed
             lines.append(
                 "above 100%: it also pairs frames on what both show of the one press (its depth, "
-                "place, timing), which the ceiling does not count; the same-material top-1 is "
-                "the share that is about the material"
+                f"place, timing), which the ceiling does not count; the same-{task or 'label'} "
+                f"top-1 is the share that is about the {task or 'label'}"
                 if "val_label_captured" in summary
                 else "above 100%: it also pairs frames on what both show of the one press (its "
                 "depth, place, timing), which the ceiling does not count"

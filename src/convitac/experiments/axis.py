@@ -127,7 +127,7 @@ def check_levels(levels: Sequence[Mapping[str, Any]]) -> None:
         for what, get in (
             ("variants", lambda x: x["variants"]),
             ("label fractions", fraction_set),
-            ("tuned spaces", lambda x: x["meta"].get("tuned")),
+            ("tuned spaces", lambda x: _tuned(x["meta"])),
             ("world sizes", lambda x: x["meta"].get("data_sizes") or []),
         ):
             if get(lv) != get(first):
@@ -135,6 +135,16 @@ def check_levels(levels: Sequence[Mapping[str, Any]]) -> None:
                     f"{where} differ in their {what} ({get(lv)!r} vs {get(first)!r}): one axis "
                     "needs the same study at every level"
                 )
+
+
+def _tuned(meta: dict[str, Any]) -> Any:
+    """A study's ``--tuned`` record, its folders as a sorted list (one folder is written as a
+    string, several as a list, in the order given): the same searches compare equal."""
+    tuned = meta.get("tuned")
+    if not isinstance(tuned, dict):
+        return tuned
+    given = tuned.get("from")
+    return {**tuned, "from": sorted([given] if isinstance(given, str) else given or [])}
 
 
 def family(

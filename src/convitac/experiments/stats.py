@@ -206,7 +206,7 @@ def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
             f"; of the same-label top-1's: mean {sum(labels) / len(labels):.0%}, range "
             f"{min(labels):.0%} to {max(labels):.0%}"
         )
-    if any(x > 1 for x in shares):
+    if any(x >= 1.005 for x in shares):  # printed above 100%
         line += (
             " (an NT-Xent share above 100% pairs frames on what both show of the one press too, "
             "which the ceiling of shared label content does not count"

@@ -464,7 +464,8 @@ def format_axes(
 
 def _tuned_from(tuned: str | Path | Sequence[str | Path]) -> str | list[str]:
     """``study.json``'s record of ``--tuned``: the folder, or the folders when several."""
-    return str(tuned) if isinstance(tuned, (str, Path)) else [str(t) for t in tuned]
+    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    return str(many[0]) if len(many) == 1 else [str(t) for t in many]
 
 
 def _write_meta(

@@ -63,6 +63,10 @@ def tuned_spaces(folders: str | Path | Sequence[str | Path]) -> list[dict[str, A
     many = [folders] if isinstance(folders, (str, Path)) else list(folders)
     if not many:
         raise UserError("--tuned: no folder given (a `convitac tune --out` folder)")
+    resolved = [Path(f).resolve() for f in many]
+    twice = sorted({str(r) for r in resolved if resolved.count(r) > 1})
+    if twice:
+        raise UserError(f"--tuned: {', '.join(twice)} given twice: name each folder once")
     found: list[dict[str, Any]] = []
     for folder in map(Path, many):
         if not folder.is_dir():
@@ -80,8 +84,8 @@ def tuned_spaces(folders: str | Path | Sequence[str | Path]) -> list[dict[str, A
     if len(set(labels)) < len(labels):
         raise UserError(
             f"--tuned {' '.join(map(str, many))}: two folders share a name "
-            f"({sorted({x for x in labels if labels.count(x) > 1})}): give each task's search "
-            "its own folder name"
+            f"({sorted({x for x in labels if labels.count(x) > 1})}), which labels their spaces "
+            "in the README: give each task's search its own folder name"
         )
     budgets = {i["label"]: i["finished_trials"] for i in found}
     if len(set(budgets.values())) > 1:
@@ -96,10 +100,13 @@ def match_space(
     spaces: Sequence[dict[str, Any]], family: str, cfg: Config
 ) -> dict[str, Any] | None:
     """The tuned space a row of ``family`` whose cell config is ``cfg`` takes: the same family,
-    every override of the space equal in ``cfg``, a space searched on the cell's own task
-    (``cfg.data.task``) before one searched on another, then the most such overrides winning (so
-    a row without conditioning takes the ``model.conditioning: none`` space, its CEC rows and
-    their controls the other); ``None`` when no space fits."""
+    every override of the space equal in ``cfg``; a space searched on the cell's own task
+    (``cfg.data.task``) before any searched on another, however specific; then the most such
+    overrides winning (so a row without conditioning takes the ``model.conditioning: none``
+    space, its CEC rows and their controls the other). Where the family has no fitting search on
+    the cell's task, the first folder given wins among equally specific ones of other tasks (the
+    README names the cell); two equally specific fits searched on one task are an error.
+    ``None`` when no space fits."""
     from convitac.config import iter_fields
 
     values = {key: value for key, _, value, _ in iter_fields(cfg)}
@@ -112,14 +119,15 @@ def match_space(
     fits = own or fits  # another task's search only where this task has none of the family
     if not fits:
         return None
-    fits.sort(key=lambda s: -len(s.get("space_overrides") or {}))
-    if len(fits) > 1 and len(fits[0].get("space_overrides") or {}) == len(
-        fits[1].get("space_overrides") or {}
-    ):
-        a, b = fits[0].get("label", fits[0]["space"]), fits[1].get("label", fits[1]["space"])
+    fits.sort(key=lambda s: -len(s.get("space_overrides") or {}))  # stable: folder order kept
+    top = len(fits[0].get("space_overrides") or {})
+    tied = [s for s in fits[1:] if len(s.get("space_overrides") or {}) == top]
+    same = [s for s in tied if s.get("task") == fits[0].get("task")]
+    if same:
+        a, b = fits[0].get("label", fits[0]["space"]), same[0].get("label", same[0]["space"])
         raise UserError(
-            f"--tuned: spaces {a} and {b} both fit a {family} row on {cfg.data.task} equally: "
-            "keep one of them"
+            f"--tuned: spaces {a} and {b}, both searched on {fits[0].get('task')}, fit a {family} "
+            f"row on {cfg.data.task} equally: keep one of them"
         )
     return fits[0]
 
@@ -196,9 +204,10 @@ def untuned_warning(
     untuned = [r for r, sp in used.items() if not sp]
     if not untuned:
         return ""
-    where = tuned if isinstance(tuned, (str, Path)) else " ".join(map(str, tuned))
+    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    where = ", ".join(map(str, many))
     return (
-        f"note: {where} has no tuned space of the family of the {what} {'; '.join(untuned)}: "
+        f"note: {where} {'has' if len(many) == 1 else 'have'} no tuned space of the family of the {what} {'; '.join(untuned)}: "
         "they run untuned (search them with `convitac tune --space ...`, or expect the README "
         "to list them as untuned)"
     )
@@ -209,13 +218,11 @@ def tuned_note(
     spaces: Sequence[dict[str, Any]],
     used: dict[str, str | None],
     what: str = "Rows",
-    tasks: Sequence[str] = (),
     borrowed: dict[str, dict[str, list[str]]] | None = None,
 ) -> str:
-    """The Markdown that says which tuned space each row (or study variant) took, and which none.
+    """The Markdown that says which tuned space each row (or study variant) took, and which none;
     ``borrowed`` (:meth:`Taken.borrowed`) names the cells that took a configuration searched on
-    another task; without it, ``tasks`` (the columns' or the study's) are compared with the tasks
-    the spaces were searched on, so a column that takes another task's configuration says so."""
+    another task, so nobody reads them as searched on theirs."""
     from convitac.experiments.paths import relative_to_project
 
     many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
@@ -229,27 +236,15 @@ def tuned_note(
             + ", ".join(f"`{k}={v}`" for k, v in sorted(s["overrides"].items()))
         )
     noun = "column" if what == "Rows" else "task"
-    if borrowed is None:
-        searched = sorted({str(s["task"]) for s in spaces if s.get("task")})
-        other = [t for t in dict.fromkeys(tasks) if searched and t not in searched]
-        if other:
-            lines.append("")
-            names = ", ".join(f"`{t}`" for t in other)
-            verb = f"{noun} takes" if len(other) == 1 else f"{noun}s take"
-            lines.append(
-                f"The {names} {verb} the configurations searched on "
-                + ", ".join(f"`{t}`" for t in searched)
-                + "'s val, not searched again per task."
-            )
-    elif borrowed:
+    if borrowed:
         lines.append("")
         for task, by in borrowed.items():
             for on, rows in by.items():
                 lines.append(
                     f"In the `{task}` {noun}, {'; '.join(rows)} "
                     f"{'takes' if len(rows) == 1 else 'take'} the configuration searched on "
-                    f"`{on}`'s val: no search of {'its' if len(rows) == 1 else 'their'} "
-                    f"family on `{task}` was given."
+                    f"`{on}`'s val: no search on `{task}` that fits "
+                    f"{'it' if len(rows) == 1 else 'them'} was given."
                 )
     took = {r: sp for r, sp in used.items() if sp}
     lines.append("")
