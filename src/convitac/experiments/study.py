@@ -57,6 +57,7 @@ from convitac.experiments.stats import (
 from convitac.experiments.tuned import (
     Taken,
     family_of,
+    folders_of,
     take_space,
     tuned_note,
     tuned_spaces,
@@ -464,7 +465,7 @@ def format_axes(
 
 def _tuned_from(tuned: str | Path | Sequence[str | Path]) -> str | list[str]:
     """``study.json``'s record of ``--tuned``: the folder, or the folders when several."""
-    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    many = folders_of(tuned)
     return str(many[0]) if len(many) == 1 else [str(t) for t in many]
 
 

@@ -55,12 +55,17 @@ def _searched_task(best_yaml: Path) -> str | None:
     return str(task) if task is not None else None
 
 
+def folders_of(tuned: str | Path | Sequence[str | Path]) -> list[str | Path]:
+    """``--tuned``'s value as a list: one folder, or the several given."""
+    return [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+
+
 def tuned_spaces(folders: str | Path | Sequence[str | Path]) -> list[dict[str, Any]]:
     """Every space tuned into ``folders`` (``OUT/*/best.json`` of each; one folder per searched
     task, say), all with the same number of finished trials (an equal budget), or an error that
     names the budgets. Each record gains ``label``: its space's name, prefixed by its folder when
     several folders are given (two tasks' searches of one family share the space's name)."""
-    many = [folders] if isinstance(folders, (str, Path)) else list(folders)
+    many = folders_of(folders)
     if not many:
         raise UserError("--tuned: no folder given (a `convitac tune --out` folder)")
     resolved = [Path(f).resolve() for f in many]
@@ -204,7 +209,7 @@ def untuned_warning(
     untuned = [r for r, sp in used.items() if not sp]
     if not untuned:
         return ""
-    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    many = folders_of(tuned)
     where = ", ".join(map(str, many))
     return (
         f"note: {where} {'has' if len(many) == 1 else 'have'} no tuned space of the family of the {what} {'; '.join(untuned)}: "
@@ -225,7 +230,7 @@ def tuned_note(
     another task, so nobody reads them as searched on theirs."""
     from convitac.experiments.paths import relative_to_project
 
-    many = [tuned] if isinstance(tuned, (str, Path)) else list(tuned)
+    many = folders_of(tuned)
     where = ", ".join(f"`{relative_to_project(t)}`" for t in many)  # as typed in the project
     lines = ["", f"Tuned configurations from {where} (`convitac tune`, val only):", ""]
     for s in spaces:
