@@ -13,13 +13,15 @@ rm -rf "$dist" "$check_venv"
 wheel=$(ls "$dist"/convitac-*.whl)
 sdist=$(ls "$dist"/convitac-*.tar.gz)
 echo "built $sdist and $wheel"
+root=$PWD
+work=$(mktemp -d)
+# the check venv holds a second torch (about 6 GB): remove it with the scratch folder, pass or fail
+trap 'rm -rf "$work" "$root/$check_venv"' EXIT
 "$fresh_python" -m venv "$check_venv"
-bin=$PWD/$check_venv/bin
+bin=$root/$check_venv/bin
 "$bin/python" -m pip install -q --upgrade pip
 "$bin/python" -m pip install -q "$@"          # torch first, on its own, as make venv does
-"$bin/python" -m pip install -q "$PWD/$wheel"
-work=$(mktemp -d)
-trap 'rm -rf "$work"' EXIT
+"$bin/python" -m pip install -q "$root/$wheel"
 cd "$work"                                      # nothing of the clone on the path
 export HF_HUB_OFFLINE=1
 "$bin/python" - "$OLDPWD/src/convitac" <<'PY'
