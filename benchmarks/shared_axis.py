@@ -7,7 +7,8 @@ read together.
 Writes ``axis.csv``, ``axis.md`` and ``axis.png`` (:mod:`convitac.experiments.axis`): test
 accuracy per level, what Stage 1 captured of each level's ceiling, and the hypotheses the
 studies declared (or ``--hypotheses``) at every level and labelled share, Holm-adjusted as one
-family. The studies must differ in ``synthetic.shared`` only.
+family. The studies must differ in ``synthetic.shared`` only. ``--label-fractions 0.025`` reads
+every level at that labelled share only (a level whose study has run only some shares so far).
 """
 
 from __future__ import annotations
@@ -28,9 +29,14 @@ def main(argv: list[str] | None = None) -> int:
         help="A-B each, the Holm family at every level and labelled share (default: the ones "
         "the studies declared, the same at every level)",
     )  # fmt: skip
+    ap.add_argument(
+        "--label-fractions", nargs="+", type=float,
+        help="read every level at these labelled shares only (default: all, which must be the "
+        "same at every level); for a level whose study has run some of its shares so far",
+    )  # fmt: skip
     args = ap.parse_args(argv)
     try:
-        result = combine(args.studies, args.out, args.hypotheses)
+        result = combine(args.studies, args.out, args.hypotheses, args.label_fractions)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -193,3 +193,20 @@ def test_script_writes_the_tables_and_names_a_bad_hypothesis(tmp_path: Path) -> 
         capture_output=True, text=True,
     )  # fmt: skip
     assert bad.returncode == 2 and "hypothesis 'cec': expected A-B" in bad.stderr
+
+
+def test_label_fractions_read_every_level_at_the_shares_all_have(tmp_path: Path) -> None:
+    full = _study(tmp_path, "block")
+    part = _study(tmp_path / "p", "most", meta={"label_fractions": [0.1]},
+                  drop=lambda v, f, s: f == 1.0)  # fmt: skip
+    with pytest.raises(UserError, match="differ in their label fractions"):
+        combine([full, part], tmp_path / "o")
+    got = combine([full, part], tmp_path / "o", label_fractions=[0.1])
+    assert {r["label_fraction"] for r in got["decided"]} == {0.1}
+    # the family is the one share's: 3 hypotheses x 2 levels, Holm over those 6 only
+    assert len(got["decided"]) == 6
+    most = {r["hypothesis"]: r for r in got["decided"] if r["level"] == "most"}
+    diff = [c - n for c, n in zip(ACC[("most", 0.1)]["cec"], ACC[("most", 0.1)]["no_cec"])]
+    assert most["cec-no_cec"]["mean"] == pytest.approx(sum(diff) / 3)
+    with pytest.raises(UserError, match=r"no label fraction \[1\.0\] \(its study ran \[0\.1\]\)"):
+        combine([full, part], tmp_path / "o", label_fractions=[1.0])

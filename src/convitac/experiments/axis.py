@@ -399,15 +399,37 @@ def plot_axis(
     return path
 
 
+def select_fractions(level: dict[str, Any], fractions: Sequence[float]) -> dict[str, Any]:
+    """The level read at these labelled shares only: its rows and its recorded
+    ``label_fractions`` cut to them (a :class:`UserError` naming the study and what it has when
+    one is missing). For levels whose studies ran more shares than another level has so far."""
+    have = [float(f) for f in level["meta"].get("label_fractions") or []]
+    missing = [f for f in fractions if not any(math.isclose(f, h) for h in have)]
+    if missing:
+        raise UserError(
+            f"{level['dir']}: no label fraction {missing} (its study ran {have}); "
+            "--label-fractions must name shares every level ran"
+        )
+    rows = [r for r in level["rows"]
+            if any(math.isclose(float(r["label_fraction"]), f) for f in fractions)]  # fmt: skip
+    meta = {**level["meta"], "label_fractions": [float(f) for f in fractions]}
+    return {**level, "rows": rows, "meta": meta}
+
+
 def combine(
     studies: Sequence[str | Path],
     out: str | Path,
     hypotheses: Sequence[str] | None = None,
+    label_fractions: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """Read the levels' studies, check they form one axis, decide the hypotheses (``A-B`` each;
     by default the ones the studies declared) and write ``axis.csv``, ``axis.md`` and
-    ``axis.png`` in ``out``; returns ``{"levels", "hypotheses", "decided", "files"}``."""
+    ``axis.png`` in ``out``; returns ``{"levels", "hypotheses", "decided", "files"}``.
+    ``label_fractions`` reads every level at those labelled shares only (the Holm family is then
+    those shares' hypotheses)."""
     levels = [read_level(s) for s in studies]
+    if label_fractions:
+        levels = [select_fractions(lv, label_fractions) for lv in levels]
     check_levels(levels)
     hyps = family(levels, hypotheses)
     decided = decide(levels, hyps)
