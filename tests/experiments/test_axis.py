@@ -206,7 +206,9 @@ def test_label_fractions_read_every_level_at_the_shares_all_have(tmp_path: Path)
     # the family is the one share's: 3 hypotheses x 2 levels, Holm over those 6 only
     assert len(got["decided"]) == 6
     most = {r["hypothesis"]: r for r in got["decided"] if r["level"] == "most"}
-    diff = [c - n for c, n in zip(ACC[("most", 0.1)]["cec"], ACC[("most", 0.1)]["no_cec"])]
+    diff = [
+        c - n for c, n in zip(ACC[("most", 0.1)]["cec"], ACC[("most", 0.1)]["no_cec"], strict=True)
+    ]
     assert most["cec-no_cec"]["mean"] == pytest.approx(sum(diff) / 3)
     with pytest.raises(UserError, match=r"no label fraction \[1\.0\] \(its study ran \[0\.1\]\)"):
         combine([full, part], tmp_path / "o", label_fractions=[1.0])

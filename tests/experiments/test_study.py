@@ -188,6 +188,44 @@ def test_where_data_is_cached_is_not_part_of_a_cell():
     assert config_key(build_config(None, {**TINY, "synthetic.noise": 0.1})) != config_key(base)
 
 
+def test_a_changed_option_invalidates_its_stored_cells_and_only_those(monkeypatch):
+    """OGM-GE's formula was corrected after docs/results/modality-sim was stored, and its cec_ogm
+    cells kept their keys: that committed store, copied back to rerun them, returned the old
+    form's results. Since train.ogm_alpha has a key revision, every committed cell of the other six
+    variants keeps its key (they are found, not retrained) and each cec_ogm cell gets a new one;
+    raising a revision moves exactly the keys that set the option."""
+    from pathlib import Path
+
+    from convitac.config import override, validate
+    from convitac.experiments import launch
+    from convitac.experiments.study import seed_config
+
+    root = Path(__file__).resolve().parents[2] / "docs" / "results" / "modality-sim"
+    variants = json.loads((root / "study.json").read_text())["variants"]  # name -> overrides
+    with (root / "results.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 35 and {r["variant"] for r in rows} == set(variants)
+    cfg = build_config("sim", {"synthetic.workers": 1, "run.progress": False})
+
+    def key(row):
+        c = seed_config(cfg, int(row["seed"]))
+        for name, value in variants[row["variant"]].items():
+            override(c, name, value)
+        return launch.config_key(validate(c))
+
+    keys = {(r["seed"], r["variant"]): key(r) for r in rows}
+    for r in rows:
+        if r["variant"] == "cec_ogm":
+            assert keys[r["seed"], r["variant"]] != r["cell"]
+        else:
+            assert keys[r["seed"], r["variant"]] == r["cell"], (r["seed"], r["variant"])
+    monkeypatch.setitem(launch.KEY_REVISIONS, "train.ogm_alpha", 1)
+    assert all(key(r) == r["cell"] for r in rows)  # revision 1: the form they were made with
+    monkeypatch.setitem(launch.KEY_REVISIONS, "train.ogm_alpha", 3)
+    moved = {(r["seed"], r["variant"]) for r in rows if key(r) != keys[r["seed"], r["variant"]]}
+    assert moved == {(r["seed"], r["variant"]) for r in rows if r["variant"] == "cec_ogm"}
+
+
 def test_a_setting_added_at_its_default_keeps_the_stage1_key(monkeypatch):
     """Stage-1 encoders stay reusable when a later version adds a data option at its default
     (as data.background and data.normalize were added): only values off the default count."""

@@ -37,6 +37,18 @@ PLACEMENT = ("name", "out_dir", "progress", "resume", "overwrite")
 # holds the same frames wherever it is; loader and renderer processes give the same samples)
 STORAGE = {"data": ("cache", "num_workers"), "synthetic": ("cache", "workers")}
 LAUNCHERS = ("local", "submitit")
+# Options whose meaning changed after cells had been stored under them, with the revision of that
+# meaning. A config that sets one away from its default hashes the revision into its key, so a
+# store made before the change (a committed ``cells/`` folder copied back to resume a study) trains
+# such a cell again instead of returning the old method's result; a config that leaves every listed
+# option at its default keeps the key it always had. Raise the number when a change to what an
+# option computes should invalidate stored cells; list an option once it first changes, at 2
+# (revision 1, an option's first meaning, hashes nothing: the keys it was stored under).
+KEY_REVISIONS: dict[str, int] = {
+    # 2: OGM-GE as its Eq. 10 and released code (coefficient 1 - tanh(alpha rho), noise on both
+    # encoders, weight matrices and kernels only; 96435e5). 1 was 1 - tanh(alpha (rho - 1)).
+    "train.ogm_alpha": 2,
+}
 LOCAL_TIMEOUT_MIN = 24 * 60  # submitit's local / debug executors without --slurm.timeout_min
 
 
@@ -56,9 +68,22 @@ def _identity(cfg: Config) -> dict[str, dict[str, Any]]:
     }
 
 
+def _revisions(ident: dict[str, dict[str, Any]]) -> dict[str, int]:
+    """The :data:`KEY_REVISIONS` of the options ``ident`` sets away from their defaults."""
+    return {
+        name: rev
+        for name, rev in KEY_REVISIONS.items()
+        if rev > 1 and name.split(".", 1)[1] in ident.get(name.split(".", 1)[0], {})
+    }
+
+
 def config_key(cfg: Config, *parts: Any) -> str:
-    """The hash of :func:`_identity` and of ``parts``."""
-    blob = json.dumps([_identity(cfg), *parts], sort_keys=True, default=str)
+    """The hash of :func:`_identity`, of ``parts`` and of the revisions of the options it sets
+    (:data:`KEY_REVISIONS`; nothing is added when it sets none, so such keys never moved)."""
+    ident = _identity(cfg)
+    revisions = _revisions(ident)
+    extra = [{"revisions": revisions}] if revisions else []
+    blob = json.dumps([ident, *parts, *extra], sort_keys=True, default=str)
     return hashlib.sha1(blob.encode()).hexdigest()[:12]
 
 
@@ -77,6 +102,9 @@ def stage1_key(cfg: Config) -> str:
         "seed": cfg.run.seed,
         "precision": cfg.run.precision,
     }
+    revisions = _revisions({k: keep[k] for k in ("data", "synthetic", "contrastive")})
+    if revisions:  # the options Stage 1 reads whose meaning changed (none so far)
+        keep["revisions"] = revisions
     blob = json.dumps(keep, sort_keys=True, default=str)
     return "s1-" + hashlib.sha1(blob.encode()).hexdigest()[:12]
 
