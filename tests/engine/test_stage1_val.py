@@ -202,6 +202,36 @@ def test_the_val_score_reads_the_ceiling_as_a_captured_share():
     assert score["val_label_top1_ceiling"] == 1.0
 
 
+def test_a_world_that_shares_nothing_has_no_captured_share():
+    """At `synthetic.shared none` every ceiling is chance. The label share used to be computed
+    anyway, from a float32 chance against the float64 ceiling: 1.7e6 and -2.5e6 for encoders
+    at chance (world v3, 2026-12-25). Now no share is given and the verdict says why; the raw
+    scores and the permutation p stay."""
+    from convitac.data.worlds.limits import captured, shares_nothing
+    from convitac.engine.pretrain import stage1_verdict
+
+    labels = torch.tensor([0] * 13 + [1] * 9 + [2] * 11 + [3] * 7)  # shares 13, 9, 11, 7 of 40
+    data = _Pairs(40, torch.arange(40), labels=labels)
+    chance = math.log(2 * 40 - 1)
+    nothing = {
+        "nt_xent": chance,
+        "top1": 1 / 40,
+        "label_top1": (13**2 + 9**2 + 11**2 + 7**2) / 1600,
+    }
+    score = stage1_val_score(
+        _ColourEncoder(), data, _Pre(), _Fabric(), 0.2, 8, task="material", ceiling=nothing,
+        permutations=99,
+    )  # fmt: skip
+    for share in ("val_captured", "val_top1_captured", "val_label_captured"):
+        assert share not in score, share
+    assert score["val_nt_xent_ceiling"] == chance and "val_perm_p" in score
+    assert score["val_label_chance"] == pytest.approx(nothing["label_top1"], abs=1e-12)
+    lines = stage1_verdict(score, "material")
+    assert "share no material information: no ceiling" in lines[-1]
+    assert shares_nothing(chance, float(np.float32(chance)))  # float32 rounding is nothing
+    assert captured(chance - 0.1, chance, chance - 0.2) == pytest.approx(0.5)
+
+
 def test_a_share_above_the_ceiling_is_explained_not_left_to_look_like_a_bug():
     """On a world whose shared material content is small (`block`: one bit), a trained encoder
     beats the ceiling's NT-Xent through what both frames show of the one press; the verdict

@@ -33,6 +33,7 @@ ACC = {
     ("most", 0.1): {"no_cec": [0.30, 0.31, 0.29], "random_frozen": [0.30, 0.30, 0.30],
                     "learned": [0.31, 0.29, 0.30], "cec": [0.45, 0.50, 0.41]},
 }  # fmt: skip
+ACC |= {("none", f): ACC["block", f] for f in (1.0, 0.1)}
 
 
 def _study(root: Path, level: str, config: dict | None = None, meta: dict | None = None,
@@ -60,11 +61,15 @@ def _study(root: Path, level: str, config: dict | None = None, meta: dict | None
                        "best_epoch": 0 if (v, seed) == ("learned", 2) else 20, "epochs_run": 60}  # fmt: skip
                 if v == "cec":  # its Stage-1 encoder, one per seed, shared by both fractions
                     row |= {
-                        "stage1_val_perm_p": 0.001 if level == "most" else 0.5,
+                        "stage1_val_perm_p": 0.5 if level == "block" else 0.001,
                         "stage1_val_captured": 0.8 + 0.01 * seed if level == "most" else 0.05,
                         "stage1_val_label_captured": 0.3,
+                        "stage1_val_nt_xent": 7.2 - 0.08 * seed,
+                        "stage1_val_nt_xent_chance": 8.0,
                         "stage1_transductive": False,
                     }
+                    if level == "none":  # no ceiling; a label "share" of rounding errors
+                        row |= {"stage1_val_captured": "", "stage1_val_label_captured": 1714195.6}
                 rows.append(row)
     random.Random(0).shuffle(rows)
     with (out / "results.csv").open("w", newline="") as fh:
@@ -95,12 +100,35 @@ def test_combine_pairs_each_level_by_seed_and_holms_the_whole_family(tmp_path: P
                 and r["label_fraction"] == 1.0)  # fmt: skip
     assert most["diffs"] == pytest.approx({0: 0.10, 1: 0.12, 2: 0.11})
     md = res["files"]["md"].read_text()
-    assert "| most | 2.00 | cec | 3 | 3 of 3 | 0.81 (0.80 to 0.82) | 0.30 (0.30 to 0.30) |" in md
+    assert (
+        "| most | 2.00 | cec | 3 | 3 of 3 | 11.0% (10.0% to 12.0%) | 0.81 (0.80 to 0.82) | "
+        "0.30 (0.30 to 0.30) |" in md
+    )
     assert "| block | 1.00 | cec | 3 | 0 of 3 |" in md
     assert "over all 12 tested together" in md
     assert "0.603 ± 0.006 (0,1,2) † 1" in md  # learned's seed 2 peaked in epoch 0: marked
     with res["files"]["csv"].open() as fh:
         assert len(list(csv.DictReader(fh))) == 12
+    assert res["files"]["png"].stat().st_size > 10_000
+
+
+def test_a_level_that_shares_nothing_gives_stage_1s_mark_and_loss_but_no_share(
+    tmp_path: Path,
+) -> None:
+    """At `none` the ceiling is chance: the encoders' permutation p and loss below chance are
+    read (they align on the press both frames show), no share of a ceiling is, and the rounding-
+    error label share of rows stored before that was caught stays out of the table and plot."""
+    dirs = [_study(tmp_path, lv) for lv in ("none", "block", "most")]
+    res = combine(dirs, tmp_path / "axis")
+    none = stage1_by_level(read_level(dirs[0]))["cec"]
+    assert none["p"] == [0.001] * 3 and none["nt_xent"] == [] and none["label"] == []
+    assert none["below"] == pytest.approx([0.1, 0.11, 0.12])
+    md = res["files"]["md"].read_text()
+    assert (
+        "| none | 0.00 | cec | 3 | 3 of 3 | 11.0% (10.0% to 12.0%) | no ceiling (nothing shared) "
+        "| no ceiling |" in md
+    )
+    assert "1714195" not in md and len(res["decided"]) == 18
     assert res["files"]["png"].stat().st_size > 10_000
 
 

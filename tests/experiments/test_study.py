@@ -550,3 +550,20 @@ def test_stage1_line_gives_the_same_label_share_and_explains_a_share_above_the_c
     assert "above 100% pairs frames on what both show of the one press" in line
     (below, _) = stage1_alignment([dict(r, stage1_val_captured=0.5) for r in rows])
     assert "above 100%" not in below
+
+
+def test_stage1_line_at_a_world_that_shares_nothing_gives_no_share_but_the_loss_below_chance():
+    """At `shared none` the encoders align on what both frames show of the press (p 0.001) and
+    no ceiling exists; rows stored before that was caught carry a label share of rounding errors
+    (1.7e6), which the line leaves out."""
+    from convitac.experiments.stats import stage1_alignment
+
+    rows = [
+        {"seed": s, "stage1_val_nt_xent": nt, "stage1_val_nt_xent_chance": 8.4782,
+         "stage1_val_perm_p": 0.001, "stage1_val_captured": "", "stage1_val_label_captured": lab}
+        for s, nt, lab in ((0, 7.5813, 1714195.6418), (1, 7.5979, ""))
+    ]  # fmt: skip
+    (line, _) = stage1_alignment(rows)
+    assert "2 of 2 align" in line and "same-label" not in line and "ceiling" not in line
+    lo, hi = 1 - 7.5979 / 8.4782, 1 - 7.5813 / 8.4782
+    assert f"val NT-Xent {(lo + hi) / 2:.1%} below chance (range {lo:.1%} to {hi:.1%})" in line

@@ -231,14 +231,19 @@ def stage1_val_score(
     y = torch.cat(labels).to(std["v"].device) if labels else None
     if y is not None and len(y) == n and int((y >= 0).sum()) >= 2:
         keep = y >= 0
-        share = torch.bincount(y[keep]).float() / int(keep.sum())
+        share = torch.bincount(y[keep]).double() / int(keep.sum())  # the ceiling's precision
         out["val_label_top1"] = _retrieval_top1(std["v"][keep], std["t"][keep], y[keep])
         out["val_label_chance"] = float((share**2).sum())
     if permutations > 0 and n >= 2:
         out["val_perm_p"] = permutation_p(z["v"], z["t"], permutations)
-    if ceiling:
-        from convitac.data.worlds.limits import captured
+    from convitac.data.worlds.limits import captured, shares_nothing
 
+    if ceiling and shares_nothing(out["val_nt_xent_chance"], ceiling["nt_xent"]):
+        # camera and touch share nothing: every ceiling is chance and no share of it can be
+        # captured (the label one was the quotient of two rounding errors, e.g. 1.7e6)
+        out["val_nt_xent_ceiling"] = ceiling["nt_xent"]
+        ceiling = None
+    if ceiling:
         out["val_nt_xent_ceiling"] = ceiling["nt_xent"]
         out["val_top1_ceiling"] = ceiling["top1"]
         pairs = [
@@ -401,7 +406,11 @@ def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
                 "depth, place, timing), which the ceiling does not count"
             )
     elif summary.get("val_nt_xent_ceiling") is not None:
-        lines.append("this world's camera and touch share no material information: no ceiling")
+        lines.append(
+            "this world's camera and touch share no material information: no ceiling, and an "
+            "alignment above is on what both frames show of the press (its depth, place, timing), "
+            "not on the material"
+        )
     else:
         lines.append(
             "no ceiling on this dataset (no generative factors): the permutation test and the "

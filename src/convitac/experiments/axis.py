@@ -191,23 +191,37 @@ def _transductive(row: Mapping[str, Any]) -> bool:
 
 def stage1_by_level(level: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     """Per variant that conditions on a Stage-1 encoder: its encoders (one per seed; the cells of
-    several labelled shares share it) as ``{"transductive", "seeds", "nt_xent", "label", "p"}``,
-    the captured shares of the level's ceiling and the permutation p, in seed order."""
+    several labelled shares share it) as ``{"transductive", "seeds", "nt_xent", "label", "below",
+    "p"}``: the captured shares of the level's ceiling (none at a level that shares nothing: its
+    ceiling is chance), the val NT-Xent's share below chance and the permutation p, in seed
+    order."""
+
+    def given(r: Mapping[str, Any], k: str) -> bool:
+        return r.get(k) not in (None, "")
+
     out: dict[str, dict[str, Any]] = {}
     for r in sorted(level["rows"], key=lambda r: int(r["seed"])):
-        if r.get("stage1_val_captured") in (None, ""):
-            continue
+        if not (given(r, "stage1_val_captured") or given(r, "stage1_val_perm_p")):
+            continue  # no Stage 1 (or one scored before the permutation mark)
         e = out.setdefault(
             r["variant"],
-            {"transductive": _transductive(r), "seeds": [], "nt_xent": [], "label": [], "p": []},
-        )
+            {"transductive": _transductive(r), "seeds": [], "nt_xent": [], "label": [],
+             "below": [], "p": []},
+        )  # fmt: skip
         seed = int(r["seed"])
         if seed in e["seeds"]:
             continue
         e["seeds"].append(seed)
-        e["nt_xent"].append(float(r["stage1_val_captured"]))
-        if r.get("stage1_val_label_captured") not in (None, ""):
-            e["label"].append(float(r["stage1_val_label_captured"]))
+        if given(r, "stage1_val_captured"):
+            e["nt_xent"].append(float(r["stage1_val_captured"]))
+            # a label share only beside an NT-Xent one (rows of a world sharing nothing, stored
+            # before that was caught, carry a label "share" of two rounding errors)
+            if given(r, "stage1_val_label_captured"):
+                e["label"].append(float(r["stage1_val_label_captured"]))
+        if given(r, "stage1_val_nt_xent") and given(r, "stage1_val_nt_xent_chance"):
+            e["below"].append(
+                1 - float(r["stage1_val_nt_xent"]) / float(r["stage1_val_nt_xent_chance"])
+            )
         if r.get("stage1_val_perm_p") not in (None, ""):
             e["p"].append(float(r["stage1_val_perm_p"]))
     return out
@@ -291,12 +305,12 @@ def format_axis(levels: Sequence[Mapping[str, Any]], decided: Sequence[Mapping[s
         "captured (mean, range over seeds)",
         "",
         f"| level | shared bits | variant | encoders | aligned (permutation p <= {STAGE1_ALPHA}) "
-        "| NT-Xent share | same-material top-1 share |",
-        "|---|---|---|---|---|---|---|",
+        "| val NT-Xent below chance | NT-Xent share | same-material top-1 share |",
+        "|---|---|---|---|---|---|---|---|",
     ]
 
-    def rng(xs: list[float]) -> str:
-        return f"{sum(xs) / len(xs):.2f} ({min(xs):.2f} to {max(xs):.2f})" if xs else "-"
+    def rng(xs: list[float], fmt: str = ".2f") -> str:
+        return f"{sum(xs) / len(xs):{fmt}} ({min(xs):{fmt}} to {max(xs):{fmt}})" if xs else "-"
 
     for lv in levels:
         for v, e in stage1_by_level(lv).items():
@@ -304,8 +318,10 @@ def format_axis(levels: Sequence[Mapping[str, Any]], decided: Sequence[Mapping[s
             ok = sum(p <= STAGE1_ALPHA for p in e["p"])
             lines.append(
                 f"| {lv['level']} | {lv['bits']:.2f} | {name} | {len(e['seeds'])} | "
-                f"{ok} of {len(e['p'])} | {rng(e['nt_xent'])} | {rng(e['label'])} |"
-            )
+                f"{ok} of {len(e['p'])} | {rng(e['below'], '.1%')} | "
+                + (f"{rng(e['nt_xent'])} | {rng(e['label'])} |" if lv["bits"] > 0 or e["nt_xent"]
+                   else "no ceiling (nothing shared) | no ceiling |")
+            )  # fmt: skip
     m = sum(not math.isnan(r["p"]) for r in decided)
     lines += [
         "",

@@ -94,15 +94,18 @@ def stage1_key(cfg: Config) -> str:
     left out, as in :func:`config_key`, so every pretrained encoder stays valid when a setting is
     added later."""
     ident = _identity(cfg)
-    keep = {
+    read = {
         "data": {k: v for k, v in ident["data"].items() if k != "task"},
         "synthetic": ident["synthetic"],
         "contrastive": ident["contrastive"],
+    }
+    keep: dict[str, Any] = {
+        **read,
         "token_grid": cfg.model.token_grid,
         "seed": cfg.run.seed,
         "precision": cfg.run.precision,
     }
-    revisions = _revisions({k: keep[k] for k in ("data", "synthetic", "contrastive")})
+    revisions = _revisions(read)
     if revisions:  # the options Stage 1 reads whose meaning changed (none so far)
         keep["revisions"] = revisions
     blob = json.dumps(keep, sort_keys=True, default=str)

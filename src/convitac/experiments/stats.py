@@ -191,11 +191,25 @@ def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
         f"Stage 1 on val ({len(enc)} encoders): {ok} of {len(enc)} align held-out pairs beyond "
         "shuffled pairings (permutation p <= 0.01)"
     )
+    # a label share only beside an NT-Xent one: where the world shares nothing both ceilings are
+    # chance, and rows stored before that was caught carry a label "share" of rounding errors
     labels = [
         float(r["stage1_val_label_captured"])
         for r in enc
         if r.get("stage1_val_label_captured") not in (None, "")
+        and r.get("stage1_val_captured") not in (None, "")
     ]
+    below = [
+        1 - float(r["stage1_val_nt_xent"]) / float(r["stage1_val_nt_xent_chance"])
+        for r in enc
+        if r.get("stage1_val_nt_xent") not in (None, "")
+        and r.get("stage1_val_nt_xent_chance") not in (None, "")
+    ]
+    if below:
+        line += (
+            f"; val NT-Xent {sum(below) / len(below):.1%} below chance (range {min(below):.1%} to "
+            f"{max(below):.1%})"
+        )
     if shares:
         line += (
             f"; share of the world's ceiling captured (NT-Xent): mean {sum(shares) / len(shares):.0%}, "

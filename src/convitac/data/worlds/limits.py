@@ -100,9 +100,15 @@ def stage1_ceiling(shared: torch.Tensor, labels: torch.Tensor | None = None) -> 
     return out
 
 
+def shares_nothing(chance: float, ceiling: float) -> bool:
+    """Whether a ceiling is chance up to float rounding (a world whose modalities share nothing:
+    two routes to the same chance differ by about 1e-8 in float32)."""
+    return abs(chance - ceiling) <= 1e-6 * max(1.0, abs(chance))
+
+
 def captured(value: float | None, chance: float, ceiling: float) -> float | None:
     """The share of the way from chance to the ceiling that ``value`` covers (``None`` when the
     ceiling is chance: nothing is shared, so nothing can be captured)."""
-    if value is None or abs(chance - ceiling) < 1e-9:
+    if value is None or shares_nothing(chance, ceiling):
         return None
     return (chance - value) / (chance - ceiling)
