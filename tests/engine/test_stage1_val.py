@@ -228,6 +228,13 @@ def test_a_world_that_shares_nothing_has_no_captured_share():
     assert score["val_label_chance"] == pytest.approx(nothing["label_top1"], abs=1e-12)
     lines = stage1_verdict(score, "material")
     assert "share no material information: no ceiling" in lines[-1]
+    assert ("on what both frames show of the press" in lines[-1]) == (
+        not stage1_not_trained(score["val_perm_p"])
+    )
+    untrained = stage1_verdict(dict(score, val_perm_p=0.5), "material")
+    assert (
+        untrained[-1] == "this world's camera and touch share no material information: no ceiling"
+    )
     assert shares_nothing(chance, float(np.float32(chance)))  # float32 rounding is nothing
     assert captured(chance - 0.1, chance, chance - 0.2) == pytest.approx(0.5)
 

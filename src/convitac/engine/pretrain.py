@@ -231,7 +231,8 @@ def stage1_val_score(
     y = torch.cat(labels).to(std["v"].device) if labels else None
     if y is not None and len(y) == n and int((y >= 0).sum()) >= 2:
         keep = y >= 0
-        share = torch.bincount(y[keep]).double() / int(keep.sum())  # the ceiling's precision
+        # float64 as the ceiling is, on the CPU (MPS has no float64)
+        share = torch.bincount(y[keep].cpu()).double() / int(keep.sum())
         out["val_label_top1"] = _retrieval_top1(std["v"][keep], std["t"][keep], y[keep])
         out["val_label_chance"] = float((share**2).sum())
     if permutations > 0 and n >= 2:
@@ -407,9 +408,13 @@ def stage1_verdict(summary: dict[str, Any], task: str | None) -> list[str]:
             )
     elif summary.get("val_nt_xent_ceiling") is not None:
         lines.append(
-            "this world's camera and touch share no material information: no ceiling, and an "
-            "alignment above is on what both frames show of the press (its depth, place, timing), "
-            "not on the material"
+            "this world's camera and touch share no material information: no ceiling"
+            + (
+                ", and the alignment above is on what both frames show of the press (its depth, "
+                "place, timing), not on the material"
+                if not stage1_not_trained(p)
+                else ""
+            )
         )
     else:
         lines.append(
