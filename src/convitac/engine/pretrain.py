@@ -239,13 +239,11 @@ def stage1_val_score(
         out["val_perm_p"] = permutation_p(z["v"], z["t"], permutations)
     from convitac.data.worlds.limits import captured, shares_nothing
 
-    if ceiling and shares_nothing(out["val_nt_xent_chance"], ceiling["nt_xent"]):
-        # camera and touch share nothing: every ceiling is chance and no share of it can be
-        # captured (the label one was the quotient of two rounding errors, e.g. 1.7e6)
-        out["val_nt_xent_ceiling"] = ceiling["nt_xent"]
-        ceiling = None
     if ceiling:
         out["val_nt_xent_ceiling"] = ceiling["nt_xent"]
+    # where camera and touch share nothing every ceiling is chance and no share of it can be
+    # captured (the label one was the quotient of two rounding errors, e.g. 1.7e6)
+    if ceiling and not shares_nothing(out["val_nt_xent_chance"], ceiling["nt_xent"]):
         out["val_top1_ceiling"] = ceiling["top1"]
         pairs = [
             ("val_captured", "val_nt_xent", "val_nt_xent_chance", "nt_xent"),

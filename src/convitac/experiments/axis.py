@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from convitac.errors import UserError
-from convitac.experiments.stats import holm, mean_std, paired
+from convitac.experiments.stats import holm, mean_std, paired, stage1_scores
 
 # Options that place or pace a run, or that the study sets per seed: not part of what a level is.
 IGNORED = {
@@ -195,13 +195,10 @@ def stage1_by_level(level: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
     "p"}``: the captured shares of the level's ceiling (none at a level that shares nothing: its
     ceiling is chance), the val NT-Xent's share below chance and the permutation p, in seed
     order."""
-
-    def given(r: Mapping[str, Any], k: str) -> bool:
-        return r.get(k) not in (None, "")
-
     out: dict[str, dict[str, Any]] = {}
     for r in sorted(level["rows"], key=lambda r: int(r["seed"])):
-        if not (given(r, "stage1_val_captured") or given(r, "stage1_val_perm_p")):
+        x = stage1_scores(r)
+        if x["nt_xent"] is None and x["p"] is None:
             continue  # no Stage 1 (or one scored before the permutation mark)
         e = out.setdefault(
             r["variant"],
@@ -212,18 +209,9 @@ def stage1_by_level(level: Mapping[str, Any]) -> dict[str, dict[str, Any]]:
         if seed in e["seeds"]:
             continue
         e["seeds"].append(seed)
-        if given(r, "stage1_val_captured"):
-            e["nt_xent"].append(float(r["stage1_val_captured"]))
-            # a label share only beside an NT-Xent one (rows of a world sharing nothing, stored
-            # before that was caught, carry a label "share" of two rounding errors)
-            if given(r, "stage1_val_label_captured"):
-                e["label"].append(float(r["stage1_val_label_captured"]))
-        if given(r, "stage1_val_nt_xent") and given(r, "stage1_val_nt_xent_chance"):
-            e["below"].append(
-                1 - float(r["stage1_val_nt_xent"]) / float(r["stage1_val_nt_xent_chance"])
-            )
-        if r.get("stage1_val_perm_p") not in (None, ""):
-            e["p"].append(float(r["stage1_val_perm_p"]))
+        for k in ("nt_xent", "label", "below", "p"):
+            if x[k] is not None:
+                e[k].append(x[k])
     return out
 
 

@@ -168,6 +168,30 @@ def stage1_warning(info: Mapping[str, Any] | None) -> list[str]:
     ]
 
 
+def stage1_scores(row: Mapping[str, Any]) -> dict[str, float | None]:
+    """One cell's Stage-1 columns as numbers (``None`` where absent; a CSV gives ``""``):
+    ``p`` (permutation), ``nt_xent`` and ``label`` (the captured shares of the ceiling), ``below``
+    (the val NT-Xent's share below chance). A label share only beside an NT-Xent one: where the
+    world shares nothing both ceilings are chance, and rows stored before that was caught carry a
+    label "share" of two rounding errors."""
+
+    def num(k: str) -> float | None:
+        v = row.get(k)
+        return None if v in (None, "") else float(v)
+
+    nt, chance, share = (
+        num("stage1_val_nt_xent"),
+        num("stage1_val_nt_xent_chance"),
+        num("stage1_val_captured"),
+    )
+    return {
+        "p": num("stage1_val_perm_p"),
+        "nt_xent": share,
+        "label": num("stage1_val_label_captured") if share is not None else None,
+        "below": 1 - nt / chance if nt is not None and chance else None,
+    }
+
+
 def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     """A Markdown line on the Stage-1 encoders ``rows`` condition on: how many pass the
     permutation test and the share of their world's ceiling they capture (none without them)."""
@@ -182,29 +206,14 @@ def stage1_alignment(rows: Sequence[Mapping[str, Any]]) -> list[str]:
 
     enc = list(seen.values())
     ok = sum(not stage1_not_trained(r["stage1_val_perm_p"]) for r in enc)
-    shares = [
-        float(r["stage1_val_captured"])
-        for r in enc
-        if r.get("stage1_val_captured") not in (None, "")
-    ]
+    scores = [stage1_scores(r) for r in enc]
+    shares = [x["nt_xent"] for x in scores if x["nt_xent"] is not None]
+    labels = [x["label"] for x in scores if x["label"] is not None]
+    below = [x["below"] for x in scores if x["below"] is not None]
     line = (
         f"Stage 1 on val ({len(enc)} encoders): {ok} of {len(enc)} align held-out pairs beyond "
         "shuffled pairings (permutation p <= 0.01)"
     )
-    # a label share only beside an NT-Xent one: where the world shares nothing both ceilings are
-    # chance, and rows stored before that was caught carry a label "share" of rounding errors
-    labels = [
-        float(r["stage1_val_label_captured"])
-        for r in enc
-        if r.get("stage1_val_label_captured") not in (None, "")
-        and r.get("stage1_val_captured") not in (None, "")
-    ]
-    below = [
-        1 - float(r["stage1_val_nt_xent"]) / float(r["stage1_val_nt_xent_chance"])
-        for r in enc
-        if r.get("stage1_val_nt_xent") not in (None, "")
-        and r.get("stage1_val_nt_xent_chance") not in (None, "")
-    ]
     if below:
         line += (
             f"; val NT-Xent {sum(below) / len(below):.1%} below chance (range {min(below):.1%} to "
