@@ -539,11 +539,6 @@ def validate(cfg: Config) -> Config:
             f"synthetic.feel_strength {cfg.synthetic.feel_strength} applies to the sim world "
             "(--synthetic.world sim); the procedural world's feel has no such knob"
         )
-    if cfg.contrastive.towers == "separate" and cfg.contrastive.dino_epochs > 0:
-        problems.append(
-            "contrastive.dino_epochs distils one backbone for both modalities; with "
-            "contrastive.towers separate there are two: set contrastive.dino_epochs 0"
-        )
     if cfg.train.min_epochs > cfg.train.epochs:
         problems.append(
             f"train.min_epochs ({cfg.train.min_epochs}) must be <= train.epochs "

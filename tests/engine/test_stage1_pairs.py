@@ -4,6 +4,8 @@ is used, and unlabelled pairs from a folder or LeRobot dataset."""
 import csv
 import json
 
+import torch
+
 from convitac.cli import main
 from convitac.experiments.results import read_rows
 
@@ -92,14 +94,50 @@ def test_a_two_tower_encoder_routes_each_modality_and_both_towers_learn(tmp_path
     assert torch.allclose(back.forward_tokens(x, "touch"), two.forward_tokens(x, "touch"))
 
 
-def test_pretrain_and_train_with_two_towers(tmp_path, capsys):
+def test_pretrain_and_train_with_two_towers(tmp_path):
     out = ["--run.out_dir", str(tmp_path)]
     assert main(["pretrain", *T, *out, "--run.name", "p2", "--contrastive.towers", "separate"]) == 0
     assert main(["train", *T, *out, "--run.name", "c2", "--model.conditioning", "both",
                  "--contrastive-encoder", str(tmp_path / "p2")]) == 0  # fmt: skip
-    assert main(["pretrain", *T, *out, "--run.name", "p3", "--contrastive.towers", "separate",
-                 "--contrastive.dino_epochs", "1"]) == 2  # fmt: skip
-    assert "two: set contrastive.dino_epochs 0" in capsys.readouterr().err
+
+
+def test_dino_on_a_two_tower_encoder_distils_each_tower(tmp_path, monkeypatch):
+    # Table III's DINO row on a two-tower E^c: the DINO stage trains each tower (on its own
+    # modality's frames, with its own head and centre); a shared E^c keeps one student.
+    from convitac.engine import pretrain as stage1
+
+    seen = {}
+    fit = stage1.fit
+
+    def spy(fabric, model, *args, stage="pretrain", **kwargs):
+        if stage != "dino":
+            return fit(fabric, model, *args, stage=stage, **kwargs)
+        students = model.module if hasattr(model, "module") else model
+        before = {
+            k: [p.detach().clone() for p in d.backbone.parameters()] for k, d in students.items()
+        }
+        out = fit(fabric, model, *args, stage=stage, **kwargs)
+        seen.update({
+            k: any(not torch.equal(a, b) for a, b in zip(before[k], d.backbone.parameters(), strict=True))
+            for k, d in students.items()
+        })  # fmt: skip
+        return out
+
+    monkeypatch.setattr(stage1, "fit", spy)
+    out = ["--run.out_dir", str(tmp_path), "--contrastive.encoder", "test_dino_vit",
+           "--contrastive.dino_out_dim", "32", "--contrastive.dino_epochs", "1"]  # fmt: skip
+    assert main(["pretrain", *T, *out, "--run.name", "one"]) == 0
+    assert seen == {"both": True}
+    seen.clear()
+    assert (
+        main(["pretrain", *T, *out, "--run.name", "two", "--contrastive.towers", "separate"]) == 0
+    )
+    assert seen == {"vision": True, "touch": True}
+    stages = {
+        json.loads(line)["stage"]
+        for line in (tmp_path / "two" / "metrics.jsonl").read_text().splitlines()
+    }
+    assert stages == {"dino", "pretrain"}
 
 
 def test_a_two_tower_encoders_retrieval_is_scored_on_its_projections():

@@ -684,13 +684,12 @@ def pretrain_baseline(cfg: Config, splits: dict[str, Any] | None = None) -> dict
 class _DINO(nn.Module):
     """Student backbone + head and an EMA teacher copy (DINO, Caron et al. 2021)."""
 
-    def __init__(self, encoder: Any, out_dim: int) -> None:
+    def __init__(self, backbone: nn.Module, dim: int, out_dim: int) -> None:
         super().__init__()
-        dim = encoder.embed_dim
         hidden, bottleneck = max(2 * dim, 256), max(dim // 2, 64)
-        self.backbone = encoder.backbone  # only the backbone (and the DINO head) trains here
+        self.backbone = backbone  # only the backbone (and the DINO head) trains here
         self.head = DINOHead(dim, out_dim, hidden, bottleneck)
-        self.teacher_backbone = copy.deepcopy(encoder.backbone)
+        self.teacher_backbone = copy.deepcopy(backbone)
         self.teacher_head = copy.deepcopy(self.head)
         for p in (*self.teacher_backbone.parameters(), *self.teacher_head.parameters()):
             p.requires_grad_(False)
@@ -712,6 +711,21 @@ class _DINO(nn.Module):
                 pt.mul_(m).add_(ps.detach(), alpha=1 - m)
             for bs, bt in zip(student.buffers(), teacher.buffers(), strict=True):
                 bt.copy_(bs)
+
+
+def _dino_students(encoder: Any, out_dim: int) -> nn.ModuleDict:
+    """One DINO student/teacher per backbone of E^c, keyed by the frames it distils on: ``both``
+    for the paper's shared E^c (frames of both modalities pooled), ``vision`` and ``touch`` for a
+    two-tower E^c (each tower on its own modality's frames, with its own head and centre)."""
+    dim = encoder.embed_dim
+    if encoder.touch_backbone is None:
+        return nn.ModuleDict({"both": _DINO(encoder.backbone, dim, out_dim)})
+    return nn.ModuleDict(
+        {
+            "vision": _DINO(encoder.backbone, dim, out_dim),
+            "touch": _DINO(encoder.touch_backbone, dim, out_dim),
+        }
+    )
 
 
 class DINOHead(nn.Module):
@@ -739,17 +753,19 @@ class DINOHead(nn.Module):
 def dino_pretrain(
     cfg: Config, fabric: Any, encoder: Any, train: Any, run_dir: RunDir
 ) -> dict[str, Any]:
-    """DINO self-distillation of ``encoder.backbone`` on the training frames (in place).
+    """DINO self-distillation of E^c's backbone(s) on the training frames (in place).
 
-    Frames of both modalities are pooled into one image set (the encoder is shared by both);
-    two global views per frame (SimCLR's augmentation family, crops 0.4-1); student temperature
-    0.1, teacher 0.04, centre momentum 0.9; the teacher's EMA momentum rises from
-    ``dino_momentum`` to 1 on a cosine. No local crops (small images). Logged as stage ``dino``.
+    A shared E^c distils its one backbone on the frames of both modalities pooled into one image
+    set; a two-tower E^c distils each tower on its own modality's frames (its own head, teacher
+    and centre; the logged loss is the towers' mean). Two global views per frame (SimCLR's
+    augmentation family, crops 0.4-1); student temperature 0.1, teacher 0.04, centre momentum
+    0.9; the teacher's EMA momentum rises from ``dino_momentum`` to 1 on a cosine. No local crops
+    (small images). Logged as stage ``dino``.
     """
     c = cfg.contrastive
     pre = from_config(cfg.data, train)
-    dino = _DINO(encoder, c.dino_out_dim)
-    loss_fn = DINOLoss(c.dino_out_dim).to(fabric.device)
+    dino = _dino_students(encoder, c.dino_out_dim)
+    losses = nn.ModuleDict({k: DINOLoss(c.dino_out_dim) for k in dino}).to(fabric.device)
     params = [p for p in dino.parameters() if p.requires_grad]
     model, optimizer = setup_training(fabric, dino, params, cfg.run, "adamw", c.lr, c.weight_decay)
     raw: Any = model.module if hasattr(model, "module") else model
@@ -760,18 +776,28 @@ def dino_pretrain(
     def step(batch: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         m = 1 - (1 - c.dino_momentum) * (math.cos(math.pi * state["step"] / total) + 1) / 2
         if state["step"]:
-            raw.update_teacher(m)
+            for student in raw.values():
+                student.update_teacher(m)
         state["step"] += 1
         v, t = unit_pair(pre, fabric, batch)
         b = v.shape[0]
-        views = []
+        frames = {"both": torch.cat([v, t]), "vision": v, "touch": t}
+        views: dict[str, list[torch.Tensor]] = {k: [] for k in raw}
         for _ in range(2):
-            y = simclr_augment(torch.cat([v, t]), crop_scale=(0.4, 1.0))
-            views.append(torch.cat([pre.norm(y[:b], "vision"), pre.norm(y[b:], "touch")]))
-        student = [raw.head(raw.pooled(raw.backbone, y)) for y in views]
-        with torch.no_grad():
-            teacher = [raw.teacher_head(raw.pooled(raw.teacher_backbone, y)) for y in views]
-        return loss_fn(student, teacher), {"teacher_momentum": m}
+            for k in raw:
+                y = simclr_augment(frames[k], crop_scale=(0.4, 1.0))
+                views[k].append(
+                    torch.cat([pre.norm(y[:b], "vision"), pre.norm(y[b:], "touch")])
+                    if k == "both"
+                    else pre.norm(y, k)
+                )
+        loss = []
+        for k, d in raw.items():
+            student = [d.head(d.pooled(d.backbone, y)) for y in views[k]]
+            with torch.no_grad():
+                teacher = [d.teacher_head(d.pooled(d.teacher_backbone, y)) for y in views[k]]
+            loss.append(losses[k](student, teacher))
+        return torch.stack(loss).mean(), {"teacher_momentum": m}
 
     return fit(
         fabric,
