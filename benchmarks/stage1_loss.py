@@ -46,6 +46,7 @@ VAL_FIELDS = [
     "val_label_chance",
     "val_perm_p",
     "val_captured",
+    "val_label_captured",  # the same-label top-1's share of its ceiling (empty off a world)
     "not_trained",
 ]
 FIELDS += VAL_FIELDS
@@ -96,6 +97,7 @@ def stage1_runs(out: Path) -> list[dict]:
                 "val_label_chance": _round(last.get("val_label_chance")),
                 "val_perm_p": _round(last.get("val_perm_p")),
                 "val_captured": _round(last.get("val_captured")),
+                "val_label_captured": _round(last.get("val_label_captured")),
                 # the permutation test; a run from before it logged no p: unknown, left empty
                 "not_trained": stage1_not_trained(last["val_perm_p"])
                 if "val_perm_p" in last
@@ -131,6 +133,7 @@ CURVE_FIELDS = [
     "val_label_top1",
     "val_perm_p",
     "val_captured",
+    "val_label_captured",
 ]
 
 
@@ -150,6 +153,7 @@ def stage1_curves(out: Path) -> list[dict]:
                     "val_label_top1": _round(e.get("val_label_top1")),
                     "val_perm_p": _round(e.get("val_perm_p")),
                     "val_captured": _round(e.get("val_captured")),
+                    "val_label_captured": _round(e.get("val_label_captured")),
                 })  # fmt: skip
     return rows
 

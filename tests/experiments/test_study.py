@@ -499,7 +499,7 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     no_val = {key: "" for key in mod.VAL_FIELDS}
     assert set(mod.VAL_FIELDS) == {"val_nt_xent", "val_chance", "val_top1", "val_label_top1",
                                    "val_label_chance", "val_perm_p", "val_captured",
-                                   "not_trained"}  # fmt: skip
+                                   "val_label_captured", "not_trained"}  # fmt: skip
     assert got == [{
         "out": "study", "seed": 3, "run": "s1-abc", "batch_size": 16, "steps": 8, "epochs": 2,
         "first_loss": 3.7, "last_loss": 3.1, "chance": round(math.log(31), 3), **no_val,
@@ -515,7 +515,8 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
          "val_nt_xent": 4.0, "val_nt_xent_chance": chance, "val_top1": 0.05},
         {"stage": "pretrain", "step": 6, "train_loss": 2.5, "epochs_run": 2,
          "val_nt_xent": 4.3, "val_nt_xent_chance": chance, "val_top1": 0.0125,
-         "val_label_top1": 0.3, "val_label_chance": 0.125, "val_perm_p": 0.2},
+         "val_label_top1": 0.3, "val_label_chance": 0.125, "val_perm_p": 0.2,
+         "val_label_captured": 0.2},
     ]  # fmt: skip
     (single / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     (got,) = mod.stage1_runs(tmp_path / "budget")
@@ -523,6 +524,7 @@ def test_stage1_loss_reads_the_last_pretrain_epoch_against_chance(tmp_path, load
     assert (got["val_nt_xent"], got["val_chance"], got["val_top1"]) == (4.3, 4.369, 0.0125)
     assert got["not_trained"] is True and got["val_perm_p"] == 0.2  # p > 0.01
     assert (got["val_label_top1"], got["val_label_chance"]) == (0.3, 0.125)
+    assert got["val_label_captured"] == 0.2
     rows[-1]["val_nt_xent"], rows[-1]["val_perm_p"] = 3.5, 0.001
     (single / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     assert mod.stage1_runs(tmp_path / "budget")[0]["not_trained"] is False
