@@ -5,8 +5,9 @@ sequences; both are augmented independently on the device and encoded by the one
 Only the training split is used, so held-out objects stay unseen in both stages.
 
 With ``contrastive.dino_epochs > 0`` the backbone is first trained by DINO self-distillation on
-the training frames of both modalities (the paper's E^c starts from DINO weights; offline, this
-is how a DINO row differs from a plain ViT row), then SimCLR continues from it.
+the training frames of both modalities (a two-tower E^c: each tower on its own modality's frames)
+(the paper's E^c starts from DINO weights; offline, this is how a DINO row differs from a plain
+ViT row), then SimCLR continues from it.
 
 For a self-supervised baseline (``--model.name vt_cmc|ssvtp|mvitac``) the same command pretrains
 the baseline's two encoders with its own objective (:func:`pretrain_baseline`); its linear probe
@@ -713,14 +714,32 @@ class _DINO(nn.Module):
                 bt.copy_(bs)
 
 
-def _dino_students(encoder: Any, out_dim: int) -> nn.ModuleDict:
+class _DINOStudents(nn.ModuleDict):
     """One DINO student/teacher per backbone of E^c, keyed by the frames it distils on: ``both``
     for the paper's shared E^c (frames of both modalities pooled), ``vision`` and ``touch`` for a
-    two-tower E^c (each tower on its own modality's frames, with its own head and centre)."""
+    two-tower E^c (each tower on its own modality's frames, with its own head and centre).
+
+    ``forward`` runs every student and teacher on its views, so a DDP wrapper's forward (gradient
+    all-reduce) and Fabric's precision context apply to the DINO stage as to SimCLR's."""
+
+    def forward(  # type: ignore[override]
+        self, views: dict[str, list[torch.Tensor]]
+    ) -> dict[str, tuple[list[torch.Tensor], list[torch.Tensor]]]:
+        out = {}
+        for k, module in self.items():
+            d: Any = module
+            student = [d.head(d.pooled(d.backbone, y)) for y in views[k]]
+            with torch.no_grad():
+                teacher = [d.teacher_head(d.pooled(d.teacher_backbone, y)) for y in views[k]]
+            out[k] = (student, teacher)
+        return out
+
+
+def _dino_students(encoder: Any, out_dim: int) -> _DINOStudents:
     dim = encoder.embed_dim
     if encoder.touch_backbone is None:
-        return nn.ModuleDict({"both": _DINO(encoder.backbone, dim, out_dim)})
-    return nn.ModuleDict(
+        return _DINOStudents({"both": _DINO(encoder.backbone, dim, out_dim)})
+    return _DINOStudents(
         {
             "vision": _DINO(encoder.backbone, dim, out_dim),
             "touch": _DINO(encoder.touch_backbone, dim, out_dim),
@@ -757,7 +776,8 @@ def dino_pretrain(
 
     A shared E^c distils its one backbone on the frames of both modalities pooled into one image
     set; a two-tower E^c distils each tower on its own modality's frames (its own head, teacher
-    and centre; the logged loss is the towers' mean). Two global views per frame (SimCLR's
+    and centre; the loss is the towers' mean, and one gradient-norm clip spans both towers).
+    Under DDP the centre is the mean over every rank's batch. Two global views per frame (SimCLR's
     augmentation family, crops 0.4-1); student temperature 0.1, teacher 0.04, centre momentum
     0.9; the teacher's EMA momentum rises from ``dino_momentum`` to 1 on a cosine. No local crops
     (small images). Logged as stage ``dino``.
@@ -791,12 +811,8 @@ def dino_pretrain(
                     if k == "both"
                     else pre.norm(y, k)
                 )
-        loss = []
-        for k, d in raw.items():
-            student = [d.head(d.pooled(d.backbone, y)) for y in views[k]]
-            with torch.no_grad():
-                teacher = [d.teacher_head(d.pooled(d.teacher_backbone, y)) for y in views[k]]
-            loss.append(losses[k](student, teacher))
+        out = model(views)  # through the wrapper: DDP's gradient sync, Fabric's precision
+        loss = [losses[k](student, teacher) for k, (student, teacher) in out.items()]
         return torch.stack(loss).mean(), {"teacher_momentum": m}
 
     return fit(

@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from torch import nn
 
@@ -172,5 +173,8 @@ class DINOLoss(nn.Module):
                 n += 1
         with torch.no_grad():
             batch_center = torch.cat([t.float() for t in teacher]).mean(0, keepdim=True)
+            if dist.is_available() and dist.is_initialized() and dist.get_world_size() > 1:
+                dist.all_reduce(batch_center)  # the centre of every rank's batch (DINO's own)
+                batch_center /= dist.get_world_size()
             self.center.mul_(self.center_momentum).add_(batch_center * (1 - self.center_momentum))
         return total / max(n, 1)  # type: ignore[return-value]
