@@ -5,7 +5,7 @@ candidates, so an encoder that has learnt no alignment scores ``ln(2B - 1)`` (5.
 128). Runs that log Stage 1's val score (since 2026-12-24) add the last epoch's val NT-Xent over
 the ``N`` val pairs against its chance ``ln(2N - 1)``, the val retrieval top-1 and the "not
 trained" mark (:func:`convitac.engine.pretrain.stage1_not_trained`, the permutation test, with
-its p and, on a world, the share of the Stage-1 ceiling captured); older runs leave them empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` and
+its p and, on a world, the share of the Stage-1 ceiling captured, NT-Xent and same-label top-1); older runs leave them empty, and ``--curves`` writes every epoch's val score. Reads ``metrics.jsonl`` and
 ``config.yaml`` of ``OUT/runs/seed<S>/s1-*`` (a study or a tune) and of ``convitac pretrain`` runs
 (``OUT`` itself or the run folders in it); run directories are not committed, so the CSVs are
 what a report commits::
