@@ -5,9 +5,9 @@ sequences; both are augmented independently on the device and encoded by the one
 Only the training split is used, so held-out objects stay unseen in both stages.
 
 With ``contrastive.dino_epochs > 0`` the backbone is first trained by DINO self-distillation on
-the training frames of both modalities (a two-tower E^c: each tower on its own modality's frames)
-(the paper's E^c starts from DINO weights; offline, this is how a DINO row differs from a plain
-ViT row), then SimCLR continues from it.
+the training frames of both modalities, or each tower of a two-tower E^c on its own modality's
+frames (the paper's E^c starts from DINO weights; offline, this is how a DINO row differs from a
+plain ViT row), then SimCLR continues from it.
 
 For a self-supervised baseline (``--model.name vt_cmc|ssvtp|mvitac``) the same command pretrains
 the baseline's two encoders with its own objective (:func:`pretrain_baseline`); its linear probe
